@@ -1,0 +1,252 @@
+"""Exact decoding failure probabilities of the three multiple-access schemes.
+
+Every function here takes any leading batch shape ``...``. Decoding is described by a
+:class:`Decoding`: the error probability of each sensor's own decoding step and the chain that
+step sits in. A sensor's packet is delivered iff its own step and every earlier step of its
+chain succeed, so its failure probability is ``1 - prod_{j <= n in chain} (1 - eps_j)``
+(computed in the log domain). The same structure drives sampling in the simulator
+(:func:`sample_delivery`), so probabilities and draws can never disagree.
+
+Scenario 1 (OMA): each sensor is a chain of its own. Scenario 2 (NOMA + SIC): one chain per
+channel, in decreasing received power (ties: lower index). Scenario 3 (IRC + multi-round SIC):
+one chain over all sensors, in the order the multi-round decoder picks them.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from core.bler import block_error_rate
+
+UNSCHEDULED = np.iinfo(np.int64).max  # order key of a sensor that is never decoded
+
+
+class Decoding(NamedTuple):
+    """How one slot's packets are decoded.
+
+    Attributes
+    ----------
+    step_eps : (..., N) float
+        Error probability of sensor n's own decoding step given all earlier steps of its chain
+        succeeded; 1 for a sensor that is not scheduled.
+    chain : (..., N) int
+        Chain id of each sensor (sensors in different chains decode independently).
+    order : (..., N) int
+        Position in its chain; ``UNSCHEDULED`` for a sensor that is not decoded at all.
+    """
+
+    step_eps: np.ndarray
+    chain: np.ndarray
+    order: np.ndarray
+
+    def predecessors(self) -> np.ndarray:
+        """(..., N, N) bool: ``[n, j]`` is True iff step j must succeed for n to be delivered."""
+        scheduled = self.order != UNSCHEDULED
+        same = self.chain[..., :, None] == self.chain[..., None, :]
+        earlier = self.order[..., None, :] <= self.order[..., :, None]
+        return same & earlier & scheduled[..., None, :] & scheduled[..., :, None]
+
+    def failure(self) -> np.ndarray:
+        """(..., N) exact probability that sensor n's packet is not delivered."""
+        scheduled = self.order != UNSCHEDULED
+        with np.errstate(divide="ignore"):
+            log_ok = np.log1p(-self.step_eps)
+        log_ok = np.where(scheduled, log_ok, 0.0)
+        total = np.where(self.predecessors(), log_ok[..., None, :], 0.0).sum(-1)
+        return np.where(scheduled, -np.expm1(total), 1.0)
+
+
+def sample_delivery(decoding: Decoding, uniforms: np.ndarray) -> np.ndarray:
+    """Draw the outcome of every decoding step and return who was delivered.
+
+    Parameters
+    ----------
+    decoding : Decoding with batch shape (...,) and N sensors.
+    uniforms : (..., N) float in [0, 1)
+        One draw per sensor's step (step n succeeds iff ``u_n >= eps_n``). Drawing them
+        whatever the allocation keeps common random numbers across policies.
+
+    Returns
+    -------
+    (..., N) bool, True where the packet was decoded.
+    """
+    step_ok = (uniforms >= decoding.step_eps) & (decoding.order != UNSCHEDULED)
+    blocked = decoding.predecessors() & ~step_ok[..., None, :]
+    return step_ok & ~blocked.any(-1)
+
+
+def _scheduled_gain(gains: np.ndarray, channel: np.ndarray) -> np.ndarray:
+    """Power gain of each sensor on its own channel, (..., N); 0 where channel == -1."""
+    picked = np.take_along_axis(gains, np.maximum(channel, 0)[..., None], axis=-1)[..., 0]
+    return np.where(channel >= 0, picked, 0.0)
+
+
+def _check_shapes(gains, channel=None, power=None):
+    gains = np.asarray(gains, dtype=np.float64)
+    if gains.ndim < 2:
+        raise ValueError(f"gains: expected shape (..., N, M), got {gains.shape}")
+    batch_n = gains.shape[:-1]
+    if channel is not None:
+        channel = np.asarray(channel)
+        if channel.shape != batch_n:
+            raise ValueError(f"channel: expected shape {batch_n}, got {channel.shape}")
+        if not np.issubdtype(channel.dtype, np.integer):
+            raise ValueError(f"channel: expected integers, got {channel.dtype}")
+        if (channel < -1).any() or (channel >= gains.shape[-1]).any():
+            raise ValueError(f"channel: entries must be -1 or in [0, {gains.shape[-1] - 1}]")
+    if power is not None:
+        power = np.asarray(power, dtype=np.float64)
+        if (power < 0).any():
+            raise ValueError("power: must be >= 0")
+    return gains, channel, power
+
+
+def oma_decoding(gains, channel, p_max, noise, blocklength=200, rate=2.0) -> Decoding:
+    """Scenario 1: a scheduled sensor transmits alone on its channel at ``p_max`` watts.
+
+    ``gains`` (..., N, M) power gains; ``channel`` (..., N) ints, -1 = not scheduled;
+    ``p_max``, ``noise`` in watts.
+    """
+    gains, channel, _ = _check_shapes(gains, channel)
+    snr = _scheduled_gain(gains, channel) * (p_max / noise)
+    scheduled = channel >= 0
+    n = channel.shape[-1]
+    return Decoding(
+        step_eps=np.where(scheduled, block_error_rate(snr, blocklength, rate), 1.0),
+        chain=np.broadcast_to(np.arange(n), channel.shape),
+        order=np.where(scheduled, 0, UNSCHEDULED),
+    )
+
+
+def sic_decoding(gains, channel, power, noise, blocklength=200, rate=2.0) -> Decoding:
+    """Scenario 2: per channel, SIC in decreasing received power (ties: lower index).
+
+    ``gains`` (..., N, M); ``channel`` (..., N) ints, -1 = none; ``power`` (..., N) watts;
+    ``noise`` watts. A sensor with no channel or zero power is not scheduled. The k-th
+    decoded signal on a channel sees the not-yet-decoded signals there as interference.
+    """
+    gains, channel, power = _check_shapes(gains, channel, power)
+    received = _scheduled_gain(gains, channel) * power  # (..., N) watts
+    scheduled = received > 0
+    n = received.shape[-1]
+    idx = np.arange(n)
+    same = (channel[..., :, None] == channel[..., None, :]) & scheduled[..., None, :]
+    # before[n, i]: signal i is decoded before signal n on the same channel.
+    stronger = received[..., None, :] > received[..., :, None]
+    tie_first = (received[..., None, :] == received[..., :, None]) & (idx[None, :] < idx[:, None])
+    before = same & (stronger | tie_first)
+    later = same & ~before & (idx[None, :] != idx[:, None])
+    interference = np.where(later, received[..., None, :], 0.0).sum(-1)
+    sinr = received / (interference + noise)
+    return Decoding(
+        step_eps=np.where(scheduled, block_error_rate(sinr, blocklength, rate), 1.0),
+        chain=channel,
+        order=np.where(scheduled, before.sum(-1), UNSCHEDULED),
+    )
+
+
+_REFRESH_ABOVE = 1e3  # error growth of the rank-one updates above which Y is rebuilt
+
+
+def _signal_times_inverse(h: np.ndarray, remaining: np.ndarray) -> np.ndarray:
+    """``Y = H R^-1`` (B, N, M) with ``R = I + sum_{remaining i} h_i h_i^T`` (noise units)."""
+    hr = np.where(remaining[..., None], h, 0.0)
+    r = np.eye(h.shape[-1]) + np.einsum("bnm,bnk->bmk", hr, hr)
+    return np.linalg.solve(r, h.transpose(0, 2, 1)).transpose(0, 2, 1)
+
+
+def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding:
+    """Scenario 3: multi-round IRC + SIC over all M channels jointly.
+
+    ``gains`` (..., N, M) power gains, used as amplitudes ``sqrt(g)``; ``power`` (..., N, M)
+    watts per sensor and channel; ``noise`` watts. Signature ``h_n = sqrt(p_n * g_n)``.
+    Each round decodes the remaining signal with the largest IRC SINR
+    ``h_n^T (noise I + sum_{i != n remaining} h_i h_i^T)^-1 h_n`` (ties: lower index).
+
+    By the matrix inversion lemma that SINR is ``s_n / (1 - s_n)`` with
+    ``s_n = h_n^T R^-1 h_n`` and ``R`` the covariance of *all* remaining signals plus noise,
+    so one inverse serves every sensor of a round, and removing a decoded signal is a rank-one
+    update of ``Y = H R^-1`` (``O(N M)`` per round instead of an inverse per sensor).
+    """
+    gains, _, power = _check_shapes(gains, power=power)
+    if power.shape != gains.shape:
+        raise ValueError(f"power: expected shape {gains.shape}, got {power.shape}")
+    batch = gains.shape[:-2]
+    n_sensors, n_channels = gains.shape[-2:]
+    # Work in units of the noise so that R = I + H^T H is well conditioned.
+    h = np.sqrt(power * gains / noise).reshape(-1, n_sensors, n_channels)
+    b = h.shape[0]
+    scheduled = (h > 0).any(-1)  # (B, N)
+    remaining = scheduled.copy()
+    y = _signal_times_inverse(h, remaining)
+    step_eps = np.ones((b, n_sensors))
+    order = np.full((b, n_sensors), UNSCHEDULED, dtype=np.int64)
+    alive = np.ones(b, dtype=bool)  # chain can still succeed
+    rows = np.arange(b)
+    growth = np.ones(b)
+    for k in range(n_sensors):
+        active = alive & remaining.any(-1)
+        if not active.any():
+            break
+        s = np.einsum("bnm,bnm->bn", y, h)
+        sinr = np.where(remaining, s / np.maximum(1.0 - s, 1e-300), -np.inf)
+        pick = np.argmax(sinr, axis=-1)  # first maximum = lower index on ties
+        eps_k = block_error_rate(np.maximum(sinr[rows, pick], 0.0), blocklength, rate)
+        step_eps[rows[active], pick[active]] = eps_k[active]
+        order[rows[active], pick[active]] = k
+        remaining[rows, pick] &= ~active
+        # Once a step fails surely (eps == 1) nothing after it can be delivered: stop there.
+        alive &= eps_k < 1.0
+        # Remove signal `pick` from R: R^-1 += u u^T / (1 - s_pick), u = R^-1 h_pick = Y[pick].
+        u = y[rows, pick]  # (B, M)
+        coef = np.where(active, 1.0 / np.maximum(1.0 - s[rows, pick], 1e-300), 0.0)
+        y += (np.einsum("bnm,bm->bn", y, h[rows, pick]) * coef[:, None])[..., None] * u[:, None, :]
+        # Each downdate multiplies the rounding error of s by up to 1 / (1 - s) = 1 + SINR of
+        # the removed signal: rebuild Y exactly once the accumulated factor gets large.
+        growth *= np.maximum(coef, 1.0)
+        stale = active & (growth > _REFRESH_ABOVE)
+        if stale.any():
+            y[stale] = _signal_times_inverse(h[stale], remaining[stale])
+            growth[stale] = 1.0
+    unreached = scheduled & (order == UNSCHEDULED)
+    # Scheduled sensors behind a sure failure are decoded after it and fail: keep them in the
+    # chain (step eps 1) so the order is complete.
+    order = np.where(unreached, n_sensors, order)
+    return Decoding(
+        step_eps=step_eps.reshape(*batch, n_sensors),
+        chain=np.zeros((*batch, n_sensors), dtype=np.int64),
+        order=order.reshape(*batch, n_sensors),
+    )
+
+
+def oma_failure(gains, channel, p_max, noise, blocklength=200, rate=2.0) -> np.ndarray:
+    """Scenario 1 failure probability (..., N); see :func:`oma_decoding`."""
+    return oma_decoding(gains, channel, p_max, noise, blocklength, rate).failure()
+
+
+def sic_failure(gains, channel, power, noise, blocklength=200, rate=2.0) -> np.ndarray:
+    """Scenario 2 failure probability (..., N); see :func:`sic_decoding`."""
+    return sic_decoding(gains, channel, power, noise, blocklength, rate).failure()
+
+
+def irc_sic_failure(gains, power, noise, blocklength=200, rate=2.0) -> np.ndarray:
+    """Scenario 3 failure probability (..., N); see :func:`irc_sic_decoding`."""
+    return irc_sic_decoding(gains, power, noise, blocklength, rate).failure()
+
+
+def decode(scenario: int, gains, allocation, radio) -> Decoding:
+    """The :class:`Decoding` of ``allocation`` (a :class:`core.mapping.Allocation`).
+
+    ``radio`` is anything with ``p_max_w``, ``noise_w``, ``blocklength`` and ``rate``
+    (a :class:`core.spec.Radio`). Scenario 1 ignores ``allocation.power``: OMA sends at p_max.
+    """
+    args = (radio.blocklength, radio.rate)
+    if scenario == 1:
+        return oma_decoding(gains, allocation.channel, radio.p_max_w, radio.noise_w, *args)
+    if scenario == 2:
+        return sic_decoding(gains, allocation.channel, allocation.power, radio.noise_w, *args)
+    if scenario == 3:
+        return irc_sic_decoding(gains, allocation.power, radio.noise_w, *args)
+    raise ValueError(f"scenario: must be 1, 2 or 3, got {scenario!r}")

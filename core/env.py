@@ -1,0 +1,206 @@
+"""The MDP of Section III as a batched simulator, with Gymnasium single and vector envs.
+
+State: AoI ``tau`` (N,) ints >= 1 and the channel levels (N, M). Observation: float32 vector
+``[tau_1..tau_N, g_11, g_12, .., g_NM]`` (AoI, then the raw CSI power gains sensor-major);
+:func:`split_observation` undoes it. Action: the virtual action of the scenario's mapping
+(``core.mapping``), or a real :class:`core.mapping.Allocation` through ``step_allocation``.
+Reward of step t: ``-sum_n Tr(f_n^{tau_n(t+1)}(P_bar_n))``, the cost of the first slot the
+decision can change. Episodes are truncated (never terminated) after ``episode_length`` steps:
+remote estimation is an infinite-horizon task, so learners must bootstrap at the cut.
+
+Common random numbers: every env row owns two generators, one for the channel paths and one
+for the decoding draws (one uniform per sensor per slot), and draws the same amount from each
+whatever the policy does. With the same seed, two policies see the same channel realisation
+and the same decoding luck.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from core.access import decode, sample_delivery
+from core.channel import MarkovChannels
+from core.mapping import Allocation, to_allocation, virtual_dim
+from core.plant import CostTable
+
+ENV_ID = "RemoteEstimation-v0"
+
+
+def split_observation(obs, n_sensors: int, n_channels: int):
+    """(..., N + N M) observation -> AoI (..., N) int64 and CSI (..., N, M) float64."""
+    obs = np.asarray(obs)
+    aoi = np.rint(obs[..., :n_sensors]).astype(np.int64)
+    csi = obs[..., n_sensors:].astype(np.float64).reshape(*obs.shape[:-1], n_sensors, n_channels)
+    return aoi, csi
+
+
+class Simulator:
+    """A batch of ``num_envs`` independent copies of the system, stepped together.
+
+    Parameters
+    ----------
+    spec : core.spec.SystemSpec
+    scenario : 1, 2 or 3
+    num_envs : int
+    mapping : "proposed" or "naive" (scenario 2 only)
+    """
+
+    def __init__(self, spec, scenario: int, num_envs: int = 1, mapping: str = "proposed"):
+        self.spec = spec
+        self.scenario = scenario
+        self.mapping = mapping
+        self.num_envs = num_envs
+        self.n_sensors, self.n_channels = spec.n_sensors, spec.n_channels
+        self.action_dim = virtual_dim(scenario, self.n_sensors, self.n_channels, mapping)
+        self.radio = spec.radio
+        self.channels = MarkovChannels(spec.transitions_array, spec.gain_levels_array)
+        self.costs = CostTable(spec.plant_matrices())
+        self.aoi = np.ones((num_envs, self.n_sensors), dtype=np.int64)
+        self.levels = np.zeros((num_envs, self.n_sensors, self.n_channels), dtype=np.int64)
+        self.seed(None)
+
+    def seed(self, seed) -> None:
+        """Row i gets streams from ``seed + i`` (so row i equals a single env seeded so)."""
+        roots = [None] * self.num_envs if seed is None else [seed + i for i in range(self.num_envs)]
+        seqs = [np.random.SeedSequence(r).spawn(2) for r in roots]
+        self.channel_rngs = [np.random.default_rng(s[0]) for s in seqs]
+        self.decode_rngs = [np.random.default_rng(s[1]) for s in seqs]
+
+    def _draw(self, rngs, rows, shape) -> np.ndarray:
+        return np.stack([rngs[i].random(shape) for i in rows])
+
+    def reset_rows(self, rows) -> None:
+        """Fresh start for ``rows``: AoI 1, channel levels uniformly at random."""
+        rows = np.asarray(rows)
+        if rows.size == 0:
+            return
+        self.aoi[rows] = 1
+        shape = (self.n_sensors, self.n_channels)
+        self.levels[rows] = self.channels.initial(self._draw(self.channel_rngs, rows, shape))
+
+    @property
+    def gains(self) -> np.ndarray:
+        """(num_envs, N, M) current channel power gains."""
+        return self.channels.gains(self.levels)
+
+    def observation(self) -> np.ndarray:
+        return np.concatenate(
+            [self.aoi, self.gains.reshape(self.num_envs, -1)], axis=-1, dtype=np.float32
+        )
+
+    def to_allocation(self, actions) -> Allocation:
+        return to_allocation(
+            self.scenario, actions, self.n_sensors, self.n_channels, self.radio.p_max_w, self.mapping
+        )
+
+    def step(self, allocation: Allocation):
+        """Apply a real allocation; returns (cost (num_envs,), delivered (num_envs, N) bool)."""
+        rows = range(self.num_envs)
+        decoding = decode(self.scenario, self.gains, allocation, self.radio)
+        delivered = sample_delivery(decoding, self._draw(self.decode_rngs, rows, self.n_sensors))
+        self.aoi = np.where(delivered, 1, self.aoi + 1)
+        shape = (self.n_sensors, self.n_channels)
+        self.levels = self.channels.step(self.levels, self._draw(self.channel_rngs, rows, shape))
+        return self.costs(self.aoi).sum(-1), delivered
+
+
+def _spaces(sim: Simulator):
+    n, m = sim.n_sensors, sim.n_channels
+    high = np.full(n + n * m, np.inf, dtype=np.float32)
+    obs = gym.spaces.Box(np.zeros_like(high), high, dtype=np.float32)
+    act = gym.spaces.Box(-1.0, 1.0, (sim.action_dim,), dtype=np.float32)
+    return obs, act
+
+
+class RemoteEstimationVectorEnv(VectorEnv):
+    """``num_envs`` copies stepped as one numpy batch; autoreset in the same step.
+
+    On truncation the returned observation is already the reset one; the last observation of
+    the finished episode is in ``info["final_obs"]`` (rows flagged by ``info["_final_obs"]``).
+    ``info["cost"]`` is the (positive) sum cost and ``info["delivered"]`` who got through.
+    ``episode_length=None`` never truncates (long evaluations).
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, spec, scenario: int, num_envs: int = 8, mapping: str = "proposed",
+                 episode_length: int | None = 128, seed: int | None = None):
+        self.sim = Simulator(spec, scenario, num_envs, mapping)
+        self.num_envs = num_envs
+        self.episode_length = episode_length
+        self.single_observation_space, self.single_action_space = _spaces(self.sim)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self._t = np.zeros(num_envs, dtype=np.int64)
+        self._seed = seed
+
+    def reset(self, *, seed: int | None = None, options=None):
+        seed = self._seed if seed is None else seed
+        self._seed = None
+        if seed is not None:
+            self.sim.seed(seed)
+            self.action_space.seed(seed)
+        self.sim.reset_rows(np.arange(self.num_envs))
+        self._t[:] = 0
+        return self.sim.observation(), {}
+
+    def step(self, actions):
+        return self.step_allocation(self.sim.to_allocation(actions))
+
+    def step_allocation(self, allocation: Allocation):
+        """Step with a real allocation (baseline policies) instead of a virtual action."""
+        cost, delivered = self.sim.step(allocation)
+        self._t += 1
+        truncated = (
+            np.zeros(self.num_envs, dtype=bool)
+            if self.episode_length is None
+            else self._t >= self.episode_length
+        )
+        info = {"cost": cost, "delivered": delivered}
+        if truncated.any():
+            info["final_obs"] = self.sim.observation()
+            info["_final_obs"] = truncated.copy()
+            rows = np.flatnonzero(truncated)
+            self.sim.reset_rows(rows)
+            self._t[rows] = 0
+        obs = self.sim.observation()
+        return obs, -cost, np.zeros(self.num_envs, dtype=bool), truncated, info
+
+
+class RemoteEstimationEnv(gym.Env):
+    """The single-system Gymnasium env (for libraries such as Stable-Baselines3)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, spec, scenario: int, mapping: str = "proposed",
+                 episode_length: int | None = 128):
+        self.sim = Simulator(spec, scenario, 1, mapping)
+        self.episode_length = episode_length
+        self.observation_space, self.action_space = _spaces(self.sim)
+        self._t = 0
+
+    def reset(self, *, seed: int | None = None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.sim.seed(seed)
+        self.sim.reset_rows(np.arange(1))
+        self._t = 0
+        return self.sim.observation()[0], {}
+
+    def step(self, action):
+        cost, delivered = self.sim.step(self.sim.to_allocation(np.asarray(action)[None]))
+        self._t += 1
+        truncated = self.episode_length is not None and self._t >= self.episode_length
+        info = {"cost": float(cost[0]), "delivered": delivered[0]}
+        return self.sim.observation()[0], -float(cost[0]), False, truncated, info
+
+
+if ENV_ID not in gym.registry:
+    gym.register(
+        id=ENV_ID,
+        entry_point="core.env:RemoteEstimationEnv",
+        vector_entry_point="core.env:RemoteEstimationVectorEnv",
+    )

@@ -1,0 +1,234 @@
+"""Model-based baseline policies and lower bounds on the long-run average sum MSE.
+
+A policy is a callable ``policy(aoi, csi, slot) -> Allocation`` on a batch: ``aoi`` (B, N)
+ints, ``csi`` (B, N, M) power gains, ``slot`` an int or (B,) ints (only round robin uses it).
+Every policy returns the real allocation format of its scenario (``channel`` + per-sensor
+``power`` in scenarios 1, 2; a (B, N, M) ``power`` matrix in scenario 3).
+
+- ``round_robin``: min(M, N) sensors in cyclic order, channels 0.. in that order, full power.
+- ``greedy``: scenario 1 maximises the expected cost reduction
+  ``(1 - eps_nm) (J_n(tau_n + 1) - J_n(1))`` over assignments (``linear_sum_assignment``);
+  scenarios 2 and 3 pack sensors onto channels at full power, most urgent first, each onto the
+  channel where it raises the expected cost reduction of that channel's SIC group the most, and
+  only if it does (so that the packets it schedules decode).
+- ``persistent``: the policy of the proof of Proposition 1: transmit the sensor with the
+  largest AoI (ties: lower index) on its best channel at full power until it gets through.
+  With AoI ties broken by index this is exactly "sensor 1 until success, then sensor 2, ...",
+  and needs no state. In scenario 1 the other channels go to the next-oldest sensors (OMA, so
+  this cannot hurt the target).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Protocol
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from core.access import sic_decoding
+from core.bler import block_error_rate
+from core.mapping import Allocation, check_scenario, to_allocation
+from core.plant import CostTable
+
+BASELINES = ("round_robin", "greedy", "persistent")
+
+
+class Policy(Protocol):
+    def __call__(self, aoi: np.ndarray, csi: np.ndarray, slot) -> Allocation: ...
+
+
+def _as_scenario(scenario: int, channel: np.ndarray, p_max: float, n_channels: int) -> Allocation:
+    """Channel assignment at full power -> the allocation format of ``scenario``."""
+    if scenario in (1, 2):
+        return Allocation(channel, np.where(channel >= 0, p_max, 0.0))
+    power = np.zeros((*channel.shape, n_channels))
+    rows, sensors = np.nonzero(channel >= 0)
+    power[rows, sensors, channel[rows, sensors]] = p_max
+    return Allocation(None, power)
+
+
+class _Baseline:
+    def __init__(self, spec, scenario: int, costs: CostTable | None = None):
+        check_scenario(scenario)
+        self.scenario = scenario
+        self.radio = spec.radio
+        self.n_sensors, self.n_channels = spec.n_sensors, spec.n_channels
+        self.costs = CostTable(spec.plant_matrices()) if costs is None else costs
+
+    def urgency(self, aoi: np.ndarray) -> np.ndarray:
+        """(B, N) cost avoided by a delivery now: J_n(tau_n + 1) - J_n(1)."""
+        return self.costs(aoi + 1) - self.costs.table[:, 1]
+
+    def __call__(self, aoi, csi, slot=0) -> Allocation:
+        aoi = np.asarray(aoi, dtype=np.int64)
+        csi = np.asarray(csi, dtype=np.float64)
+        channel = self.channels(aoi, csi, np.broadcast_to(np.asarray(slot), aoi.shape[:1]))
+        return _as_scenario(self.scenario, channel, self.radio.p_max_w, self.n_channels)
+
+
+class RoundRobin(_Baseline):
+    def channels(self, aoi, csi, slot):
+        k = min(self.n_channels, self.n_sensors)
+        sensors = (slot[:, None] * k + np.arange(k)) % self.n_sensors  # (B, k)
+        channel = np.full(aoi.shape, -1, dtype=np.int64)
+        np.put_along_axis(channel, sensors, np.broadcast_to(np.arange(k), sensors.shape), -1)
+        return channel
+
+
+class Persistent(_Baseline):
+    def channels(self, aoi, csi, slot):
+        rows = np.arange(aoi.shape[0])
+        order = np.argsort(-aoi, axis=-1, kind="stable")  # oldest first, ties: lower index
+        target = order[:, 0]
+        best = np.argmax(csi[rows, target], axis=-1)
+        channel = np.full(aoi.shape, -1, dtype=np.int64)
+        channel[rows, target] = best
+        if self.scenario == 1:
+            for b in rows:  # the free channels to the next-oldest sensors, in channel order
+                free = [m for m in range(self.n_channels) if m != best[b]]
+                others = order[b, 1 : 1 + len(free)]
+                channel[b, others] = free[: len(others)]
+        return channel
+
+
+class Greedy(_Baseline):
+    def channels(self, aoi, csi, slot):
+        gain = self.urgency(aoi)
+        pack = self._assign if self.scenario == 1 else self._pack
+        return np.stack([pack(gain[b], csi[b]) for b in range(aoi.shape[0])])
+
+    def _assign(self, gain, csi):
+        r = self.radio
+        ok = 1.0 - block_error_rate(csi * (r.p_max_w / r.noise_w), r.blocklength, r.rate)
+        sensors, channels = linear_sum_assignment(ok * gain[:, None], maximize=True)
+        channel = np.full(self.n_sensors, -1, dtype=np.int64)
+        channel[sensors] = channels
+        return channel
+
+    def _pack(self, gain, csi):
+        """Most urgent first, each onto the channel whose SIC group gains most from it."""
+        r = self.radio
+        n_ch = self.n_channels
+        channel = np.full(self.n_sensors, -1, dtype=np.int64)
+        groups = [[] for _ in range(n_ch)]
+        value = np.zeros(n_ch)  # expected cost reduction of each channel's group
+        for n in np.argsort(-gain, kind="stable"):
+            if gain[n] <= 0:
+                break
+            size = max(len(g) for g in groups) + 1
+            # One single-channel SIC problem per channel: its members plus n, zero-padded.
+            members = np.full((n_ch, size), n)
+            received = np.zeros((n_ch, size))
+            for m, g in enumerate(groups):
+                members[m, : len(g)] = g
+                received[m, : len(g)] = csi[g, m] * r.p_max_w
+                received[m, len(g)] = csi[n, m] * r.p_max_w
+            decoding = sic_decoding(
+                np.ones((n_ch, size, 1)), np.zeros((n_ch, size), dtype=np.int64), received,
+                r.noise_w, r.blocklength, r.rate,
+            )
+            weight = np.where(received > 0, gain[members], 0.0)
+            new_value = ((1.0 - decoding.failure()) * weight).sum(-1)
+            m = int(np.argmax(new_value - value))
+            if new_value[m] - value[m] <= 0:
+                continue
+            groups[m].append(n)
+            value[m] = new_value[m]
+            channel[n] = m
+        return channel
+
+
+_POLICIES = {"round_robin": RoundRobin, "greedy": Greedy, "persistent": Persistent}
+
+
+def make_policy(name: str, spec, scenario: int, costs: CostTable | None = None) -> Policy:
+    """A baseline policy by name (one of :data:`BASELINES`) for ``spec`` and ``scenario``."""
+    if name not in _POLICIES:
+        raise ValueError(f"policy: must be one of {BASELINES}, got {name!r}")
+    return _POLICIES[name](spec, scenario, costs)
+
+
+def virtual_action_policy(
+    actor: Callable[[np.ndarray, np.ndarray], np.ndarray], spec, scenario: int,
+    mapping: str = "proposed",
+) -> Policy:
+    """Wrap ``actor(aoi, csi) -> virtual action (B, D)`` (e.g. a trained mean) as a Policy."""
+    n, m, p_max = spec.n_sensors, spec.n_channels, spec.radio.p_max_w
+
+    def policy(aoi, csi, slot=0) -> Allocation:
+        return to_allocation(scenario, actor(aoi, csi), n, m, p_max, mapping)
+
+    return policy
+
+
+# ---- lower bounds ---------------------------------------------------------------------------
+
+
+def _lower_hull(x: np.ndarray, y: np.ndarray) -> list[int]:
+    """Indices of the lower convex hull of points sorted by increasing x (monotone chain)."""
+    hull: list[int] = []
+    for i in range(len(x)):
+        while len(hull) >= 2:
+            a, b = hull[-2], hull[-1]
+            # drop b if it lies on or above the chord a -> i
+            if (y[b] - y[a]) * (x[i] - x[a]) >= (y[i] - y[a]) * (x[b] - x[a]):
+                hull.pop()
+            else:
+                break
+        hull.append(i)
+    return hull
+
+
+def rate_relaxation_bound(costs: CostTable, n_channels: int, horizon: int = 2000) -> float:
+    """Scenario 1 lower bound: at most M deliveries per slot.
+
+    A sensor delivered on average every k slots costs at least the lower convex hull of
+    ``(1/k, mean_{tau=1..k} J(tau))`` at its rate; minimise the sum over rates summing to at
+    most M: a fractional knapsack over the hull segments, steepest first, every sensor starting
+    at its longest period k_max <= ``horizon`` (shorter where the cost overflows). A policy
+    that serves some sensor more rarely than that pays at least that sensor's
+    ``mean_{tau <= k_max} J`` (the renewal cost ``sum_{tau <= L} J`` is convex in L), which
+    must exceed the bound; otherwise ``ValueError`` (raise ``horizon``).
+    """
+    n = costs.n_sensors
+    horizon = max(horizon, int(np.ceil(n / n_channels)) + 1)
+    costs.extend(horizon)
+    with np.errstate(over="ignore", invalid="ignore"):
+        mean = np.cumsum(costs.table[:, 1 : horizon + 1], axis=1) / np.arange(1, horizon + 1)
+    rate = 1.0 / np.arange(horizon, 0, -1)  # increasing rate = decreasing period k
+    hulls, segments = [], []
+    for s, c in enumerate(mean[:, ::-1]):
+        finite = np.isfinite(c) & (c < 1e300)
+        x, y = rate[finite], c[finite]
+        hull = _lower_hull(x, y)
+        hulls.append((x[hull], y[hull]))
+        segments += [((y[a] - y[b]) / (x[b] - x[a]), x[b] - x[a], s) for a, b in zip(hull, hull[1:])]
+    # Costs span hundreds of decades: choose the rates, then evaluate the hulls (no sums of
+    # huge terms that cancel).
+    rates = np.array([x[0] for x, _ in hulls])
+    budget = n_channels - rates.sum()
+    for _, width, s in sorted(segments, reverse=True):
+        if budget <= 0:
+            break
+        take = min(width, budget)
+        rates[s] += take
+        budget -= take
+    total = sum(float(np.interp(r, x, y)) for r, (x, y) in zip(rates, hulls))
+    start_costs = [y[0] for _, y in hulls]
+    if min(start_costs) < total:
+        raise ValueError("horizon: too short for a valid rate-relaxation bound; raise it")
+    return float(total)
+
+
+def lower_bounds(spec, scenario: int, costs: CostTable | None = None) -> dict[str, float]:
+    """Lower bounds on the long-run average sum MSE of any policy.
+
+    ``floor``: sum_n J_n(1) (AoI is at least 1), every scenario. ``rate_relaxation``:
+    scenario 1 only (NOMA can deliver more than M packets a slot).
+    """
+    check_scenario(scenario)
+    costs = CostTable(spec.plant_matrices()) if costs is None else costs
+    bounds = {"floor": costs.floor()}
+    if scenario == 1:
+        bounds["rate_relaxation"] = max(bounds["floor"], rate_relaxation_bound(costs, spec.n_channels))
+    return bounds

@@ -1,0 +1,103 @@
+"""core.env: shapes, seeding, common random numbers, truncation, Gymnasium conformance."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from core.env import ENV_ID, RemoteEstimationEnv, RemoteEstimationVectorEnv, split_observation
+from core.mapping import virtual_dim
+from core.policies import make_policy
+from core.spec import generate
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return generate(6, 3, seed=0)
+
+
+@pytest.mark.parametrize("scenario,mapping", [(1, "proposed"), (2, "proposed"), (2, "naive"),
+                                              (3, "proposed")])
+def test_shapes_and_truncation(spec, scenario, mapping):
+    env = RemoteEstimationVectorEnv(spec, scenario, num_envs=5, mapping=mapping,
+                                    episode_length=7, seed=1)
+    obs, _ = env.reset()
+    assert obs.shape == (5, 6 + 18) and obs.dtype == np.float32
+    assert env.single_action_space.shape == (virtual_dim(scenario, 6, 3, mapping),)
+    for t in range(1, 15):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        assert reward.shape == (5,) and (reward < 0).all()
+        assert not terminated.any()
+        assert truncated.all() == (t % 7 == 0) and truncated.any() == (t % 7 == 0)
+        if t % 7 == 0:
+            aoi, _ = split_observation(obs, 6, 3)
+            assert (aoi == 1).all()  # already reset
+            assert info["final_obs"].shape == obs.shape and info["_final_obs"].all()
+    aoi, csi = split_observation(obs, 6, 3)
+    assert set(np.unique(csi)) <= set(spec.gain_levels_array.astype(np.float32).astype(float))
+
+
+def test_reward_is_minus_next_slot_cost(spec):
+    env = RemoteEstimationVectorEnv(spec, 1, num_envs=3, episode_length=None, seed=2)
+    env.reset()
+    for _ in range(20):
+        obs, reward, *_ , info = env.step(env.action_space.sample())
+        aoi, _ = split_observation(obs, 6, 3)
+        np.testing.assert_allclose(-reward, env.sim.costs(aoi).sum(-1))
+        delivered = info["delivered"]
+        assert (aoi[delivered] == 1).all() and (aoi[~delivered] > 1).all()
+
+
+def run(spec, scenario, policy_name, seed, steps=60):
+    env = RemoteEstimationVectorEnv(spec, scenario, num_envs=3, episode_length=25, seed=seed)
+    obs, _ = env.reset()
+    policy = make_policy(policy_name, spec, scenario)
+    levels, costs = [], []
+    for t in range(steps):
+        aoi, csi = split_observation(obs, 6, 3)
+        obs, reward, *_ = env.step_allocation(policy(aoi, csi, t))
+        levels.append(env.sim.levels.copy())
+        costs.append(reward)
+    return np.array(levels), np.array(costs)
+
+
+def test_determinism_and_common_random_numbers(spec):
+    a_levels, a_costs = run(spec, 2, "greedy", seed=3)
+    b_levels, b_costs = run(spec, 2, "greedy", seed=3)
+    np.testing.assert_array_equal(a_levels, b_levels)
+    np.testing.assert_array_equal(a_costs, b_costs)
+    c_levels, c_costs = run(spec, 2, "round_robin", seed=3)
+    np.testing.assert_array_equal(a_levels, c_levels)  # same channel path, another policy
+    assert not np.array_equal(a_costs, c_costs)
+    d_levels, _ = run(spec, 2, "greedy", seed=4)
+    assert not np.array_equal(a_levels, d_levels)
+
+
+def test_vector_env_rows_equal_single_envs(spec):
+    vec = RemoteEstimationVectorEnv(spec, 3, num_envs=3, episode_length=10)
+    vec_obs, _ = vec.reset(seed=10)
+    singles = [RemoteEstimationEnv(spec, 3, episode_length=10) for _ in range(3)]
+    single_obs = [e.reset(seed=10 + i)[0] for i, e in enumerate(singles)]
+    np.testing.assert_array_equal(vec_obs, np.stack(single_obs))
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        actions = rng.uniform(-1, 1, vec.action_space.shape).astype(np.float32)
+        vec_obs, vec_r, _, vec_tr, vec_info = vec.step(actions)
+        for i, e in enumerate(singles):
+            obs, r, _, tr, _ = e.step(actions[i])
+            if tr:
+                np.testing.assert_array_equal(vec_info["final_obs"][i], obs)
+                obs, _ = e.reset()
+            else:
+                np.testing.assert_array_equal(vec_obs[i], obs)
+            assert vec_r[i] == pytest.approx(r)
+
+
+def test_gymnasium_checker_and_registration(spec):
+    check_env(RemoteEstimationEnv(spec, 2), skip_render_check=True)
+    env = gym.make(ENV_ID, spec=spec, scenario=1)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (24,)
+    venv = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="vector_entry_point",
+                        spec=spec, scenario=3)
+    assert venv.reset(seed=0)[0].shape == (2, 24)

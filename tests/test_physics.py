@@ -1,0 +1,145 @@
+"""core.bler and core.access against hand-worked values and slow loop oracles."""
+
+import numpy as np
+import pytest
+from scipy.stats import norm
+
+from core.access import (decode, irc_sic_decoding, irc_sic_failure, oma_failure, sample_delivery,
+                         sic_failure)
+from core.bler import block_error_rate
+from core.mapping import Allocation
+from tests.oracles import irc_sic_failure_loop, sic_failure_loop
+
+LEVELS = 10.0 ** np.arange(-8, 0)
+P_MAX, NOISE = 10 ** ((23 - 30) / 10), 1e-9
+
+
+def test_bler_known_values():
+    # At snr = 2^rate - 1 capacity equals the rate: Q(0) = 1/2.
+    assert block_error_rate(3.0) == pytest.approx(0.5, abs=1e-15)
+    snr = 10.0
+    v = (1 - (1 + snr) ** -2) * np.log2(np.e) ** 2
+    expected = norm.sf((np.log2(1 + snr) - 2.0) / np.sqrt(v / 200))
+    assert block_error_rate(snr) == pytest.approx(expected, rel=1e-12)
+    assert block_error_rate(1.0, blocklength=100, rate=0.5) == pytest.approx(
+        norm.sf((1 - 0.5) / np.sqrt(0.75 * np.log2(np.e) ** 2 / 100)), rel=1e-12)
+
+
+def test_bler_edges_no_warnings():
+    with np.errstate(divide="raise", over="raise", invalid="raise"):
+        eps = block_error_rate(np.array([0.0, 1e-320, 1e-12, 1e300, np.finfo(float).max]))
+    assert eps[0] == 1.0 and eps[1] == 1.0 and eps[2] == 1.0
+    assert eps[3] == 0.0 and eps[4] == 0.0
+    grid = block_error_rate(np.logspace(-10, 10, 2001))
+    assert np.all(np.diff(grid) <= 0) and np.all((grid >= 0) & (grid <= 1))
+
+
+def random_case(rng, n, m, batch=()):
+    gains = LEVELS[rng.integers(0, len(LEVELS), (*batch, n, m))]
+    channel = rng.integers(-1, m, (*batch, n))
+    return gains, channel
+
+
+def test_oma_matches_direct():
+    rng = np.random.default_rng(0)
+    gains, channel = random_case(rng, 7, 3, (5,))
+    fail = oma_failure(gains, channel, P_MAX, NOISE)
+    for b in range(5):
+        for n in range(7):
+            c = channel[b, n]
+            want = 1.0 if c < 0 else block_error_rate(gains[b, n, c] * P_MAX / NOISE)
+            assert fail[b, n] == pytest.approx(want, abs=1e-15)
+
+
+@pytest.mark.parametrize("n,m,batch", [(1, 1, ()), (4, 2, (3,)), (9, 3, (2, 2)), (12, 5, (4,))])
+def test_sic_against_loop(n, m, batch):
+    rng = np.random.default_rng(n * 100 + m)
+    for _ in range(20):
+        gains, channel = random_case(rng, n, m, batch)
+        power = rng.uniform(0, P_MAX, (*batch, n)) * (rng.random((*batch, n)) < 0.8)
+        fail = sic_failure(gains, channel, power, NOISE)
+        flat = fail.reshape(-1, n)
+        for i, (g, c, p) in enumerate(zip(gains.reshape(-1, n, m), channel.reshape(-1, n),
+                                          power.reshape(-1, n))):
+            np.testing.assert_allclose(flat[i], sic_failure_loop(g, c, p, NOISE), atol=1e-12)
+
+
+def test_sic_hand_worked_tie_and_order():
+    # Two sensors, same channel, same received power: lower index decoded first.
+    gains = np.array([[1e-3], [1e-3]])
+    power = np.array([1e-6, 1e-6])  # received 1e-9 W each = noise
+    fail = sic_failure(gains, np.array([0, 0]), power, NOISE)
+    eps0 = block_error_rate(1e-9 / (1e-9 + NOISE))  # SINR 1/2
+    eps1 = block_error_rate(1e-9 / NOISE)  # SINR 1 after cancellation
+    assert fail[0] == pytest.approx(eps0, abs=1e-15)
+    assert fail[1] == pytest.approx(1 - (1 - eps0) * (1 - eps1), abs=1e-15)
+    # Stronger one first whatever the index; a zero-power sensor is unscheduled, no interference.
+    gains = np.array([[1e-5], [1e-3], [1e-1]])
+    fail = sic_failure(gains, np.array([0, 0, 0]), np.array([P_MAX, P_MAX, 0.0]), NOISE)
+    assert fail[2] == 1.0
+    e1 = block_error_rate(1e-3 * P_MAX / (1e-5 * P_MAX + NOISE))
+    e0 = block_error_rate(1e-5 * P_MAX / NOISE)
+    np.testing.assert_allclose(fail[:2], [1 - (1 - e1) * (1 - e0), e1], atol=1e-15)
+
+
+@pytest.mark.parametrize("n,m,batch", [(1, 1, ()), (3, 2, (4,)), (6, 3, (2, 3)), (8, 4, (3,)),
+                                       (5, 6, (2,))])
+def test_irc_sic_against_loop(n, m, batch):
+    rng = np.random.default_rng(7 * n + m)
+    for _ in range(15):
+        gains = LEVELS[rng.integers(0, len(LEVELS), (*batch, n, m))]
+        power = rng.uniform(0, P_MAX, (*batch, n, m)) * (rng.random((*batch, n, m)) < 0.6)
+        fail = irc_sic_failure(gains, power, NOISE).reshape(-1, n)
+        for i, (g, p) in enumerate(zip(gains.reshape(-1, n, m), power.reshape(-1, n, m))):
+            np.testing.assert_allclose(fail[i], irc_sic_failure_loop(g, p, NOISE), atol=1e-9)
+
+
+def test_irc_single_channel_equals_sic():
+    rng = np.random.default_rng(3)
+    for _ in range(30):
+        gains = LEVELS[rng.integers(0, 8, (6, 1))]
+        power = rng.uniform(0, P_MAX, 6) * (rng.random(6) < 0.8)
+        np.testing.assert_allclose(
+            irc_sic_failure(gains, power[:, None], NOISE),
+            sic_failure(gains, np.where(power > 0, 0, -1), power, NOISE), atol=1e-10)
+
+
+def test_irc_tie_lower_index_and_global_chain():
+    # Two sensors alone on their own channels with equal SNR 3.3: a tie, so sensor 0 first;
+    # the chain is global, so sensor 1 also needs sensor 0's step to succeed.
+    gains = np.full((2, 2), 1e-4)
+    power = np.array([[3.3e-5, 0.0], [0.0, 3.3e-5]])
+    d = irc_sic_decoding(gains, power, NOISE)
+    assert list(d.order) == [0, 1]
+    e = block_error_rate(3.3)
+    assert 0.01 < e < 0.99
+    np.testing.assert_allclose(d.failure(), [e, 1 - (1 - e) ** 2], atol=1e-13)
+    # Identical signatures: the first SINR is a / (1 + a) < 1, a sure failure that stops
+    # the decoder, so both fail.
+    d = irc_sic_decoding(gains, np.full((2, 2), 1e-5), NOISE)
+    assert d.order[0] == 0 and d.order[1] > 0
+    np.testing.assert_array_equal(d.failure(), [1.0, 1.0])
+
+
+def test_sample_delivery_frequencies_match_failure():
+    rng = np.random.default_rng(5)
+    gains = np.array([[1e-7, 1e-8], [1e-7, 1e-7], [1e-8, 1e-6]])
+    b = 200_000
+    alloc = Allocation(np.broadcast_to([0, 0, 1], (b, 3)),
+                       np.broadcast_to([P_MAX, 0.25 * P_MAX, 3.2e-3], (b, 3)))
+    radio = type("R", (), dict(p_max_w=P_MAX, noise_w=NOISE, blocklength=200, rate=2.0))
+    d = decode(2, np.broadcast_to(gains, (b, 3, 2)), alloc, radio)
+    delivered = sample_delivery(d, rng.random((b, 3)))
+    expected = 1 - d.failure()[0]
+    # binomial standard error <= 0.5 / sqrt(2e5) ~ 1.1e-3: 5 sigma
+    np.testing.assert_allclose(delivered.mean(0), expected, atol=6e-3)
+    assert 0.05 < expected.min() and expected.max() < 0.97  # the case is not degenerate
+
+
+def test_bad_shapes_named():
+    with pytest.raises(ValueError, match="channel"):
+        oma_failure(np.ones((3, 2)), np.array([0, 1]), P_MAX, NOISE)
+    with pytest.raises(ValueError, match="channel"):
+        oma_failure(np.ones((3, 2)), np.array([0, 1, 2]), P_MAX, NOISE)
+    with pytest.raises(ValueError, match="power"):
+        irc_sic_failure(np.ones((3, 2)), np.ones((3, 3)), NOISE)
