@@ -148,13 +148,15 @@ def sic_decoding(gains, channel, power, noise, blocklength=200, rate=2.0) -> Dec
 
 
 _REFRESH_ABOVE = 1e3  # error growth of the rank-one updates above which Y is rebuilt
+_SURE = 1e-20  # a step this reliable cannot change any product of (1 - eps) in float64
 
 
 def _signal_times_inverse(h: np.ndarray, remaining: np.ndarray) -> np.ndarray:
     """``Y = H R^-1`` (B, N, M) with ``R = I + sum_{remaining i} h_i h_i^T`` (noise units)."""
     hr = np.where(remaining[..., None], h, 0.0)
-    r = np.eye(h.shape[-1]) + np.einsum("bnm,bnk->bmk", hr, hr)
-    return np.linalg.solve(r, h.transpose(0, 2, 1)).transpose(0, 2, 1)
+    r = hr.transpose(0, 2, 1) @ hr  # batched BLAS, far faster than einsum here
+    r[:, np.arange(h.shape[-1]), np.arange(h.shape[-1])] += 1.0
+    return h @ np.linalg.inv(r)  # R is symmetric, so H R^-1 = (R^-1 H^T)^T
 
 
 def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding:
@@ -163,12 +165,21 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
     ``gains`` (..., N, M) power gains, used as amplitudes ``sqrt(g)``; ``power`` (..., N, M)
     watts per sensor and channel; ``noise`` watts. Signature ``h_n = sqrt(p_n * g_n)``.
     Each round decodes the remaining signal with the largest IRC SINR
-    ``h_n^T (noise I + sum_{i != n remaining} h_i h_i^T)^-1 h_n`` (ties: lower index).
+    ``h_n^T (noise I + sum_{i != n remaining} h_i h_i^T)^-1 h_n`` (ties: lower index) and
+    the decoder stops at the first failure.
 
     By the matrix inversion lemma that SINR is ``s_n / (1 - s_n)`` with
     ``s_n = h_n^T R^-1 h_n`` and ``R`` the covariance of *all* remaining signals plus noise,
-    so one inverse serves every sensor of a round, and removing a decoded signal is a rank-one
-    update of ``Y = H R^-1`` (``O(N M)`` per round instead of an inverse per sensor).
+    so one inverse serves every sensor of a round. Two exact shortcuts keep rounds few:
+
+    - Signals whose step error is below ``_SURE`` (1e-20) are all decoded in one round:
+      removing a signal only raises the others' SINR, so they would be decoded, each surely,
+      before any uncertain step whatever their order, and ``1 - eps`` rounds to 1. Their
+      order within the block is by decreasing SINR.
+    - After an uncertain step (moderate SINR) the decoded signal leaves ``R`` by a rank-one
+      update of ``Y = H R^-1``. An update loses up to ``log10(1 + SINR)`` digits, so ``Y`` is
+      rebuilt exactly after a block or once the accumulated loss exceeds 3 digits (rank-one
+      removal of strong signals alone gave errors of 6e-9 against a fresh inverse).
     """
     gains, _, power = _check_shapes(gains, power=power)
     if power.shape != gains.shape:
@@ -180,40 +191,53 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
     b = h.shape[0]
     scheduled = (h > 0).any(-1)  # (B, N)
     remaining = scheduled.copy()
-    y = _signal_times_inverse(h, remaining)
+    y = np.zeros_like(h)
     step_eps = np.ones((b, n_sensors))
     order = np.full((b, n_sensors), UNSCHEDULED, dtype=np.int64)
-    alive = np.ones(b, dtype=bool)  # chain can still succeed
+    decoded = np.zeros(b, dtype=np.int64)  # steps taken so far in each row
+    alive = np.ones(b, dtype=bool)  # the chain can still succeed
+    growth = np.full(b, np.inf)  # error growth of Y since it was last rebuilt
     rows = np.arange(b)
-    growth = np.ones(b)
-    for k in range(n_sensors):
+    while True:
         active = alive & remaining.any(-1)
         if not active.any():
             break
-        s = np.einsum("bnm,bnm->bn", y, h)
-        sinr = np.where(remaining, s / np.maximum(1.0 - s, 1e-300), -np.inf)
-        pick = np.argmax(sinr, axis=-1)  # first maximum = lower index on ties
-        eps_k = block_error_rate(np.maximum(sinr[rows, pick], 0.0), blocklength, rate)
-        step_eps[rows[active], pick[active]] = eps_k[active]
-        order[rows[active], pick[active]] = k
-        remaining[rows, pick] &= ~active
-        # Once a step fails surely (eps == 1) nothing after it can be delivered: stop there.
-        alive &= eps_k < 1.0
-        # Remove signal `pick` from R: R^-1 += u u^T / (1 - s_pick), u = R^-1 h_pick = Y[pick].
-        u = y[rows, pick]  # (B, M)
-        coef = np.where(active, 1.0 / np.maximum(1.0 - s[rows, pick], 1e-300), 0.0)
-        y += (np.einsum("bnm,bm->bn", y, h[rows, pick]) * coef[:, None])[..., None] * u[:, None, :]
-        # Each downdate multiplies the rounding error of s by up to 1 / (1 - s) = 1 + SINR of
-        # the removed signal: rebuild Y exactly once the accumulated factor gets large.
-        growth *= np.maximum(coef, 1.0)
         stale = active & (growth > _REFRESH_ABOVE)
         if stale.any():
             y[stale] = _signal_times_inverse(h[stale], remaining[stale])
             growth[stale] = 1.0
-    unreached = scheduled & (order == UNSCHEDULED)
+        s = (y * h).sum(-1)
+        sinr = np.where(remaining, s / np.maximum(1.0 - s, 1e-300), -np.inf)
+        eps = block_error_rate(np.maximum(sinr, 0.0), blocklength, rate)
+        sure = remaining & (eps < _SURE) & active[:, None]
+        block = sure.any(-1)
+        # Block rounds: every sure signal at once, by decreasing SINR (ties: lower index).
+        rank = np.argsort(np.argsort(-np.where(sure, sinr, -np.inf), axis=-1, kind="stable"),
+                          axis=-1, kind="stable")
+        order = np.where(sure, decoded[:, None] + rank, order)
+        step_eps = np.where(sure, eps, step_eps)
+        decoded += sure.sum(-1)
+        remaining &= ~sure
+        growth[block] = np.inf
+        # Uncertain rounds: the single strongest signal, then a rank-one downdate.
+        single = active & ~block
+        if not single.any():
+            continue
+        pick = np.argmax(sinr, axis=-1)  # first maximum = lower index on ties
+        r, p = rows[single], pick[single]
+        step_eps[r, p] = eps[r, p]
+        order[r, p] = decoded[r]
+        decoded[r] += 1
+        remaining[r, p] = False
+        alive[r] &= eps[r, p] < 1.0  # after a sure failure nothing more is delivered
+        # R^-1 += u u^T / (1 - s_p) with u = R^-1 h_p = Y[p]
+        coef = 1.0 / np.maximum(1.0 - s[r, p], 1e-300)
+        u = y[r, p]
+        y[r] += (np.einsum("bnm,bm->bn", y[r], h[r, p]) * coef[:, None])[..., None] * u[:, None, :]
+        growth[r] *= np.maximum(coef, 1.0)
     # Scheduled sensors behind a sure failure are decoded after it and fail: keep them in the
     # chain (step eps 1) so the order is complete.
-    order = np.where(unreached, n_sensors, order)
+    order = np.where(scheduled & (order == UNSCHEDULED), n_sensors, order)
     return Decoding(
         step_eps=step_eps.reshape(*batch, n_sensors),
         chain=np.zeros((*batch, n_sensors), dtype=np.int64),

@@ -5,6 +5,28 @@ from __future__ import annotations
 import numpy as np
 
 
+def alias_tables(probabilities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Walker/Vose alias tables for each row of ``probabilities`` (R, H), rows summing to 1.
+
+    Returns ``(keep, alias)``, both (R, H): a draw picks column k uniformly, keeps it with
+    probability ``keep[r, k]`` and otherwise takes ``alias[r, k]``. Exact, O(1) per draw.
+    """
+    rows, h = probabilities.shape
+    keep = np.ones((rows, h))
+    alias = np.tile(np.arange(h), (rows, 1))
+    for r in range(rows):
+        scaled = probabilities[r] * h
+        small = [k for k in range(h) if scaled[k] < 1.0]
+        large = [k for k in range(h) if scaled[k] >= 1.0]
+        while small and large:
+            s, g = small.pop(), large.pop()
+            keep[r, s], alias[r, s] = scaled[s], g
+            scaled[g] -= 1.0 - scaled[s]
+            (small if scaled[g] < 1.0 else large).append(g)
+        # leftovers are 1 up to rounding: keep them
+    return keep, alias
+
+
 class MarkovChannels:
     """Independent H-state Markov chains, one per (sensor, channel) pair.
 
@@ -21,20 +43,25 @@ class MarkovChannels:
         n, m, h, _ = self.transitions.shape
         self.shape = (n, m)
         self.n_levels = h
-        # Flattened cumulative rows: row (n*M + m)*H + i is the CDF of the next level.
-        cdf = np.cumsum(self.transitions, axis=-1).reshape(n * m * h, h)
-        cdf[:, -1] = np.inf  # rounding can never push a draw past the last level
-        self._cdf = cdf
-        self._row0 = (np.arange(n * m) * h).reshape(n, m)
+        keep, alias = alias_tables(self.transitions.reshape(n * m * h, h))
+        self._keep, self._alias = keep.ravel(), alias.ravel()
+        # flat index of row (n, m, level = 0), in units of table entries
+        self._base = (np.arange(n * m) * h * h).reshape(n, m)
 
     def initial(self, uniforms) -> np.ndarray:
         """Levels (..., N, M) drawn uniformly at random from ``uniforms`` in [0, 1)."""
         return np.minimum((np.asarray(uniforms) * self.n_levels).astype(np.int64), self.n_levels - 1)
 
     def step(self, levels: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
-        """Next levels (..., N, M) by inverse CDF: ``uniforms`` (..., N, M) in [0, 1)."""
-        rows = self._cdf[self._row0 + levels]  # (..., N, M, H)
-        return (rows <= uniforms[..., None]).sum(-1)
+        """Next levels (..., N, M), one uniform in [0, 1) per chain (alias method).
+
+        The integer part of ``H u`` picks the column and its fractional part, uniform and
+        independent of it, decides between the column and its alias.
+        """
+        scaled = uniforms * self.n_levels
+        column = np.minimum(scaled.astype(np.int64), self.n_levels - 1)
+        index = self._base + levels * self.n_levels + column
+        return np.where(scaled - column < self._keep[index], column, self._alias[index])
 
     def gains(self, levels: np.ndarray) -> np.ndarray:
         """Power gains (..., N, M) of the levels."""

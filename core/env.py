@@ -8,9 +8,9 @@ Reward of step t: ``-sum_n Tr(f_n^{tau_n(t+1)}(P_bar_n))``, the cost of the firs
 decision can change. Episodes are truncated (never terminated) after ``episode_length`` steps:
 remote estimation is an infinite-horizon task, so learners must bootstrap at the cut.
 
-Common random numbers: every env row owns two generators, one for the channel paths and one
-for the decoding draws (one uniform per sensor per slot), and draws the same amount from each
-whatever the policy does. With the same seed, two policies see the same channel realisation
+Common random numbers: every env row owns three generators, for its starts, its channel paths
+(one uniform per chain per slot) and its decoding draws (one uniform per sensor per slot), and
+draws the same amount from each whatever the policy does. With the same seed, two policies see the same channel realisation
 and the same decoding luck.
 """
 
@@ -35,6 +35,30 @@ def split_observation(obs, n_sensors: int, n_channels: int):
     aoi = np.rint(obs[..., :n_sensors]).astype(np.int64)
     csi = obs[..., n_sensors:].astype(np.float64).reshape(*obs.shape[:-1], n_sensors, n_channels)
     return aoi, csi
+
+
+class _Uniforms:
+    """Per-row uniform streams, ``width`` draws per row per step, generated in blocks.
+
+    A generator's ``random((k, width))`` yields the same numbers as k calls of
+    ``random(width)``, so blocking changes nothing but the per-step Python overhead.
+    """
+
+    BLOCK = 32
+
+    def __init__(self, seeds, width: int):
+        self._rngs = [np.random.default_rng(s) for s in seeds]
+        self._block = np.empty((self.BLOCK, len(self._rngs), width))  # step-major: contiguous
+        self._next = self.BLOCK
+
+    def next(self) -> np.ndarray:
+        """(rows, width) uniforms in [0, 1) for one step."""
+        if self._next == self.BLOCK:
+            for i, rng in enumerate(self._rngs):
+                self._block[:, i] = rng.random(self._block[:, i].shape)
+            self._next = 0
+        self._next += 1
+        return self._block[self._next - 1]
 
 
 class Simulator:
@@ -65,12 +89,11 @@ class Simulator:
     def seed(self, seed) -> None:
         """Row i gets streams from ``seed + i`` (so row i equals a single env seeded so)."""
         roots = [None] * self.num_envs if seed is None else [seed + i for i in range(self.num_envs)]
-        seqs = [np.random.SeedSequence(r).spawn(2) for r in roots]
-        self.channel_rngs = [np.random.default_rng(s[0]) for s in seqs]
-        self.decode_rngs = [np.random.default_rng(s[1]) for s in seqs]
-
-    def _draw(self, rngs, rows, shape) -> np.ndarray:
-        return np.stack([rngs[i].random(shape) for i in rows])
+        streams = [np.random.SeedSequence(r).spawn(3) for r in roots]
+        self._reset_rngs = [np.random.default_rng(s[0]) for s in streams]
+        n, m = self.n_sensors, self.n_channels
+        self._channel_draws = _Uniforms([s[1] for s in streams], n * m)
+        self._decode_draws = _Uniforms([s[2] for s in streams], n)
 
     def reset_rows(self, rows) -> None:
         """Fresh start for ``rows``: AoI 1, channel levels uniformly at random."""
@@ -79,7 +102,8 @@ class Simulator:
             return
         self.aoi[rows] = 1
         shape = (self.n_sensors, self.n_channels)
-        self.levels[rows] = self.channels.initial(self._draw(self.channel_rngs, rows, shape))
+        draws = np.stack([self._reset_rngs[i].random(shape) for i in rows])
+        self.levels[rows] = self.channels.initial(draws)
 
     @property
     def gains(self) -> np.ndarray:
@@ -98,12 +122,11 @@ class Simulator:
 
     def step(self, allocation: Allocation):
         """Apply a real allocation; returns (cost (num_envs,), delivered (num_envs, N) bool)."""
-        rows = range(self.num_envs)
         decoding = decode(self.scenario, self.gains, allocation, self.radio)
-        delivered = sample_delivery(decoding, self._draw(self.decode_rngs, rows, self.n_sensors))
+        delivered = sample_delivery(decoding, self._decode_draws.next())
         self.aoi = np.where(delivered, 1, self.aoi + 1)
-        shape = (self.n_sensors, self.n_channels)
-        self.levels = self.channels.step(self.levels, self._draw(self.channel_rngs, rows, shape))
+        draws = self._channel_draws.next().reshape(self.levels.shape)
+        self.levels = self.channels.step(self.levels, draws)
         return self.costs(self.aoi).sum(-1), delivered
 
 
