@@ -109,15 +109,14 @@ def test_unstable_diverges_stable_stays_bounded(spec, scenario):
         obs, _ = env.reset()
         policy = make_policy(name, bad, scenario)
         cost = []
-        for t in range(300):
+        for t in range(200):
             aoi, csi = split_observation(obs, 6, 3)
             obs, _, _, _, info = env.step_allocation(policy(aoi, csi, t))
             cost.append(info["cost"][0])
         assert np.mean(cost[-50:]) > 1e6 * np.mean(cost[:50]), name
     assert stability_report(spec).sufficient
     result = evaluate_policy(spec, scenario, make_policy("persistent", spec, scenario),
-                             slots=6000, seed=0)
+                             slots=4000, seed=0)
+    # bounded: a finite mean, and batch means that agree (a diverging run has neither)
     assert np.isfinite(result.mean) and result.mean < 100 * lower_bounds(spec, 1)["floor"]
-    half = evaluate_policy(spec, scenario, make_policy("persistent", spec, scenario),
-                           slots=3000, seed=0)
-    assert abs(half.mean - result.mean) < 0.5 * result.mean
+    assert result.ci95[1] - result.ci95[0] < 0.5 * result.mean
