@@ -94,8 +94,9 @@ class Persistent(_Baseline):
 class Greedy(_Baseline):
     def channels(self, aoi, csi, slot):
         gain = self.urgency(aoi)
-        pack = self._assign if self.scenario == 1 else self._pack
-        return np.stack([pack(gain[b], csi[b]) for b in range(aoi.shape[0])])
+        if self.scenario == 1:
+            return np.stack([self._assign(gain[b], csi[b]) for b in range(aoi.shape[0])])
+        return self._pack(gain, csi)
 
     def _assign(self, gain, csi):
         r = self.radio
@@ -106,35 +107,44 @@ class Greedy(_Baseline):
         return channel
 
     def _pack(self, gain, csi):
-        """Most urgent first, each onto the channel whose SIC group gains most from it."""
+        """Most urgent first, each onto the channel where the expected cost reduction
+        ``sum (1 - f_k) gain_k`` of that channel's SIC group rises most, if it rises at all.
+
+        Rows of the batch are packed side by side, and each candidate is tried on all M
+        channels in one call of :func:`core.access.sic_decoding` on the M small single-channel
+        groups (members kept in sensor order, so ties break as in the real decoder).
+        """
         r = self.radio
-        n_ch = self.n_channels
-        channel = np.full(self.n_sensors, -1, dtype=np.int64)
-        groups = [[] for _ in range(n_ch)]
-        value = np.zeros(n_ch)  # expected cost reduction of each channel's group
-        for n in np.argsort(-gain, kind="stable"):
-            if gain[n] <= 0:
-                break
-            size = max(len(g) for g in groups) + 1
-            # One single-channel SIC problem per channel: its members plus n, zero-padded.
-            members = np.full((n_ch, size), n)
-            received = np.zeros((n_ch, size))
-            for m, g in enumerate(groups):
-                members[m, : len(g)] = g
-                received[m, : len(g)] = csi[g, m] * r.p_max_w
-                received[m, len(g)] = csi[n, m] * r.p_max_w
-            decoding = sic_decoding(
-                np.ones((n_ch, size, 1)), np.zeros((n_ch, size), dtype=np.int64), received,
-                r.noise_w, r.blocklength, r.rate,
-            )
-            weight = np.where(received > 0, gain[members], 0.0)
-            new_value = ((1.0 - decoding.failure()) * weight).sum(-1)
-            m = int(np.argmax(new_value - value))
-            if new_value[m] - value[m] <= 0:
+        b, n, m = csi.shape
+        rows = np.arange(b)[:, None]
+        members = np.full((b, m, n), n)  # sensor ids per channel group, n = empty
+        received = np.zeros((b, m, n))  # their received powers, watts
+        count = np.zeros((b, m), dtype=np.int64)
+        value = np.zeros((b, m))  # expected cost reduction of each group
+        channel = np.full((b, n), -1, dtype=np.int64)
+        weight_of = np.concatenate([gain, np.zeros((b, 1))], axis=1)  # id n weighs 0
+        for sensor in np.argsort(-gain, axis=-1, kind="stable").T:  # (B,) j-th most urgent
+            k = int(count.max()) + 1
+            ids = np.concatenate([members[:, :, : k - 1], np.broadcast_to(sensor[:, None, None],
+                                                                           (b, m, 1))], axis=-1)
+            rx = np.concatenate([received[:, :, : k - 1],
+                                 csi[rows[:, 0], sensor][:, :, None] * r.p_max_w], axis=-1)
+            by_id = np.argsort(ids, axis=-1, kind="stable")
+            ids, rx = np.take_along_axis(ids, by_id, -1), np.take_along_axis(rx, by_id, -1)
+            failure = sic_decoding(np.ones((b, m, k, 1)), np.zeros((b, m, k), dtype=np.int64),
+                                   rx, r.noise_w, r.blocklength, r.rate).failure()
+            weight = np.take_along_axis(weight_of, ids.reshape(b, -1), 1).reshape(b, m, k)
+            gain_now = ((1.0 - failure) * weight).sum(-1) - value  # (B, M)
+            best = np.argmax(gain_now, axis=-1)
+            take = np.flatnonzero(gain_now[np.arange(b), best] > 0)
+            if take.size == 0:
                 continue
-            groups[m].append(n)
-            value[m] = new_value[m]
-            channel[n] = m
+            c, s_ = best[take], sensor[take]
+            members[take, c, count[take, c]] = s_
+            received[take, c, count[take, c]] = csi[take, s_, c] * r.p_max_w
+            count[take, c] += 1
+            value[take, c] += gain_now[take, c]
+            channel[take, s_] = c
         return channel
 
 
