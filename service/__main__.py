@@ -1,0 +1,27 @@
+"""``python -m service``: uvicorn with the settings this workload wants.
+
+No access log (it costs 0.1-0.2 ms a request and multi-ms tails), one onnxruntime thread per
+session (the default of the settings): scale with ``--workers`` (one process per core), not
+with threads. Every ``ALLOCATOR_*`` variable of :class:`service.settings.Settings` applies.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import uvicorn
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m service", description=__doc__.split("\n")[0])
+    parser.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=8000)
+    parser.add_argument("--workers", type=int, default=1, help="worker processes")
+    parser.add_argument("--log-level", default="info")
+    args = parser.parse_args(argv)
+    uvicorn.run("service.app:app", host=args.host, port=args.port, workers=args.workers,
+                log_level=args.log_level, access_log=False)
+
+
+if __name__ == "__main__":
+    main()

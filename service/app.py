@@ -1,0 +1,337 @@
+"""The allocation service: ``uvicorn service.app:app`` (DESIGN, "Service API").
+
+Routes: ``GET /healthz``, ``GET /metrics``, ``GET /v1/models``, ``GET /v1/models/{id}``,
+``POST /v1/models/{id}/allocate``, ``POST /v1/models/{id}/allocate/batch`` (both with
+``?policy=actor|round_robin|greedy|persistent``) and ``POST /v1/models/reload``. The OpenAPI
+page at ``/docs`` documents every field with its units.
+
+Performance choices (measured, see benchmarks/service_latency.py): routes are ``async def`` and
+compute inline (a decision takes 0.1-1 ms; a threadpool hop alone costs 0.2-0.5 ms), except
+requests with a large body, computed in a worker thread so the event loop keeps serving;
+bodies are parsed by pydantic's JSON parser and responses written by orjson from numpy;
+onnxruntime runs one thread per session (scale with ``--workers``); uvicorn's access log is off
+unless ``ALLOCATOR_ACCESS_LOG=true``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import secrets
+import time
+from enum import Enum
+from typing import Annotated
+
+import numpy as np
+import orjson
+from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request
+from fastapi.exceptions import RequestValidationError
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from starlette.concurrency import run_in_threadpool
+from starlette.middleware import Middleware
+from starlette.responses import Response
+from threadpoolctl import threadpool_limits
+
+from service.errors import ApiError
+from service.middleware import (BodyLimitMiddleware, BodyTooLarge, Metrics, MetricsMiddleware,
+                                too_large_body)
+from service.registry import POLICIES, LoadedModel, Registry, load_registry
+from service.schemas import (AllocateRequest, AllocateResponse, BatchAllocateRequest,
+                             BatchAllocateResponse, ErrorResponse, Health, ModelDetail,
+                             ModelList, ReloadResponse, REF, REQUEST_MODELS, body_schema,
+                             field_path, parse_body)
+from service.settings import Settings, get_settings
+
+log = logging.getLogger("service")
+
+_NUMPY = orjson.OPT_SERIALIZE_NUMPY
+
+
+class JSONBytes(Response):
+    """A JSON response from bytes, or from any object orjson writes (numpy arrays included)."""
+
+    media_type = "application/json"
+
+    def render(self, content) -> bytes:
+        return content if isinstance(content, bytes) else orjson.dumps(content, option=_NUMPY)
+
+
+PolicyName = Enum("PolicyName", {p: p for p in POLICIES}, type=str)
+PolicyName.__doc__ = "The allocation policy: the model's actor, or a core.policies baseline."
+
+
+def _error(status: int, description: str) -> dict:
+    return {status: {"model": ErrorResponse, "description": description}}
+
+
+AUTH_ERRORS = _error(401, "Missing or wrong API key (when the service has one).")
+MODEL_ERRORS = {**AUTH_ERRORS, **_error(404, "Unknown or unavailable model.")}
+ALLOCATE_ERRORS = {**MODEL_ERRORS, **_error(413, "Request body too large."),
+                   **_error(422, "Invalid state (the message names the field).")}
+
+
+# -- dependencies ----------------------------------------------------------------------------
+async def get_registry(request: Request) -> Registry:
+    """The registry of the moment (taken once per request: a reload never changes it mid-way)."""
+    return request.app.state.registry
+
+
+RegistryDep = Annotated[Registry, Depends(get_registry)]
+
+
+async def require_api_key(request: Request) -> None:
+    """Every /v1 route of an app with an API key: ``Authorization: Bearer <key>``.
+
+    (Attached only when a key is set, so that a keyless service pays nothing for it.)
+    """
+    key = request.app.state.settings.api_key
+    header = request.headers.get("authorization", "")
+    scheme, _, given = header.partition(" ")
+    if scheme.lower() != "bearer":
+        raise ApiError(401, "Authorization", "missing API key (expected 'Bearer <key>')",
+                       headers={"WWW-Authenticate": "Bearer"})
+    if not secrets.compare_digest(given.strip().encode(), key.get_secret_value().encode()):
+        raise ApiError(401, "Authorization", "wrong API key",
+                       headers={"WWW-Authenticate": "Bearer"})
+
+
+ModelId = Annotated[str, Path(description="Model id, as listed by GET /v1/models.")]
+PolicyQuery = Annotated[PolicyName, Query(description="'actor' (default): the model's exported "
+                                          "actor; or a baseline of core.policies.")]
+
+
+# -- routes ----------------------------------------------------------------------------------
+root = APIRouter()
+v1 = APIRouter(prefix="/v1")
+
+
+@root.get("/healthz", response_model=Health, tags=["service"])
+async def healthz(registry: RegistryDep) -> Response:
+    """Liveness: the process serves; how many models it has."""
+    return JSONBytes({"status": "ok", "models_available": len(registry.models),
+                      "models_unavailable": len(registry.unavailable)})
+
+
+@root.get("/metrics", tags=["service"], response_class=Response,
+          responses={200: {"content": {"text/plain": {}}, "description": "Prometheus text."}})
+async def metrics(request: Request) -> Response:
+    """Prometheus metrics: requests, errors and latency by route and model; decisions."""
+    return Response(generate_latest(request.app.state.metrics.registry),
+                    media_type=CONTENT_TYPE_LATEST)
+
+
+@v1.get("/models", response_model=ModelList, responses=AUTH_ERRORS, tags=["models"])
+async def list_models(registry: RegistryDep) -> Response:
+    """Every model folder: what each serves, or why it was skipped."""
+    return JSONBytes(registry.list_json)
+
+
+@v1.post("/models/reload", response_model=ReloadResponse, responses=AUTH_ERRORS,
+         tags=["models"])
+async def reload_models(request: Request) -> Response:
+    """Load the models folder again and swap the registry atomically.
+
+    Loading runs in a worker thread: requests keep being served by the old registry until the
+    new one replaces it in a single assignment.
+    """
+    app = request.app
+    async with app.state.reload_lock:
+        start = time.perf_counter()
+        registry = await run_in_threadpool(load_registry, app.state.settings)
+        app.state.registry = registry
+        seconds = time.perf_counter() - start
+    log.info("reloaded %d models (%d unavailable) in %.2f s", len(registry.models),
+             len(registry.unavailable), seconds)
+    return JSONBytes({**orjson.loads(registry.list_json), "seconds": seconds})
+
+
+@v1.get("/models/{model_id}", response_model=ModelDetail, responses=MODEL_ERRORS,
+        tags=["models"])
+async def get_model(model_id: ModelId, registry: RegistryDep) -> Response:
+    """A model's card (with its full system spec) and the stability report of that system."""
+    return JSONBytes(registry.get(model_id).detail_json)
+
+
+@v1.post("/models/{model_id}/allocate", response_model=AllocateResponse,
+         responses=ALLOCATE_ERRORS, openapi_extra=body_schema(AllocateRequest), tags=["allocate"])
+async def allocate(model_id: ModelId, request: Request, registry: RegistryDep,
+                   policy: PolicyQuery = PolicyName.actor) -> Response:
+    """Allocate one slot: channels and powers, exact failure probabilities, expected cost.
+
+    Request body: ``AllocateRequest`` (``aoi`` [N], ``csi`` [N][M], optional ``slot``).
+    """
+    model = registry.get(model_id)
+    return await _serve(request, model, policy.value, _parse_one, _respond_one)
+
+
+@v1.post("/models/{model_id}/allocate/batch", response_model=BatchAllocateResponse,
+         responses=ALLOCATE_ERRORS, openapi_extra=body_schema(BatchAllocateRequest),
+         tags=["allocate"])
+async def allocate_batch(model_id: ModelId, request: Request, registry: RegistryDep,
+                         policy: PolicyQuery = PolicyName.actor) -> Response:
+    """Allocate B independent slots in one vectorised call (onnxruntime and core batched).
+
+    Request body: ``BatchAllocateRequest`` (``aoi`` [B][N], ``csi`` [B][N][M], ``slot``).
+    """
+    model = registry.get(model_id)
+    return await _serve(request, model, policy.value, _parse_many, _respond_many)
+
+
+async def _serve(request: Request, model: LoadedModel, policy: str, parse, respond) -> Response:
+    """Parse, decide, respond: inline for small bodies, in a worker thread for large ones.
+
+    Inline work never waits: a request whose AoI lies beyond the model's cost table (first
+    use of a large AoI) has the table extended in a worker thread first.
+    """
+    app = request.app
+    body = await request.body()
+    if len(body) > app.state.settings.offload_bytes:
+        return await run_in_threadpool(lambda: respond(app, model, policy, parse(app, model, body)))
+    state = parse(app, model, body)
+    tau_max = int(state[1].max()) + 1
+    if not model.costs_cover(tau_max):
+        await run_in_threadpool(model.ensure_costs, tau_max)
+    return respond(app, model, policy, state)
+
+
+def _parse_one(app: FastAPI, model: LoadedModel, body: bytes):
+    req = parse_body(AllocateRequest, body)
+    aoi, csi = model.state_arrays(req.aoi, req.csi, batch=False)
+    return req.slot, aoi, csi
+
+
+def _respond_one(app: FastAPI, model: LoadedModel, policy: str, state) -> Response:
+    slot, aoi, csi = state
+    d = model.decide(aoi, csi, slot, policy)
+    app.state.metrics.decisions.labels(model.id, policy).inc()
+    channel = d.allocation.channel
+    return JSONBytes({
+        "model": model.id, "scenario": model.scenario, "policy": policy, "slot": slot,
+        "channel": None if channel is None else channel[0],
+        "power_w": d.allocation.power[0], "failure_probability": d.failure[0],
+        "expected_cost": float(d.expected_cost[0])})
+
+
+def _parse_many(app: FastAPI, model: LoadedModel, body: bytes):
+    req = parse_body(BatchAllocateRequest, body)
+    limit = app.state.settings.max_batch
+    if len(req.aoi) > limit:
+        raise ApiError(422, "aoi", f"at most {limit} states per batch (setting max_batch), got "
+                                   f"{len(req.aoi)}")
+    aoi, csi = model.state_arrays(req.aoi, req.csi, batch=True)
+    slot = req.slot
+    if isinstance(slot, list):
+        if len(slot) != len(aoi):
+            raise ApiError(422, "slot", f"expected one int or {len(aoi)} ints (one per state), "
+                                        f"got {len(slot)}")
+        slot = np.array(slot, dtype=np.int64)
+    return slot, aoi, csi
+
+
+def _respond_many(app: FastAPI, model: LoadedModel, policy: str, state) -> Response:
+    slot, aoi, csi = state
+    d = model.decide(aoi, csi, slot, policy)
+    app.state.metrics.decisions.labels(model.id, policy).inc(len(aoi))
+    return JSONBytes({
+        "model": model.id, "scenario": model.scenario, "policy": policy,
+        "channel": d.allocation.channel, "power_w": d.allocation.power,
+        "failure_probability": d.failure, "expected_cost": d.expected_cost})
+
+
+# -- errors ----------------------------------------------------------------------------------
+async def _api_error(request: Request, exc: ApiError) -> Response:
+    return JSONBytes(exc.body(), status_code=exc.status, headers=exc.headers)
+
+
+async def _validation_error(request: Request, exc: RequestValidationError) -> Response:
+    """FastAPI's own checks (query and path parameters): the same body as every other 4xx."""
+    errors = [{"field": field_path(_strip_location(e.get("loc", ()))),
+               "message": e.get("msg", "invalid"), "type": e.get("type", "value_error")}
+              for e in exc.errors()[:20]]
+    if not errors:  # pragma: no cover - FastAPI always reports at least one
+        errors = [{"field": "body", "message": "invalid request", "type": "value_error"}]
+    first = errors[0]
+    return JSONBytes({"detail": f"{first['field']}: {first['message']}", "field": first["field"],
+                      "errors": errors}, status_code=422)
+
+
+def _strip_location(loc) -> tuple:
+    loc = tuple(loc)
+    return loc[1:] if loc and loc[0] in ("query", "path", "header", "cookie", "body") else loc
+
+
+async def _body_too_large(request: Request, exc: BodyTooLarge) -> Response:
+    return JSONBytes(too_large_body(exc.limit), status_code=413, headers={"connection": "close"})
+
+
+async def _unexpected(request: Request, exc: Exception) -> Response:
+    log.exception("unexpected error on %s %s", request.method, request.url.path)
+    return JSONBytes({"detail": "internal error", "field": None}, status_code=500)
+
+
+# -- the app ---------------------------------------------------------------------------------
+@contextlib.asynccontextmanager
+async def lifespan(app: FastAPI):
+    settings: Settings = app.state.settings
+    if not settings.access_log:
+        # What uvicorn's --no-access-log does; its protocols check for handlers per connection.
+        access = logging.getLogger("uvicorn.access")
+        access.handlers = []
+        access.propagate = False
+    with contextlib.ExitStack() as stack:
+        if settings.blas_threads is not None:
+            stack.enter_context(threadpool_limits(settings.blas_threads, user_api="blas"))
+        app.state.registry = load_registry(settings)
+        app.state.reload_lock = asyncio.Lock()
+        log.info("serving %d models from %s (%d unavailable)", len(app.state.registry.models),
+                 settings.models_dir, len(app.state.registry.unavailable))
+        yield
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """A new app (own settings, registry and metrics); ``app`` below uses the environment's."""
+    settings = get_settings() if settings is None else settings
+    metrics_ = Metrics()
+    app = FastAPI(
+        title="Remote-estimation radio resource allocator",
+        version="0.1.0",
+        description="Per-slot channel and power allocation for wireless remote state estimation "
+                    "by exported DRL actors (ONNX), with the exact decoding failure "
+                    "probabilities and the expected next-slot estimation cost. Stateless: every "
+                    "request carries the whole state (AoI and CSI).",
+        lifespan=lifespan,
+        middleware=[Middleware(MetricsMiddleware, metrics=metrics_),
+                    Middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)],
+        exception_handlers={ApiError: _api_error, RequestValidationError: _validation_error,
+                            BodyTooLarge: _body_too_large, Exception: _unexpected},
+    )
+    app.state.settings = settings
+    app.state.metrics = metrics_
+    app.include_router(root)
+    keyed = settings.api_key is not None
+    app.include_router(v1, dependencies=[Depends(require_api_key)] if keyed else [])
+    app.openapi = lambda: _openapi(app)
+    return app
+
+
+def _openapi(app: FastAPI) -> dict:
+    """FastAPI's schema plus the request models the allocate routes parse themselves."""
+    if app.openapi_schema is None:
+        schema = FastAPI.openapi(app)
+        components = schema.setdefault("components", {})
+        for model in REQUEST_MODELS:
+            components.setdefault("schemas", {})[model.__name__] = model.model_json_schema(
+                ref_template=REF)
+        if app.state.settings.api_key is not None:
+            components["securitySchemes"] = {"APIKey": {
+                "type": "http", "scheme": "bearer",
+                "description": "The service's API key (setting ALLOCATOR_API_KEY)."}}
+            for path, operations in schema["paths"].items():
+                if path.startswith("/v1/"):
+                    for operation in operations.values():
+                        operation["security"] = [{"APIKey": []}]
+    return app.openapi_schema
+
+
+app = create_app()

@@ -1,0 +1,385 @@
+"""The model registry: every ``models/<id>/`` folder loaded once into an immutable object.
+
+A :class:`Registry` is never modified: a reload builds a new one and swaps the reference on
+``app.state`` in one assignment, so a request (which takes the reference once, through the
+``get_registry`` dependency) sees either the old registry or the new one, never a mix.
+
+A folder whose card or actor is missing, corrupt or inconsistent is skipped with a logged
+reason and listed as unavailable; the others are served. Model ids come from folder names and
+requests are matched against the registry's dict: a request's id never reaches the file system.
+
+Everything that does not depend on the request is prepared at load: the onnxruntime session
+(one thread by default), the cost table ``J_n(tau)``, the baseline policies, the stability
+report and the JSON of the GET routes. A request then costs one ``session.run``, one
+``core.mapping`` call, one ``core.access`` decoding and a table lookup.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import onnxruntime as ort
+import orjson
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from core.access import decode
+from core.mapping import Allocation, check_scenario, to_allocation, virtual_dim
+from core.plant import CostTable
+from core.policies import BASELINES, make_policy
+from core.spec import SystemSpec, error_summary
+from core.stability import stability_report
+from service.errors import ApiError, short
+from service.schemas import errors_of
+from service.settings import Settings
+
+log = logging.getLogger("service.registry")
+
+CARD_FILE, ACTOR_FILE = "card.json", "actor.onnx"
+#: The policy name of the model's own exported actor (the others are core.policies.BASELINES).
+ACTOR = "actor"
+POLICIES = (ACTOR, *BASELINES)
+_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+
+class ModelLoadError(Exception):
+    """Why a model folder cannot be served (shown in /v1/models and the log)."""
+
+
+class ModelCard(BaseModel):
+    """The fields of card.json the service relies on (DESIGN, "The artifacts in models/")."""
+
+    model_config = ConfigDict(extra="allow")
+
+    id: str
+    scenario: Literal[1, 2, 3]
+    mapping: Literal["proposed", "naive"]
+    policy: str | None = None
+    n_sensors: int = Field(ge=1)
+    n_channels: int = Field(ge=1)
+    virtual_dim: int = Field(ge=1)
+    system: dict[str, Any]
+    version: Any = None
+
+
+@dataclass(frozen=True)
+class Decision:
+    """Allocations of a batch of B states, with exact failure probabilities and costs."""
+
+    allocation: Allocation  # channel (B, N) or None; power (B, N) or (B, N, M), watts
+    failure: np.ndarray  # (B, N)
+    expected_cost: np.ndarray  # (B,)
+
+
+class LoadedModel:
+    """One servable model: its card, spec, onnxruntime session and precomputed tables."""
+
+    def __init__(self, folder: Path, settings: Settings):
+        self.id = folder.name
+        self.card_dict, self.card = _read_card(folder)
+        self.spec = _read_spec(self.card_dict["system"])
+        self.scenario, self.mapping = self.card.scenario, self.card.mapping
+        self.n_sensors, self.n_channels = self.spec.n_sensors, self.spec.n_channels
+        self.virtual_dim = self.card.virtual_dim
+        self._check_card()
+        self.radio = self.spec.radio
+        self.p_max_w = self.radio.p_max_w
+        self.session = _open_session(folder / ACTOR_FILE, settings)
+        self._check_actor()
+        # J[n, tau]; extended under a lock, before any lookup that needs it (never during one).
+        self.costs = CostTable(self.spec.plant_matrices())
+        self._costs_lock = threading.Lock()
+        self._rows = np.arange(self.n_sensors)
+        self.baselines, self.baseline_errors = {}, {}
+        for name in BASELINES:
+            try:
+                self.baselines[name] = make_policy(name, self.spec, self.scenario, self.costs)
+            except Exception as exc:  # a baseline that cannot be built is just not offered
+                self.baseline_errors[name] = f"{type(exc).__name__}: {exc}"
+        try:
+            self.stability, self.stability_error = stability_report(self.spec), None
+        except Exception as exc:  # e.g. too many channel states: the model is still servable
+            self.stability, self.stability_error = None, f"{type(exc).__name__}: {exc}"
+        self.detail_json = orjson.dumps({
+            "id": self.id, "card": self.card_dict,
+            "stability": None if self.stability is None else self.stability.model_dump(),
+            "stability_error": self.stability_error})
+
+    # -- loading checks ------------------------------------------------------------------
+    def _check_card(self) -> None:
+        card = self.card
+        if card.id != self.id:
+            raise ModelLoadError(f"{CARD_FILE}: id {short(card.id)} does not match the folder "
+                                 f"name {self.id!r}")
+        try:
+            check_scenario(card.scenario, card.mapping)
+        except ValueError as exc:
+            raise ModelLoadError(f"{CARD_FILE}: {exc}") from None
+        for key, value in (("n_sensors", self.n_sensors), ("n_channels", self.n_channels)):
+            if getattr(card, key) != value:
+                raise ModelLoadError(f"{CARD_FILE}: {key} = {getattr(card, key)} but the "
+                                     f"system has {value}")
+        want = virtual_dim(card.scenario, self.n_sensors, self.n_channels, card.mapping)
+        if card.virtual_dim != want:
+            raise ModelLoadError(f"{CARD_FILE}: virtual_dim = {card.virtual_dim}, expected "
+                                 f"{want} for scenario {card.scenario} ({card.mapping}) at "
+                                 f"N = {self.n_sensors}, M = {self.n_channels}")
+
+    def _check_actor(self) -> None:
+        n, m, d = self.n_sensors, self.n_channels, self.virtual_dim
+        inputs = {i.name: i for i in self.session.get_inputs()}
+        if set(inputs) != {"aoi", "csi"}:
+            raise ModelLoadError(f"{ACTOR_FILE}: inputs must be 'aoi' and 'csi', got "
+                                 f"{sorted(inputs)}")
+        for name, want in (("aoi", ["batch", n]), ("csi", ["batch", n, m])):
+            _check_arg(inputs[name], want, "input")
+        outputs = {o.name: o for o in self.session.get_outputs()}
+        if "action" not in outputs:
+            raise ModelLoadError(f"{ACTOR_FILE}: no output named 'action' (outputs: "
+                                 f"{sorted(outputs)})")
+        _check_arg(outputs["action"], ["batch", d], "output")
+        self._outputs = ["action"]
+        # A dry run on a batch of 2 catches what symbolic shapes hide (a wrong output size, a
+        # batch axis that is not one) and warms the session up.
+        level = float(np.median(self.spec.gain_levels_array))
+        aoi = np.ones((2, n), dtype=np.int64)
+        csi = np.full((2, n, m), level)
+        try:
+            action = self.actor_action(aoi, csi)
+        except Exception as exc:
+            raise ModelLoadError(f"{ACTOR_FILE}: a test run failed: {exc}") from None
+        if action.shape != (2, d):
+            raise ModelLoadError(f"{ACTOR_FILE}: output 'action' has shape {list(action.shape)} "
+                                 f"for a batch of 2, expected [2, {d}] (virtual_dim)")
+        if not np.all(np.isfinite(action)):
+            raise ModelLoadError(f"{ACTOR_FILE}: non-finite actions on a test state")
+
+    # -- requests ------------------------------------------------------------------------
+    def state_arrays(self, aoi: list, csi: list, batch: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Validated request lists -> aoi (B, N) int64 and csi (B, N, M) float64.
+
+        The element types and ranges are already checked (pydantic); here the shapes are, and
+        a mismatch names the first offending field, e.g. ``csi[2]: expected M = 5 gains``.
+        """
+        n, m = self.n_sensors, self.n_channels
+        if batch and not aoi:
+            raise ApiError(422, "aoi", "must hold at least one state")
+        lead = (len(aoi),) if batch else ()
+        try:
+            a = np.array(aoi, dtype=np.int64)
+            c = np.array(csi, dtype=np.float64)
+        except ValueError:  # ragged
+            a = c = None
+        if a is None or a.shape != (*lead, n) or c.shape != (*lead, n, m):
+            self._shape_error(aoi, csi, batch)
+        return (a, c) if batch else (a[None], c[None])
+
+    def _shape_error(self, aoi, csi, batch: bool):
+        if batch:
+            if len(csi) != len(aoi):
+                raise ApiError(422, "csi", f"expected {len(aoi)} states (as many as aoi), got "
+                                           f"{len(csi)}")
+            for b, (a_b, c_b) in enumerate(zip(aoi, csi)):
+                self._check_state(a_b, c_b, f"[{b}]")
+        else:
+            self._check_state(aoi, csi, "")
+        raise ApiError(422, "body", "aoi and csi have inconsistent shapes")  # pragma: no cover
+
+    def _check_state(self, aoi, csi, at: str) -> None:
+        n, m = self.n_sensors, self.n_channels
+        if len(aoi) != n:
+            raise ApiError(422, f"aoi{at}", f"expected N = {n} entries (one per sensor of "
+                                            f"model {self.id!r}), got {len(aoi)}")
+        if len(csi) != n:
+            raise ApiError(422, f"csi{at}", f"expected N = {n} rows (one per sensor of model "
+                                            f"{self.id!r}), got {len(csi)}")
+        for i, row in enumerate(csi):
+            if len(row) != m:
+                raise ApiError(422, f"csi{at}[{i}]", f"expected M = {m} gains (one per channel "
+                                                     f"of model {self.id!r}), got {len(row)}")
+
+    def policy(self, name: str):
+        """The baseline ``name`` or a 422 naming the ``policy`` field."""
+        try:
+            return self.baselines[name]
+        except KeyError:
+            reason = self.baseline_errors.get(name, "unknown policy")
+            raise ApiError(422, "policy", f"{name!r} is not available for model {self.id!r}: "
+                                          f"{reason}") from None
+
+    def actor_action(self, aoi: np.ndarray, csi: np.ndarray) -> np.ndarray:
+        """The actor's mean virtual action (B, D) float32 for aoi (B, N), csi (B, N, M)."""
+        feed = {"aoi": aoi.astype(np.float32), "csi": csi.astype(np.float32)}
+        return self.session.run(self._outputs, feed)[0]
+
+    def costs_cover(self, tau_max: int) -> bool:
+        """Whether the cost table already holds tau = 0..tau_max."""
+        return tau_max < self.costs.table.shape[1]
+
+    def ensure_costs(self, tau_max: int) -> None:
+        """Make the cost table hold tau = 0..tau_max (so lookups never extend it).
+
+        Extending is a Python loop over sensors and AoI (about a second at N = 50 up to the
+        largest AoI a request may carry); the routes call this in a worker thread.
+        """
+        have = self.costs.table.shape[1] - 1
+        if tau_max > have:
+            with self._costs_lock:
+                have = self.costs.table.shape[1] - 1
+                if tau_max > have:
+                    self.costs.extend(max(tau_max, 2 * have))
+
+    def decide(self, aoi: np.ndarray, csi: np.ndarray, slot, policy: str) -> Decision:
+        """Allocate B slots: aoi (B, N) int64, csi (B, N, M) float64, slot int or (B,) ints."""
+        self.ensure_costs(int(aoi.max()) + 1)
+        if policy == ACTOR:
+            action = self.actor_action(aoi, csi)
+            if not np.isfinite(action).all():  # the model's fault, not the client's: a 500
+                raise ApiError(500, "model", f"the actor of {self.id!r} returned non-finite "
+                                             "actions for this state")
+            allocation = to_allocation(self.scenario, action, self.n_sensors, self.n_channels,
+                                       self.p_max_w, self.mapping)
+        else:
+            allocation = self.policy(policy)(aoi, csi, slot)
+        failure = decode(self.scenario, csi, allocation, self.radio).failure() + 0.0  # no -0.0
+        table = self.costs.table
+        j_fail = table[self._rows, aoi + 1]
+        # f J(tau + 1) with f = 0 is 0 even where the cost overflowed to inf.
+        with np.errstate(over="ignore", invalid="ignore"):
+            expected = ((1.0 - failure) * table[:, 1]
+                        + np.where(failure > 0, failure * j_fail, 0.0)).sum(-1)
+        return Decision(allocation, failure, expected)
+
+    def summary(self) -> dict:
+        return {"id": self.id, "available": True, "reason": None, "scenario": self.scenario,
+                "mapping": self.mapping, "policy": self.card.policy,
+                "n_sensors": self.n_sensors, "n_channels": self.n_channels,
+                "virtual_dim": self.virtual_dim, "baselines": sorted(self.baselines),
+                "version": self.card.version}
+
+
+def _read_card(folder: Path) -> tuple[dict, ModelCard]:
+    path = folder / CARD_FILE
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise ModelLoadError(f"{CARD_FILE}: missing") from None
+    except OSError as exc:
+        raise ModelLoadError(f"{CARD_FILE}: unreadable ({exc.strerror})") from None
+    try:
+        card = orjson.loads(raw)
+    except orjson.JSONDecodeError as exc:
+        raise ModelLoadError(f"{CARD_FILE}: not valid JSON ({exc})") from None
+    try:
+        return card, ModelCard.model_validate(card)
+    except ValidationError as err:
+        first = errors_of(err)[0]
+        raise ModelLoadError(f"{CARD_FILE}: {first['field']}: {first['message']}") from None
+
+
+def _read_spec(system: dict) -> SystemSpec:
+    try:
+        return SystemSpec.model_validate(system)
+    except ValidationError as err:
+        raise ModelLoadError(f"{CARD_FILE}: system.{error_summary(err)}") from None
+
+
+def _open_session(path: Path, settings: Settings) -> ort.InferenceSession:
+    if not path.is_file():
+        raise ModelLoadError(f"{ACTOR_FILE}: missing")
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = settings.intra_op_threads
+    options.inter_op_num_threads = settings.inter_op_threads
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.log_severity_level = 3  # errors only: a bad file is reported through the registry
+    try:
+        return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    except Exception as exc:
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        text = text.replace(str(path), ACTOR_FILE)  # reasons are public: no server paths
+        raise ModelLoadError(f"{ACTOR_FILE}: onnxruntime cannot load it ({text[:300]})") from None
+
+
+def _check_arg(arg, want: list, kind: str) -> None:
+    """An ONNX input/output: float32, rank and fixed dims as ``want`` (str = any size)."""
+    if arg.type != "tensor(float)":
+        raise ModelLoadError(f"{ACTOR_FILE}: {kind} {arg.name!r} must be float32, got {arg.type}")
+    shape = arg.shape
+    if len(shape) != len(want):
+        raise ModelLoadError(f"{ACTOR_FILE}: {kind} {arg.name!r} has rank {len(shape)} "
+                             f"({shape}), expected {len(want)} ({want})")
+    for axis, (have, expect) in enumerate(zip(shape, want)):
+        if isinstance(expect, int) and isinstance(have, int) and have != expect:
+            raise ModelLoadError(f"{ACTOR_FILE}: {kind} {arg.name!r} has shape {shape}, "
+                                 f"expected {want} (axis {axis}: {have} != {expect})")
+
+
+@dataclass(frozen=True)
+class Registry:
+    """Immutable: the loaded models and the reasons for the skipped folders."""
+
+    models: dict[str, LoadedModel]
+    unavailable: dict[str, str]
+    models_dir: Path
+    list_json: bytes = field(repr=False, default=b"")  # GET /v1/models, prepared once
+
+    @classmethod
+    def build(cls, models: dict[str, LoadedModel], unavailable: dict[str, str],
+              models_dir: Path) -> Registry:
+        rows = [m.summary() for m in models.values()]
+        rows += [{"id": k, "available": False, "reason": v, "baselines": []}
+                 for k, v in unavailable.items()]
+        rows.sort(key=lambda r: r["id"])
+        return cls(models, unavailable, models_dir, orjson.dumps({"models": rows}))
+
+    def get(self, model_id: str) -> LoadedModel:
+        """The model ``model_id``, or a 404 naming the ``model_id`` field."""
+        model = self.models.get(model_id)
+        if model is not None:
+            return model
+        if model_id in self.unavailable:
+            raise ApiError(404, "model_id", f"model {model_id!r} is unavailable: "
+                                            f"{self.unavailable[model_id]}")
+        known = sorted(self.models)
+        listed = ", ".join(known[:20]) + (", ..." if len(known) > 20 else "")
+        raise ApiError(404, "model_id", f"unknown model {short(model_id)} (available: "
+                                        f"{listed or 'none'})")
+
+
+def load_registry(settings: Settings) -> Registry:
+    """Load every model folder under ``settings.models_dir`` (skipping bad ones, logged)."""
+    root = Path(settings.models_dir)
+    models, unavailable = {}, {}
+    if not root.is_dir():
+        log.warning("models folder %s does not exist: serving no models", root)
+        folders = []
+    else:
+        folders = sorted(p for p in root.iterdir()
+                         if p.is_dir() and not p.name.startswith((".", "_")))
+    for folder in folders:
+        start = time.perf_counter()
+        try:
+            if not _ID.match(folder.name):
+                raise ModelLoadError("folder name is not a valid model id "
+                                     "(letters, digits, '.', '_', '-'; at most 128)")
+            model = LoadedModel(folder, settings)
+        except ModelLoadError as exc:
+            unavailable[folder.name] = str(exc)
+            log.warning("model %s skipped: %s", folder.name, exc)
+            continue
+        except Exception as exc:  # one broken folder must never stop the others
+            unavailable[folder.name] = f"unexpected error: {type(exc).__name__}: {exc}"
+            log.exception("model %s skipped: unexpected error", folder.name)
+            continue
+        models[model.id] = model
+        log.info("model %s loaded (scenario %d, N = %d, M = %d) in %.0f ms", model.id,
+                 model.scenario, model.n_sensors, model.n_channels,
+                 1e3 * (time.perf_counter() - start))
+    return Registry.build(models, unavailable, root)

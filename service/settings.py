@@ -1,0 +1,51 @@
+"""Service settings, read from the environment (prefix ``ALLOCATOR_``) by pydantic-settings."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+#: The repository's models/ folder: the models shipped with the project.
+DEFAULT_MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
+
+
+class Settings(BaseSettings):
+    """Every knob of the service; e.g. ``ALLOCATOR_API_KEY=secret uvicorn service.app:app``."""
+
+    model_config = SettingsConfigDict(env_prefix="ALLOCATOR_", frozen=True)
+
+    models_dir: Path = Field(DEFAULT_MODELS_DIR, description="Folder of model folders "
+                             "(<id>/actor.onnx + <id>/card.json).")
+    api_key: SecretStr | None = Field(None, description="When set, every /v1 route needs "
+                                      "'Authorization: Bearer <key>' (compared in constant time).")
+    max_body_bytes: int = Field(8 * 1024 * 1024, gt=0, description="Largest request body "
+                                "accepted, bytes; larger ones get 413.")
+    max_batch: int = Field(4096, gt=0, description="Most states in one batch request.")
+    intra_op_threads: int = Field(1, ge=1, description="onnxruntime intra-op threads per "
+                                  "session (1 is fastest for these small actors: scale with "
+                                  "worker processes instead).")
+    inter_op_threads: int = Field(1, ge=1, description="onnxruntime inter-op threads.")
+    blas_threads: int | None = Field(1, ge=1, description="Threads of numpy's and scipy's BLAS "
+                                     "while the app runs (None: leave them alone). The "
+                                     "matrices of one decision are tiny: more threads only "
+                                     "contend.")
+    offload_bytes: int = Field(64 * 1024, ge=0, description="Requests with a body above this "
+                               "many bytes are computed in a worker thread so that the event "
+                               "loop keeps serving; smaller ones run inline (a thread hop costs "
+                               "more than their whole computation).")
+    access_log: bool = Field(False, description="Keep uvicorn's access log (it costs "
+                             "0.1-0.2 ms per request and multi-ms tails).")
+
+    @field_validator("api_key", mode="before")
+    @classmethod
+    def _empty_key_is_no_key(cls, value):
+        return None if value == "" else value
+
+
+@lru_cache
+def get_settings() -> Settings:
+    """The settings of this process, read once."""
+    return Settings()
