@@ -55,7 +55,7 @@ class Decoding(NamedTuple):
             log_ok = np.log1p(-self.step_eps)
         log_ok = np.where(scheduled, log_ok, 0.0)
         total = np.where(self.predecessors(), log_ok[..., None, :], 0.0).sum(-1)
-        return np.where(scheduled, -np.expm1(total), 1.0)
+        return np.where(scheduled, 0.0 - np.expm1(total), 1.0)  # 0 - x: never -0.0
 
 
 def sample_delivery(decoding: Decoding, uniforms: np.ndarray) -> np.ndarray:

@@ -60,13 +60,20 @@ class CostTable:
         if tau_max <= have:
             return
         new = np.empty((self.n_sensors, tau_max - have))
+        # Plants of one state dimension are iterated together, one batched step per tau.
+        dims = np.array([a.shape[0] for a in self._A])
         with np.errstate(over="ignore", invalid="ignore"):
-            for n, (A, W) in enumerate(zip(self._A, self._W)):
-                X = self._last[n]
+            for dim in np.unique(dims):
+                group = np.flatnonzero(dims == dim)
+                A = np.stack([self._A[n] for n in group])
+                W = np.stack([self._W[n] for n in group])
+                X = np.stack([self._last[n] for n in group])
+                At = A.transpose(0, 2, 1)
                 for k in range(new.shape[1]):
-                    X = A @ X @ A.T + W
-                    new[n, k] = np.trace(X)
-                self._last[n] = X
+                    X = A @ X @ At + W
+                    new[group, k] = np.trace(X, axis1=1, axis2=2)
+                for i, n in enumerate(group):
+                    self._last[n] = X[i]
         self.table = np.concatenate([self.table, np.nan_to_num(new, nan=np.inf)], axis=1)
 
     def __call__(self, aoi) -> np.ndarray:
