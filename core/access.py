@@ -40,6 +40,7 @@ class Decoding(NamedTuple):
     step_eps: np.ndarray
     chain: np.ndarray
     order: np.ndarray
+    solo: bool = False  # every sensor is a chain of its own (OMA): no N x N masks needed
 
     def predecessors(self) -> np.ndarray:
         """(..., N, N) bool: ``[n, j]`` is True iff step j must succeed for n to be delivered."""
@@ -51,6 +52,8 @@ class Decoding(NamedTuple):
     def failure(self) -> np.ndarray:
         """(..., N) exact probability that sensor n's packet is not delivered."""
         scheduled = self.order != UNSCHEDULED
+        if self.solo:
+            return np.where(scheduled, self.step_eps, 1.0)
         with np.errstate(divide="ignore"):
             log_ok = np.log1p(-self.step_eps)
         log_ok = np.where(scheduled, log_ok, 0.0)
@@ -73,6 +76,8 @@ def sample_delivery(decoding: Decoding, uniforms: np.ndarray) -> np.ndarray:
     (..., N) bool, True where the packet was decoded.
     """
     step_ok = (uniforms >= decoding.step_eps) & (decoding.order != UNSCHEDULED)
+    if decoding.solo:
+        return step_ok
     blocked = decoding.predecessors() & ~step_ok[..., None, :]
     return step_ok & ~blocked.any(-1)
 
@@ -117,6 +122,7 @@ def oma_decoding(gains, channel, p_max, noise, blocklength=200, rate=2.0) -> Dec
         step_eps=np.where(scheduled, block_error_rate(snr, blocklength, rate), 1.0),
         chain=np.broadcast_to(np.arange(n), channel.shape),
         order=np.where(scheduled, 0, UNSCHEDULED),
+        solo=True,
     )
 
 

@@ -44,7 +44,11 @@ class MarkovChannels:
         self.shape = (n, m)
         self.n_levels = h
         keep, alias = alias_tables(self.transitions.reshape(n * m * h, h))
-        self._keep, self._alias = keep.ravel(), alias.ravel()
+        # One table, one gather per draw: alias + keep probability, keep in [0, 1). Where
+        # keep is 1 the alias is the column itself, so any fraction gives the column.
+        columns = np.arange(h)
+        alias = np.where(keep >= 1.0, columns, alias)
+        self._table = (alias + np.where(keep >= 1.0, 0.0, keep)).ravel()
         # flat index of row (n, m, level = 0), in units of table entries
         self._base = (np.arange(n * m) * h * h).reshape(n, m)
 
@@ -60,8 +64,9 @@ class MarkovChannels:
         """
         scaled = uniforms * self.n_levels
         column = np.minimum(scaled.astype(np.int64), self.n_levels - 1)
-        index = self._base + levels * self.n_levels + column
-        return np.where(scaled - column < self._keep[index], column, self._alias[index])
+        entry = self._table[self._base + levels * self.n_levels + column]
+        alias = entry.astype(np.int64)  # floor: entries are >= 0
+        return np.where(scaled - column < entry - alias, column, alias)
 
     def gains(self, levels: np.ndarray) -> np.ndarray:
         """Power gains (..., N, M) of the levels."""

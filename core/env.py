@@ -48,17 +48,17 @@ class _Uniforms:
 
     def __init__(self, seeds, width: int):
         self._rngs = [np.random.default_rng(s) for s in seeds]
-        self._block = np.empty((self.BLOCK, len(self._rngs), width))  # step-major: contiguous
+        self._block = np.empty((len(self._rngs), self.BLOCK, width))
         self._next = self.BLOCK
 
     def next(self) -> np.ndarray:
         """(rows, width) uniforms in [0, 1) for one step."""
         if self._next == self.BLOCK:
-            for i, rng in enumerate(self._rngs):
-                self._block[:, i] = rng.random(self._block[:, i].shape)
+            for rng, out in zip(self._rngs, self._block):
+                rng.random(out=out)  # in place, contiguous per row
             self._next = 0
         self._next += 1
-        return self._block[self._next - 1]
+        return np.ascontiguousarray(self._block[:, self._next - 1])
 
 
 class Simulator:

@@ -143,3 +143,36 @@ def test_bad_shapes_named():
         oma_failure(np.ones((3, 2)), np.array([0, 1, 2]), P_MAX, NOISE)
     with pytest.raises(ValueError, match="power"):
         irc_sic_failure(np.ones((3, 2)), np.ones((3, 3)), NOISE)
+
+
+def test_alias_tables_reproduce_probabilities_exactly():
+    from core.channel import alias_tables
+    rng = np.random.default_rng(2)
+    p = rng.dirichlet(np.ones(8), 500)
+    p[:50] = np.eye(8)[rng.integers(0, 8, 50)]  # deterministic rows
+    p[50:60, :4] = 0.0
+    p[50:60] /= p[50:60].sum(1, keepdims=True)
+    keep, alias = alias_tables(p)
+    h = p.shape[1]
+    mass = keep / h
+    for k in range(h):  # the rejected part of column k goes to its alias
+        np.add.at(mass, (np.arange(len(p)), alias[:, k]), (1 - keep[:, k]) / h)
+    np.testing.assert_allclose(mass, p, atol=1e-14)
+
+
+def test_markov_channels_follow_their_transitions():
+    from core.channel import MarkovChannels
+    rng = np.random.default_rng(3)
+    transitions = rng.dirichlet(np.ones(8) * 0.5, (2, 2, 8))
+    transitions[1, 1] = np.roll(np.eye(8), 1, axis=1)  # a deterministic cycle
+    channels = MarkovChannels(transitions, LEVELS)
+    draws = 100_000
+    for level in (0, 5, 7):
+        nxt = channels.step(np.full((draws, 2, 2), level), rng.random((draws, 2, 2)))
+        for n in range(2):
+            for m in range(2):
+                freq = np.bincount(nxt[:, n, m], minlength=8) / draws
+                p = transitions[n, m, level]
+                sigma = np.sqrt(p * (1 - p) / draws)
+                assert np.all(np.abs(freq - p) <= 5 * sigma + 1e-12)
+    assert (nxt[:, 1, 1] == 0).all()  # level 7 -> 0 on the cycle
