@@ -19,7 +19,6 @@ through attribute assignment (the nested lists are plain lists - do not mutate t
 from __future__ import annotations
 
 import os
-import tempfile
 from functools import cached_property
 from pathlib import Path
 
@@ -28,6 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from pydantic_core import PydanticCustomError
 
 from core import stability
+from core.files import atomic_write_bytes
 from core.plant import steady_state_covariance
 
 #: Table II: channel power gain levels 1e-8, 1e-7, ..., 1e-1 (H = 8).
@@ -413,25 +413,8 @@ class SystemSpec(_SpecModel):
         return cls.from_json(Path(path).read_bytes())
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the spec to ``path`` atomically: a temp file in the same folder, then
-        os.replace, so readers never see a half-written spec."""
-        path = Path(path)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                f.write(self.to_json() + "\n")
-                f.flush()
-                os.fsync(f.fileno())
-            # mkstemp makes the file 0600; give it the permissions of a normal new file.
-            mode = path.stat().st_mode & 0o777 if path.exists() else 0o644
-            os.chmod(tmp, mode)
-            os.replace(tmp, path)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except FileNotFoundError:
-                pass
-            raise
+        """Write the spec to ``path`` atomically (readers never see a half-written spec)."""
+        atomic_write_bytes(path, (self.to_json() + "\n").encode())
 
 
 def _readonly(x: np.ndarray) -> np.ndarray:
