@@ -1,0 +1,149 @@
+"""Tiny end-to-end runs of the real entry points: train, evaluate, export, for every scenario,
+both Scenario-2 mappings and the DQN benchmark (CleanRL's smoke-test habit)."""
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("onnxruntime")
+
+from core.spec import generate  # noqa: E402
+from training import evaluate as ev  # noqa: E402
+from training import train as tr  # noqa: E402
+from training.export import export  # noqa: E402
+
+TINY = ["--episodes", "4", "--num-envs", "2", "--set", "episode_length=16",
+        "--set", "eval_every=1", "--set", "eval_slots=20", "--set", "eval_envs=1",
+        "--no-progress"]
+CASES = [(1, "proposed"), (2, "proposed"), (2, "naive"), (3, "proposed")]
+
+
+@pytest.fixture(scope="module")
+def system(tmp_path_factory):
+    path = tmp_path_factory.mktemp("sys") / "system.json"
+    generate(3, 2, seed=0).save(path)
+    return str(path)
+
+
+def _records(run):
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.parametrize("scenario,mapping", CASES)
+def test_train_evaluate_export(system, tmp_path, scenario, mapping):
+    run = tmp_path / "run"
+    tr.main(["--scenario", str(scenario), "--sensors", "3", "--channels", "2",
+             "--mapping", mapping, "--system", system, "--out", str(run), *TINY])
+    for name in ("config.json", "system.json", "metrics.jsonl", "checkpoint.pt"):
+        assert (run / name).exists(), name
+    recs = _records(run)
+    assert [r["update"] for r in recs] == [1, 2]
+    for key in ("avg_sum_mse", "approx_kl", "clipfrac", "explained_variance", "eval_det_mse"):
+        assert key in recs[-1]
+    assert recs[-1]["slots"] == 2 * 2 * 16
+
+    report = ev.main(["--checkpoint", str(run / "checkpoint.pt"), "--slots", "30",
+                      "--num-envs", "1", "--out", str(tmp_path / "eval.json")])
+    assert set(report["results"]) == {"ppo", "round_robin", "greedy", "persistent"}
+    assert "floor" in report["lower_bounds"]
+    assert json.loads((tmp_path / "eval.json").read_text())["slots"] == 30
+
+    folder = export(run / "checkpoint.pt", tmp_path / "models", slots=30, num_envs=1)
+    expected_id = f"s{scenario}{'naive' if mapping == 'naive' else ''}-n3-m2"
+    assert folder.name == expected_id
+    assert sorted(p.name for p in folder.iterdir()) == ["actor.onnx", "card.json"]
+    card = json.loads((folder / "card.json").read_text())
+    assert card["id"] == expected_id and card["scenario"] == scenario
+    assert card["mapping"] == mapping and card["policy"] == "ppo"
+    assert (card["n_sensors"], card["n_channels"]) == (3, 2)
+    assert card["system"] == json.loads(open(system).read())
+    assert set(card["evaluation"]["results"]) == {"ppo", "round_robin", "greedy", "persistent"}
+    for r in card["evaluation"]["results"].values():
+        assert set(r) == {"mean", "ci95"}
+    assert card["evaluation"]["slots"] == 30 and "verdict" in card["evaluation"]
+    assert "lower_bounds" in card["evaluation"] and "training" in card and "version" in card
+
+
+def test_dqn_train_and_evaluate(system, tmp_path):
+    run, ppo_run = tmp_path / "dqn", tmp_path / "ppo"
+    tr.main(["--scenario", "1", "--algo", "dqn", "--sensors", "3", "--channels", "2",
+             "--system", system, "--out", str(run), "--episodes", "4", "--num-envs", "2",
+             "--set", "episode_length=16", "--set", "learning_starts=8", "--set", "minibatch_size=16",
+             "--no-progress"])
+    recs = _records(run)
+    assert len(recs) == 2 and recs[-1]["loss"] is not None
+    assert recs[-1]["epsilon"] == pytest.approx(0.999 ** 32)
+    tr.main(["--scenario", "1", "--sensors", "3", "--channels", "2", "--system", system,
+             "--out", str(ppo_run), *TINY])
+    report = ev.main(["--checkpoint", str(ppo_run / "checkpoint.pt"),
+                      "--dqn", str(run / "checkpoint.pt"), "--slots", "20", "--num-envs", "1"])
+    assert {"ppo", "dqn", "greedy"} <= set(report["results"])
+    assert "rate_relaxation" in report["lower_bounds"]
+
+
+def test_dqn_action_table_at_paper_scale():
+    from training.dqn import DQNConfig, action_table
+    table = action_table(6, 3)
+    assert table.shape == (120, 6) and DQNConfig(n_sensors=6, n_channels=3).finalize().n_actions == 120
+    assert len({tuple(r) for r in table}) == 120
+    for row in table:  # exactly M sensors, distinct channels 0..M-1
+        assert sorted(row[row >= 0].tolist()) == [0, 1, 2]
+
+
+def test_cli_rejects_dqn_outside_scenario_1(system, tmp_path):
+    with pytest.raises(SystemExit):
+        tr.main(["--scenario", "3", "--algo", "dqn", "--sensors", "3", "--channels", "2",
+                 "--system", system, "--out", str(tmp_path / "x"), "--no-progress"])
+
+
+def test_paper_sizes():
+    from training.common import hidden_sizes, model_id, paper_episodes
+    # K = sqrt(2) log2(6) = 3.655 at (10, 5)
+    assert hidden_sizes(10, 5) == [256, 183, 110]
+    assert paper_episodes(10, 5) == 3536 and paper_episodes(6, 3) == 2122
+    assert model_id(3, 10, 5) == "s3-n10-m5" and model_id(2, 10, 5, "naive") == "s2naive-n10-m5"
+    np.testing.assert_equal(hidden_sizes(20, 10), [343, 245, 147])
+
+
+def test_baseline_cache_is_reused(tmp_path):
+    spec = generate(3, 2, seed=0)
+    cache = tmp_path / "cache.json"
+    a = ev.evaluate_all(spec, 2, {}, slots=20, num_envs=1, cache=cache)
+    b = ev.evaluate_all(spec, 2, {}, slots=20, num_envs=1, cache=cache)
+    assert all(b["results"][k].get("cached") for k in ("greedy", "round_robin", "persistent"))
+    for k in a["results"]:
+        assert a["results"][k]["mean"] == b["results"][k]["mean"]
+    c = ev.evaluate_all(spec, 2, {}, slots=20, num_envs=1, seed=1, cache=cache)
+    assert not c["results"]["greedy"].get("cached")  # another seed is another key
+
+
+def test_plot_writes_png_from_jsonl_logs(tmp_path):
+    from training import plot
+    for s in (1, 3):
+        run = tmp_path / f"s{s}"
+        run.mkdir()
+        (run / "config.json").write_text(json.dumps(
+            {"algo": "ppo", "scenario": s, "mapping": "proposed", "n_sensors": 3, "n_channels": 2}))
+        rows = [{"update": u, "episodes": 8 * u, "avg_sum_mse": 100.0 / u + s,
+                 **({"eval_det_mse": 1e40 if u == 2 else 50.0 / u} if u % 2 == 0 else {})}
+                for u in range(1, 30)]
+        (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    out = plot.main([str(tmp_path / "s1"), str(tmp_path / "s3"), "-o", str(tmp_path / "c.png"),
+                     "--baseline", "greedy=40"])
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_export_cli_trains_when_no_checkpoint_is_given(system, tmp_path):
+    from training import export as ex
+    folder = ex.main(["--scenario", "3", "--sensors", "3", "--channels", "2", "--system", system,
+                      "--episodes", "2", "--set", "episode_length=16", "--set", "num_envs=2",
+                      "--set", "eval_every=0", "--run-dir", str(tmp_path / "run"),
+                      "--models", str(tmp_path / "models"), "--slots", "20",
+                      "--baseline-cache", "", "--no-progress"])
+    assert (tmp_path / "run" / "checkpoint.pt").exists()
+    assert folder == tmp_path / "models" / "s3-n3-m2"
+    card = json.loads((folder / "card.json").read_text())
+    assert card["training"]["selected"]["which"] == "last"  # eval_every=0: no model selection
+    assert card["evaluation"]["slots"] == 20

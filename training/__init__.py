@@ -1,0 +1,1 @@
+"""Learning: PPO (the paper's method), the DQN benchmark, evaluation, ONNX export, plots."""

@@ -1,0 +1,227 @@
+"""Shared machinery of the learners: observation normalisation, MLPs, checkpoints, logs, systems.
+
+Everything an algorithm needs that is not the algorithm itself lives here (the SB3 habit), so
+:mod:`training.ppo` and :mod:`training.dqn` stay thin and read top to bottom.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from core.mapping import to_allocation
+from core.spec import SystemSpec, generate
+
+#: Bumped when the checkpoint or card layout changes.
+FORMAT_VERSION = 1
+
+
+# ------------------------------------------------------------------------------ sizes
+
+
+def k_factor(n_sensors: int, n_channels: int) -> float:
+    """K = sqrt(N / M) log2(M + 1), the paper's width factor (Section V-A)."""
+    return math.sqrt(n_sensors / n_channels) * math.log2(n_channels + 1)
+
+
+def hidden_sizes(n_sensors: int, n_channels: int, multipliers=(70, 50, 30)) -> list[int]:
+    """Hidden layer widths ceil(70 K), ceil(50 K), ceil(30 K)."""
+    k = k_factor(n_sensors, n_channels)
+    return [math.ceil(m * k) for m in multipliers]
+
+
+def paper_episodes(n_sensors: int, n_channels: int) -> int:
+    """Table II: E = ceil(250 N/M sqrt(N M)) episodes."""
+    return math.ceil(250 * n_sensors / n_channels * math.sqrt(n_sensors * n_channels))
+
+
+def model_id(scenario: int, n_sensors: int, n_channels: int, mapping: str = "proposed") -> str:
+    """``s3-n10-m5``; the naive Scenario-2 benchmark is ``s2naive-n10-m5``."""
+    tag = f"s{scenario}" + ("naive" if mapping == "naive" else "")
+    return f"{tag}-n{n_sensors}-m{n_channels}"
+
+
+# ---------------------------------------------------------------------- normalisation
+
+
+OBS_NORMS = ("none", "log")
+
+
+class ObsNorm(nn.Module):
+    """Raw (AoI, CSI) -> network input features; part of every network (and of the ONNX graph).
+
+    Parameters
+    ----------
+    n_sensors, n_channels : int
+    mode : "none" or "log"
+        ``"none"`` feeds the raw state as the paper does: ``[tau, g]`` (gains ~1e-8..1e-1).
+        ``"log"`` feeds ``tau / aoi_scale`` (clipped at ``aoi_clip / aoi_scale``) and the
+        standardised ``log10 g``, centred and scaled by the spec's gain levels so that the
+        levels span roughly [-1.5, 1.5].
+    gain_levels : (H,) power gains of the spec (sets the log centre and scale).
+    aoi_scale, aoi_clip : float
+
+    ``forward(aoi (B, N), csi (B, N, M)) -> (B, N + N M)`` float32, sensor-major like the env.
+    """
+
+    def __init__(self, n_sensors: int, n_channels: int, mode: str = "log", gain_levels=None,
+                 aoi_scale: float = 10.0, aoi_clip: float = 100.0):
+        super().__init__()
+        if mode not in OBS_NORMS:
+            raise ValueError(f"obs_norm: must be one of {OBS_NORMS}, got {mode!r}")
+        self.n_sensors, self.n_channels, self.mode = n_sensors, n_channels, mode
+        logs = np.log10(np.asarray(gain_levels if gain_levels is not None else [1e-8, 1e-1]))
+        centre = float((logs.max() + logs.min()) / 2)
+        half = float(max((logs.max() - logs.min()) / 2, 1.0)) / 1.5
+        self.register_buffer("log_centre", torch.tensor(centre, dtype=torch.float32))
+        self.register_buffer("log_scale", torch.tensor(half, dtype=torch.float32))
+        self.aoi_scale, self.aoi_clip = float(aoi_scale), float(aoi_clip)
+
+    @property
+    def in_dim(self) -> int:
+        return self.n_sensors * (self.n_channels + 1)
+
+    def forward(self, aoi: torch.Tensor, csi: torch.Tensor) -> torch.Tensor:
+        flat = csi.reshape(csi.shape[0], self.n_sensors * self.n_channels)
+        if self.mode == "none":
+            return torch.cat([aoi, flat], dim=-1)
+        a = torch.clamp(aoi, max=self.aoi_clip) / self.aoi_scale
+        g = (torch.log10(torch.clamp(flat, min=1e-30)) - self.log_centre) / self.log_scale
+        return torch.cat([a, g], dim=-1)
+
+
+def split_obs(obs: torch.Tensor, n_sensors: int, n_channels: int):
+    """Env observation (B, N + N M) -> aoi (B, N), csi (B, N, M) tensors (see core.env)."""
+    return obs[:, :n_sensors], obs[:, n_sensors:].reshape(-1, n_sensors, n_channels)
+
+
+def mlp(in_dim: int, hidden: list[int], out_dim: int, out_gain: float = 1.0) -> nn.Sequential:
+    """Fully connected ReLU network; orthogonal init (CleanRL), ``out_gain`` on the last layer."""
+    layers, d = [], in_dim
+    for h in hidden:
+        layers += [_init(nn.Linear(d, h), math.sqrt(2)), nn.ReLU()]
+        d = h
+    layers.append(_init(nn.Linear(d, out_dim), out_gain))
+    return nn.Sequential(*layers)
+
+
+def _init(layer: nn.Linear, gain: float) -> nn.Linear:
+    nn.init.orthogonal_(layer.weight, gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temp file in the same folder and os.replace."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def atomic_write_json(path: str | os.PathLike, obj) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
+
+
+def save_checkpoint(path: str | os.PathLike, state: dict) -> None:
+    """torch.save ``state`` atomically (a killed run never leaves a torn checkpoint)."""
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=False)
+
+
+class MetricsLog:
+    """Append-only JSONL, one record per update; ``truncate(offset)`` rolls back on resume."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+
+    def offset(self) -> int:
+        return self.path.stat().st_size if self.path.exists() else 0
+
+    def truncate(self, offset: int) -> None:
+        if self.path.exists():
+            with open(self.path, "r+b") as f:
+                f.truncate(offset)
+
+    def write(self, record: dict) -> None:
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+
+
+def read_jsonl(path: str | os.PathLike) -> list[dict]:
+    with open(path, encoding="utf-8") as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+# ---------------------------------------------------------------------------- systems
+
+
+def load_or_generate(system: str | None, n_sensors: int, n_channels: int,
+                     system_seed: int = 0) -> SystemSpec:
+    """The spec in ``system`` (a JSON path) or ``core.spec.generate(N, M, system_seed)``."""
+    if system:
+        spec = SystemSpec.load(system)
+        if (spec.n_sensors, spec.n_channels) != (n_sensors, n_channels):
+            raise ValueError(f"--system: {system} has N={spec.n_sensors}, M={spec.n_channels}, "
+                             f"but --sensors {n_sensors} --channels {n_channels} were given")
+        return spec
+    return generate(n_sensors, n_channels, seed=system_seed)
+
+
+def rollout_seed(seed: int, update: int, num_envs: int) -> int:
+    """Env seed of rollout ``update``: env rows get ``seed_row = this + i`` (core.env), so
+    disjoint blocks of ``num_envs`` per update keep every episode's streams distinct, and a
+    resumed run re-creates exactly the same episodes without pickling the simulator."""
+    return int(seed) * 1_000_003 + 7919 + update * num_envs
+
+
+def set_torch_threads(n: int = 1) -> None:
+    """One intra-op thread: the machine is shared and small MLPs gain nothing from more."""
+    torch.set_num_threads(n)
+    try:
+        torch.set_num_interop_threads(n)
+    except RuntimeError:  # already set in this process
+        pass
+
+
+def actor_policy(mean_fn, spec: SystemSpec, scenario: int, mapping: str = "proposed"):
+    """A ``core.policies``-style callable ``policy(aoi, csi, slot) -> Allocation`` from a
+    function ``mean_fn(aoi float32 (B,N), csi float32 (B,N,M)) -> (B, D)`` virtual actions."""
+    n, m, p_max = spec.n_sensors, spec.n_channels, spec.radio.p_max_w
+
+    def policy(aoi, csi, slot=0):
+        aoi = np.asarray(aoi, dtype=np.float32).reshape(-1, n)
+        csi = np.asarray(csi, dtype=np.float32).reshape(-1, n, m)
+        return to_allocation(scenario, mean_fn(aoi, csi), n, m, p_max, mapping)
+
+    return policy

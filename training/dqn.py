@@ -1,0 +1,295 @@
+"""DQN over the enumerated Scenario-1 actions: the paper's benchmark (Table II, DQN column).
+
+Scenario 1 (OMA) assigns M distinct sensors to the M channels: N!/(N-M)! joint actions
+(120 at (6,3), 30,240 at (10,5)), each one output of the Q network. This is what the paper
+compares its PPO with, and like the paper it is meant for small systems such as (6,3).
+
+Settings of Table II: epsilon from 1, multiplied by 0.999 every env step down to 0.01;
+minibatch 128; replay buffer 1000 N M transitions; target network copied every 24 gradient
+steps; discount 0.95. Not in the paper (explicit fields): learning rate (the PPO critic's
+1e-3), the network (the PPO critic's widths), the reward / observation scaling (as PPO).
+Every episode ends in a truncation, where the target bootstraps from the pre-reset state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from core.env import RemoteEstimationVectorEnv
+from core.mapping import Allocation
+from core.plant import CostTable
+from core.spec import SystemSpec
+from training.common import (FORMAT_VERSION, MetricsLog, ObsNorm, atomic_write_json,
+                             hidden_sizes, load_checkpoint, mlp, paper_episodes, rollout_seed,
+                             save_checkpoint, set_torch_threads, split_obs)
+from training.ppo import transform_reward
+
+MAX_ACTIONS = 200_000
+
+
+@dataclass
+class DQNConfig:
+    """Hyperparameters; defaults are Table II's DQN column unless a docstring says otherwise."""
+
+    scenario: int = 1
+    """Always 1: the enumerated OMA assignment."""
+    n_sensors: int = 6
+    """N."""
+    n_channels: int = 3
+    """M."""
+    seed: int = 0
+    """Seeds the network init, exploration, replay sampling and the env streams."""
+    episodes: int = 0
+    """E episodes of T slots; 0 = ceil(250 N/M sqrt(N M)) as for PPO."""
+    episode_length: int = 128
+    """T."""
+    num_envs: int = 4
+    """Parallel envs (deviation, for wall time); one gradient step per vector step."""
+    gamma: float = 0.95
+    """Discount factor."""
+    eps_start: float = 1.0
+    """Initial exploration epsilon."""
+    eps_decay: float = 0.999
+    """Epsilon is multiplied by this every vector step."""
+    eps_min: float = 0.01
+    """Minimum epsilon."""
+    minibatch_size: int = 128
+    """Minibatch size B."""
+    buffer_per_nm: int = 1000
+    """Replay buffer length is this times N M."""
+    target_every: int = 24
+    """Gradient steps between target network copies."""
+    lr: float = 1e-3
+    """Adam learning rate (not in the paper; the PPO critic's)."""
+    max_grad_norm: float = 1.0
+    """Gradient-norm threshold."""
+    learning_starts: int = 512
+    """Transitions in the buffer before learning starts."""
+    hidden_multipliers: tuple[int, int, int] = (70, 50, 30)
+    """Hidden widths ceil(c K)."""
+    obs_norm: str = "log"
+    """As PPOConfig.obs_norm."""
+    aoi_scale: float = 10.0
+    """As PPOConfig.aoi_scale."""
+    reward_scale: str = "floor"
+    """As PPOConfig.reward_scale."""
+    checkpoint_every: int = 25
+    """Updates (episodes per env) between checkpoints."""
+    torch_threads: int = 1
+    """torch intra-op threads."""
+
+    n_actions: int = field(default=0, metadata={"derived": True})
+    """N!/(N-M)!."""
+    hidden: tuple[int, ...] = field(default=(), metadata={"derived": True})
+    """Hidden widths."""
+    num_updates: int = field(default=0, metadata={"derived": True})
+    """ceil(episodes / num_envs)."""
+    buffer_size: int = field(default=0, metadata={"derived": True})
+    """buffer_per_nm N M."""
+
+    def finalize(self) -> "DQNConfig":
+        if self.scenario != 1:
+            raise ValueError("scenario: the DQN benchmark is for scenario 1 only")
+        n, m = self.n_sensors, self.n_channels
+        k = min(n, m)
+        self.n_actions = math.perm(n, k)
+        if self.n_actions > MAX_ACTIONS:
+            raise ValueError(f"N!/(N-M)! = {self.n_actions} actions: too many for the DQN "
+                             f"benchmark (limit {MAX_ACTIONS})")
+        if self.episodes <= 0:
+            self.episodes = paper_episodes(n, m)
+        self.hidden_multipliers = tuple(self.hidden_multipliers)
+        self.hidden = tuple(hidden_sizes(n, m, self.hidden_multipliers))
+        self.num_updates = math.ceil(self.episodes / self.num_envs)
+        self.buffer_size = self.buffer_per_nm * n * m
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DQNConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names}).finalize()
+
+
+def action_table(n_sensors: int, n_channels: int) -> np.ndarray:
+    """(N!/(N-M)!, N) int64: channel of every sensor (-1 = none) for each joint action;
+    action i sends sensor ``perm[m]`` on channel m (itertools.permutations order)."""
+    k = min(n_sensors, n_channels)
+    perms = np.array(list(itertools.permutations(range(n_sensors), k)), dtype=np.int64)
+    table = np.full((len(perms), n_sensors), -1, dtype=np.int64)
+    np.put_along_axis(table, perms, np.broadcast_to(np.arange(k), perms.shape), axis=1)
+    return table
+
+
+class QNetwork(nn.Module):
+    """(AoI, CSI) -> Q values of every joint assignment, (B, N!/(N-M)!)."""
+
+    def __init__(self, cfg: DQNConfig, gain_levels):
+        super().__init__()
+        self.norm = ObsNorm(cfg.n_sensors, cfg.n_channels, cfg.obs_norm, gain_levels,
+                            cfg.aoi_scale)
+        self.net = mlp(self.norm.in_dim, list(cfg.hidden), cfg.n_actions)
+
+    def forward(self, aoi, csi):
+        return self.net(self.norm(aoi, csi))
+
+
+def train(cfg: DQNConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
+          stop_after: int | None = None, progress: bool = True) -> dict:
+    """Train the DQN benchmark; same run-folder layout and resume contract as PPO."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+    log = MetricsLog(out / "metrics.jsonl")
+    ckpt = None
+    if resume and ckpt_path.exists():
+        ckpt = load_checkpoint(ckpt_path)
+        cfg = DQNConfig.from_dict(ckpt["config"])
+        spec = SystemSpec.from_json(ckpt["system"])
+    else:
+        cfg.finalize()
+        log.truncate(0)
+        atomic_write_json(out / "config.json", {"algo": "dqn", **cfg.to_dict()})
+        spec.save(out / "system.json")
+    set_torch_threads(cfg.torch_threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    n, m, E, T = cfg.n_sensors, cfg.n_channels, cfg.num_envs, cfg.episode_length
+    gains = spec.gain_levels_array
+    q, target = QNetwork(cfg, gains), QNetwork(cfg, gains)
+    target.load_state_dict(q.state_dict())
+    opt = torch.optim.Adam(q.parameters(), lr=cfg.lr)
+    table = action_table(n, m)
+    p_max = spec.radio.p_max_w
+    obs_dim = n + n * m
+    buf_obs = np.zeros((cfg.buffer_size, obs_dim), np.float32)
+    buf_next = np.zeros((cfg.buffer_size, obs_dim), np.float32)
+    buf_act = np.zeros(cfg.buffer_size, np.int64)
+    buf_rew = np.zeros(cfg.buffer_size, np.float32)
+    state = {"pos": 0, "full": False, "eps": cfg.eps_start, "grad_steps": 0}
+    start = 0
+    if ckpt is not None:
+        q.load_state_dict(ckpt["q"])
+        target.load_state_dict(ckpt["target"])
+        opt.load_state_dict(ckpt["opt"])
+        rng.bit_generator.state = ckpt["rng"]
+        torch.set_rng_state(ckpt["torch_rng"])
+        for name, arr in (("obs", buf_obs), ("next", buf_next), ("act", buf_act), ("rew", buf_rew)):
+            arr[:] = ckpt["buffer"][name]
+        state.update(ckpt["state"])
+        start = ckpt["update"]
+        log.truncate(ckpt["log_offset"])
+
+    floor = CostTable(spec.plant_matrices()).floor()
+    envs = RemoteEstimationVectorEnv(spec, 1, num_envs=E, episode_length=T)
+
+    def checkpoint(next_update: int, done: bool) -> None:
+        save_checkpoint(ckpt_path, {
+            "format": FORMAT_VERSION, "algo": "dqn", "config": cfg.to_dict(),
+            "system": spec.to_json(), "update": next_update, "done": done,
+            "q": q.state_dict(), "target": target.state_dict(), "opt": opt.state_dict(),
+            "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+            "buffer": {"obs": buf_obs, "next": buf_next, "act": buf_act, "rew": buf_rew},
+            "state": dict(state), "log_offset": log.offset()})
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=cfg.num_updates, initial=start, unit="upd", dynamic_ncols=True,
+                   desc=f"dqn s1 ({n},{m})")
+    record: dict = {}
+    t0 = time.perf_counter()
+    for update in range(start, cfg.num_updates):
+        tu = time.perf_counter()
+        obs, _ = envs.reset(seed=rollout_seed(cfg.seed, update, E))
+        costs, losses = [], []
+        for _ in range(T):
+            with torch.no_grad():
+                greedy = q(*split_obs(torch.from_numpy(obs), n, m)).argmax(-1).numpy()
+            explore = rng.random(E) < state["eps"]
+            action = np.where(explore, rng.integers(0, cfg.n_actions, E), greedy)
+            channel = table[action]
+            alloc = Allocation(channel, np.where(channel >= 0, p_max, 0.0))
+            nxt, _, _, trunc, info = envs.step_allocation(alloc)
+            boot = nxt.copy()
+            if trunc.any():
+                boot[info["_final_obs"]] = info["final_obs"][info["_final_obs"]]
+            reward = transform_reward(info["cost"], cfg.reward_scale, floor)
+            idx = (state["pos"] + np.arange(E)) % cfg.buffer_size
+            buf_obs[idx], buf_next[idx], buf_act[idx], buf_rew[idx] = obs, boot, action, reward
+            state["full"] = state["full"] or state["pos"] + E >= cfg.buffer_size
+            state["pos"] = int((state["pos"] + E) % cfg.buffer_size)
+            obs = nxt
+            costs.append(info["cost"].mean())
+            state["eps"] = max(cfg.eps_min, state["eps"] * cfg.eps_decay)
+            size = cfg.buffer_size if state["full"] else state["pos"]
+            if size >= max(cfg.learning_starts, cfg.minibatch_size):
+                b = rng.integers(0, size, cfg.minibatch_size)
+                o, o2 = torch.from_numpy(buf_obs[b]), torch.from_numpy(buf_next[b])
+                with torch.no_grad():  # no termination: always bootstrap
+                    y = torch.from_numpy(buf_rew[b]) + cfg.gamma * target(
+                        *split_obs(o2, n, m)).max(-1).values
+                qa = q(*split_obs(o, n, m)).gather(1, torch.from_numpy(buf_act[b])[:, None])[:, 0]
+                loss = nn.functional.smooth_l1_loss(qa, y)
+                opt.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(q.parameters(), cfg.max_grad_norm)
+                opt.step()
+                losses.append(loss.item())
+                state["grad_steps"] += 1
+                if state["grad_steps"] % cfg.target_every == 0:
+                    target.load_state_dict(q.state_dict())
+        done_updates = update + 1
+        record = {"update": done_updates, "episodes": min(done_updates * E, cfg.episodes),
+                  "slots": done_updates * E * T, "avg_sum_mse": float(np.mean(costs)),
+                  "loss": float(np.mean(losses)) if losses else None,
+                  "epsilon": state["eps"], "update_s": time.perf_counter() - tu}
+        log.write(record)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(avg_sum_mse=f"{record['avg_sum_mse']:.2f}", eps=f"{state['eps']:.3f}")
+        last = done_updates == cfg.num_updates
+        stopping = stop_after is not None and done_updates >= stop_after
+        if last or stopping or done_updates % cfg.checkpoint_every == 0:
+            checkpoint(done_updates, last)
+        if stopping and not last:
+            break
+    if bar is not None:
+        bar.close()
+    return {"update": record.get("update", start), "last": record,
+            "wall_s": time.perf_counter() - t0, "out": str(out)}
+
+
+def load_dqn_policy(checkpoint_path):
+    """(policy(aoi, csi, slot) -> Allocation, spec) acting greedily on the trained Q network."""
+    ckpt = load_checkpoint(checkpoint_path)
+    if ckpt.get("algo") != "dqn":
+        raise ValueError(f"{checkpoint_path}: not a DQN checkpoint")
+    cfg = DQNConfig.from_dict(ckpt["config"])
+    spec = SystemSpec.from_json(ckpt["system"])
+    q = QNetwork(cfg, spec.gain_levels_array)
+    q.load_state_dict(ckpt["q"])
+    q.eval()
+    table = action_table(cfg.n_sensors, cfg.n_channels)
+    p_max = spec.radio.p_max_w
+
+    def policy(aoi, csi, slot=0):
+        aoi_t = torch.as_tensor(np.asarray(aoi), dtype=torch.float32)
+        csi_t = torch.as_tensor(np.asarray(csi), dtype=torch.float32)
+        with torch.no_grad():
+            channel = table[q(aoi_t, csi_t).argmax(-1).numpy()]
+        return Allocation(channel, np.where(channel >= 0, p_max, 0.0))
+
+    return policy, spec
+

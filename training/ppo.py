@@ -1,0 +1,453 @@
+"""PPO for radio-resource allocation (the paper's Algorithm 1, Table II), CleanRL single-file style.
+
+The actor maps the state (AoI, CSI) to a Gaussian over the scenario's *virtual* action
+(DESIGN, "Action mapping"): a tanh mean and a softplus standard deviation per virtual dim. The
+env (``core.env.RemoteEstimationVectorEnv``) clamps and maps it to a real allocation. The
+critic is a separate MLP with one output. Both have ReLU hidden layers of
+ceil(70K), ceil(50K), ceil(30K), K = sqrt(N/M) log2(M+1).
+
+One rollout = one episode of ``episode_length`` (T = 128) slots in each of ``num_envs`` envs;
+every episode ends in a truncation (never a termination), where GAE bootstraps from V of the
+pre-reset observation ``info["final_obs"]``. The paper's E episodes therefore take
+ceil(E / num_envs) updates, and the number of gradient steps per sample is the paper's
+(``update_epochs`` passes over minibatches of 128).
+
+Deviations from the paper are fields of :class:`PPOConfig` with the paper's setting named in
+the docstring; ``training/README.md`` says which were measured and why they are on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.distributions import Normal
+
+from core.env import RemoteEstimationVectorEnv
+from core.mapping import virtual_dim
+from core.plant import CostTable
+from core.spec import SystemSpec
+from training.common import (FORMAT_VERSION, MetricsLog, ObsNorm, atomic_write_json,
+                             hidden_sizes, load_checkpoint, mlp, paper_episodes, rollout_seed,
+                             save_checkpoint, set_torch_threads, split_obs)
+
+REWARD_SCALES = ("none", "floor", "log")
+EVAL_SEED = 987_654  # periodic deterministic evaluation (model selection), fixed: CRN
+VALUE_TARGETS = ("gae", "td0")
+
+
+@dataclass
+class PPOConfig:
+    """Hyperparameters; defaults are Table II unless a docstring says "deviation"."""
+
+    scenario: int = 3
+    """Multiple-access scheme: 1 (OMA), 2 (NOMA + SIC per channel), 3 (NOMA + IRC + SIC)."""
+    n_sensors: int = 10
+    """N, the number of sensors (plants)."""
+    n_channels: int = 5
+    """M, the number of frequency channels."""
+    mapping: str = "proposed"
+    """Scenario-2 virtual action mapping: "proposed" (binary code) or "naive" (benchmark)."""
+    seed: int = 0
+    """Seeds torch (init, action noise, minibatches) and every rollout's env streams."""
+    episodes: int = 0
+    """E, training episodes of T slots; 0 = Table II's ceil(250 N/M sqrt(N M))."""
+    episode_length: int = 128
+    """T, slots per episode (= rollout length per env)."""
+    num_envs: int = 8
+    """Deviation (paper: 1): parallel envs per rollout; E/num_envs updates, same gradient
+    steps per sample. Only wall time changes (fewer, batched forward passes)."""
+    gamma: float = 0.95
+    """Discount factor beta."""
+    gae_lambda: float = 0.95
+    """GAE smoothing factor alpha."""
+    clip_coef: float = 0.2
+    """Clip factor omega."""
+    ent_coef: float = 0.01
+    """Entropy loss weight w."""
+    actor_lr: float = 1e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 1e-3
+    """Adam learning rate of the critic."""
+    max_grad_norm: float = 1.0
+    """Gradient-norm threshold (each network's gradient clipped to this global norm)."""
+    update_epochs: int = 3
+    """Epochs (passes over the rollout) per update."""
+    minibatch_size: int = 128
+    """Minibatch size B."""
+    hidden_multipliers: tuple[int, int, int] = (70, 50, 30)
+    """Hidden widths are ceil(c K) for these c."""
+    obs_norm: str = "log"
+    """Deviation (paper: "none", raw state): "log" feeds tau/aoi_scale and standardised
+    log10 gains; it is a layer of the actor, so it is inside the exported ONNX graph."""
+    aoi_scale: float = 10.0
+    """AoI divisor of the "log" observation normalisation."""
+    reward_scale: str = "floor"
+    """Deviation (paper: "none", r = -sum MSE): "floor" divides the cost by the floor
+    sum_n J_n(1) (same optimum, O(1) values); "log" uses -log(cost / floor) (changes the
+    objective; kept as an option for the measurements in the README)."""
+    entropy_per_dim: bool = True
+    """Deviation (paper: not stated): the entropy bonus is the mean over the D virtual dims,
+    not their sum. Measured at (10,5), Scenario 1: with the sum and w = 0.01 the policy std
+    rose from 0.5 to 0.9 in 100 updates with no MSE gain; the mean keeps w's effect
+    independent of D (D = 10 ... 60 here)."""
+    norm_adv: bool = True
+    """Deviation (paper: not stated): standardise advantages per minibatch (CleanRL)."""
+    value_target: str = "gae"
+    """Critic target: "gae" (lambda-return, CleanRL; deviation) or "td0" (the paper's
+    R(t) = r(t) + beta V(s(t+1)))."""
+    init_std: float = 0.15
+    """Initial policy std (softplus bias at init; the paper does not say). Measured at (10,5)
+    after 100 updates: with 0.5 the *deterministic* (mean) policy diverged (avg sum MSE 2e21
+    in Scenario 1, 4e77 in Scenario 2: the mean ignored some sensors and only the noise ever
+    scheduled them); with 0.15 it was 141 and 75."""
+    eval_every: int = 25
+    """Deviation (model selection, SB3 EvalCallback habit): every this many updates the
+    deterministic policy is evaluated for eval_slots slots on fixed seeds (CRN); the best
+    actor is kept in the checkpoint and is what export ships. 0 = off (ship the last)."""
+    eval_slots: int = 500
+    """Slots per env of the periodic deterministic evaluation."""
+    eval_envs: int = 4
+    """Envs of the periodic deterministic evaluation."""
+    checkpoint_every: int = 25
+    """Updates between atomic checkpoints (and always at the end)."""
+    torch_threads: int = 1
+    """torch intra-op threads (the machine is shared; small MLPs)."""
+
+    # derived (filled by finalize) ------------------------------------------------------
+    action_dim: int = field(default=0, metadata={"derived": True})
+    """D, the virtual action size (core.mapping.virtual_dim)."""
+    hidden: tuple[int, ...] = field(default=(), metadata={"derived": True})
+    """Hidden layer widths."""
+    num_updates: int = field(default=0, metadata={"derived": True})
+    """ceil(episodes / num_envs)."""
+
+    def finalize(self) -> "PPOConfig":
+        """Validate and fill the derived fields, in one place."""
+        if self.reward_scale not in REWARD_SCALES:
+            raise ValueError(f"reward_scale: must be one of {REWARD_SCALES}")
+        if self.value_target not in VALUE_TARGETS:
+            raise ValueError(f"value_target: must be one of {VALUE_TARGETS}")
+        if self.episodes <= 0:
+            self.episodes = paper_episodes(self.n_sensors, self.n_channels)
+        self.hidden_multipliers = tuple(self.hidden_multipliers)
+        self.action_dim = virtual_dim(self.scenario, self.n_sensors, self.n_channels, self.mapping)
+        self.hidden = tuple(hidden_sizes(self.n_sensors, self.n_channels, self.hidden_multipliers))
+        self.num_updates = math.ceil(self.episodes / self.num_envs)
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PPOConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names}).finalize()
+
+
+# ---------------------------------------------------------------------------- networks
+
+
+class Actor(nn.Module):
+    """(AoI, CSI) -> mean (tanh) and std (softplus) of the virtual action, (B, D) each."""
+
+    def __init__(self, cfg: PPOConfig, gain_levels):
+        super().__init__()
+        self.norm = ObsNorm(cfg.n_sensors, cfg.n_channels, cfg.obs_norm, gain_levels,
+                            cfg.aoi_scale)
+        *body, _ = mlp(self.norm.in_dim, list(cfg.hidden), 1)  # hidden layers + ReLUs
+        self.body = nn.Sequential(*body)
+        self.mean_head = nn.Linear(cfg.hidden[-1], cfg.action_dim)
+        self.std_head = nn.Linear(cfg.hidden[-1], cfg.action_dim)
+        for head in (self.mean_head, self.std_head):
+            nn.init.orthogonal_(head.weight, 0.01)
+        nn.init.zeros_(self.mean_head.bias)
+        nn.init.constant_(self.std_head.bias, math.log(math.expm1(cfg.init_std)))
+
+    def forward(self, aoi: torch.Tensor, csi: torch.Tensor):
+        h = self.body(self.norm(aoi, csi))
+        return torch.tanh(self.mean_head(h)), nn.functional.softplus(self.std_head(h)) + 1e-5
+
+    def mean(self, aoi: torch.Tensor, csi: torch.Tensor) -> torch.Tensor:
+        """The deterministic deployment action (maximum likelihood: the mean)."""
+        return torch.tanh(self.mean_head(self.body(self.norm(aoi, csi))))
+
+
+class Critic(nn.Module):
+    """(AoI, CSI) -> V(s), shape (B,)."""
+
+    def __init__(self, cfg: PPOConfig, gain_levels):
+        super().__init__()
+        self.norm = ObsNorm(cfg.n_sensors, cfg.n_channels, cfg.obs_norm, gain_levels,
+                            cfg.aoi_scale)
+        self.net = mlp(self.norm.in_dim, list(cfg.hidden), 1, out_gain=1.0)
+
+    def forward(self, aoi: torch.Tensor, csi: torch.Tensor) -> torch.Tensor:
+        return self.net(self.norm(aoi, csi)).squeeze(-1)
+
+
+# ------------------------------------------------------------------------------- GAE
+
+
+def gae(rewards, values, next_values, cuts, gamma: float, lam: float) -> torch.Tensor:
+    """Generalised advantage estimates, (T, E), for a task that never terminates.
+
+    ``values[t] = V(s_t)``; ``next_values[t] = V(s_{t+1})`` of the *same* episode, i.e. of the
+    pre-reset observation where the episode was cut after step t (``cuts[t]`` True). At a cut
+    the TD error still bootstraps from V(s_T) (a time limit is not an end of the task); only
+    the advantage recursion stops, since step t+1 belongs to the next episode.
+    """
+    adv = torch.zeros_like(rewards)
+    last = torch.zeros_like(rewards[0])
+    for t in reversed(range(rewards.shape[0])):
+        delta = rewards[t] + gamma * next_values[t] - values[t]
+        last = delta + gamma * lam * (1.0 - cuts[t].float()) * last
+        adv[t] = last
+    return adv
+
+
+def transform_reward(cost: np.ndarray, mode: str, floor: float) -> np.ndarray:
+    """Training reward from the (positive) sum cost: see PPOConfig.reward_scale."""
+    if mode == "none":
+        return -cost
+    if mode == "floor":
+        return -cost / floor
+    return -np.log(np.maximum(cost / floor, 1.0))
+
+
+# ------------------------------------------------------------------------------ training
+
+
+def train(cfg: PPOConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
+          stop_after: int | None = None, progress: bool = True) -> dict:
+    """Train PPO; write ``config.json``, ``system.json``, ``metrics.jsonl``, ``checkpoint.pt``.
+
+    Parameters
+    ----------
+    cfg : PPOConfig (finalized here)
+    spec : core.spec.SystemSpec; on resume the run folder's own spec is used.
+    out_dir : run folder.
+    resume : continue from ``out_dir/checkpoint.pt`` exactly where it was written.
+    stop_after : stop (as if killed, after a checkpoint) once this many updates are done.
+    progress : show a tqdm bar with the running average sum MSE.
+
+    Returns
+    -------
+    dict with the final update count and the last metrics record.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+    log = MetricsLog(out / "metrics.jsonl")
+    ckpt = None
+    if resume and ckpt_path.exists():
+        ckpt = load_checkpoint(ckpt_path)
+        cfg = PPOConfig.from_dict(ckpt["config"])
+        spec = SystemSpec.from_json(ckpt["system"])
+    else:
+        cfg.finalize()
+        log.truncate(0)
+        atomic_write_json(out / "config.json", {"algo": "ppo", **cfg.to_dict()})
+        spec.save(out / "system.json")
+    if (spec.n_sensors, spec.n_channels) != (cfg.n_sensors, cfg.n_channels):
+        raise ValueError("config N, M do not match the system spec")
+    set_torch_threads(cfg.torch_threads)
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+
+    gains = spec.gain_levels_array
+    actor, critic = Actor(cfg, gains), Critic(cfg, gains)
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr, eps=1e-5)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr, eps=1e-5)
+    start = 0
+    if ckpt is not None:
+        actor.load_state_dict(ckpt["actor"])
+        critic.load_state_dict(ckpt["critic"])
+        actor_opt.load_state_dict(ckpt["actor_opt"])
+        critic_opt.load_state_dict(ckpt["critic_opt"])
+        gen.set_state(ckpt["generator"])
+        start = ckpt["update"]
+        log.truncate(ckpt["log_offset"])  # drop records written after the checkpoint
+
+    floor = CostTable(spec.plant_matrices()).floor()
+    envs = RemoteEstimationVectorEnv(spec, cfg.scenario, num_envs=cfg.num_envs,
+                                     mapping=cfg.mapping, episode_length=cfg.episode_length)
+    T, E, D = cfg.episode_length, cfg.num_envs, cfg.action_dim
+    obs_dim = envs.single_observation_space.shape[0]
+    obs_buf = torch.zeros((T, E, obs_dim))
+    boot_buf = torch.zeros((T, E, obs_dim))  # s_{t+1} of the same episode (pre-reset at a cut)
+    act_buf = torch.zeros((T, E, D))
+    logp_buf = torch.zeros((T, E))
+    rew_buf = torch.zeros((T, E))
+    cut_buf = torch.zeros((T, E), dtype=torch.bool)
+    cost_buf = np.zeros((T, E))
+
+    best = {"mse": math.inf, "update": 0, "actor": None}
+    if ckpt is not None and ckpt.get("best") is not None:
+        best = ckpt["best"]
+
+    def deterministic_eval() -> float:
+        from core.evaluate import evaluate_policy
+        from training.common import actor_policy
+
+        def mean_fn(aoi, csi):
+            with torch.no_grad():
+                return actor.mean(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
+        r = evaluate_policy(spec, cfg.scenario,
+                            actor_policy(mean_fn, spec, cfg.scenario, cfg.mapping),
+                            slots=cfg.eval_slots, seed=EVAL_SEED, num_envs=cfg.eval_envs)
+        return float(r.mean) if math.isfinite(r.mean) else math.inf
+
+    def checkpoint(next_update: int, done: bool) -> None:
+        save_checkpoint(ckpt_path, {"best": best,
+            "format": FORMAT_VERSION, "algo": "ppo", "config": cfg.to_dict(),
+            "system": spec.to_json(), "update": next_update, "done": done,
+            "actor": actor.state_dict(), "critic": critic.state_dict(),
+            "actor_opt": actor_opt.state_dict(), "critic_opt": critic_opt.state_dict(),
+            "generator": gen.get_state(), "log_offset": log.offset()})
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=cfg.num_updates, initial=start, unit="upd", dynamic_ncols=True,
+                   desc=f"ppo s{cfg.scenario}{'naive' if cfg.mapping == 'naive' else ''} "
+                        f"({cfg.n_sensors},{cfg.n_channels})")
+    window = deque(maxlen=20)
+    record: dict = {}
+    t0 = time.perf_counter()
+    update = start
+    for update in range(start, cfg.num_updates):
+        tu = time.perf_counter()
+        # ---- experience generation: one episode per env ----------------------------
+        obs, _ = envs.reset(seed=rollout_seed(cfg.seed, update, E))
+        for t in range(T):
+            obs_t = torch.as_tensor(obs, dtype=torch.float32)
+            with torch.no_grad():
+                mean, std = actor(*split_obs(obs_t, cfg.n_sensors, cfg.n_channels))
+                action = mean + std * torch.randn(mean.shape, generator=gen)
+                logp = Normal(mean, std).log_prob(action).sum(-1)
+            obs, _, _, trunc, info = envs.step(action.numpy())
+            boot = obs.copy()
+            if trunc.any():
+                boot[info["_final_obs"]] = info["final_obs"][info["_final_obs"]]
+            obs_buf[t], act_buf[t], logp_buf[t] = obs_t, action, logp
+            boot_buf[t] = torch.as_tensor(boot, dtype=torch.float32)
+            cut_buf[t] = torch.as_tensor(trunc)
+            cost_buf[t] = info["cost"]
+        rew_buf[:] = torch.as_tensor(transform_reward(cost_buf, cfg.reward_scale, floor),
+                                     dtype=torch.float32)
+        env_time = time.perf_counter() - tu
+
+        # ---- advantages and critic targets -------------------------------------------
+        flat_obs = obs_buf.reshape(T * E, obs_dim)
+        with torch.no_grad():
+            values = critic(*split_obs(flat_obs, cfg.n_sensors, cfg.n_channels)).reshape(T, E)
+            next_values = critic(*split_obs(boot_buf.reshape(T * E, obs_dim), cfg.n_sensors,
+                                            cfg.n_channels)).reshape(T, E)
+        adv = gae(rew_buf, values, next_values, cut_buf, cfg.gamma, cfg.gae_lambda)
+        returns = adv + values if cfg.value_target == "gae" else rew_buf + cfg.gamma * next_values
+
+        # ---- policy update ---------------------------------------------------------
+        b_aoi, b_csi = split_obs(flat_obs, cfg.n_sensors, cfg.n_channels)
+        b_act, b_logp = act_buf.reshape(T * E, D), logp_buf.reshape(-1)
+        b_adv, b_ret, b_val = adv.reshape(-1), returns.reshape(-1), values.reshape(-1)
+        n_batch = T * E
+        stats = {"pg_loss": [], "v_loss": [], "entropy": [], "approx_kl": [], "clipfrac": []}
+        for _ in range(cfg.update_epochs):
+            perm = torch.randperm(n_batch, generator=gen)
+            for lo in range(0, n_batch, cfg.minibatch_size):
+                idx = perm[lo:lo + cfg.minibatch_size]
+                mean, std = actor(b_aoi[idx], b_csi[idx])
+                dist = Normal(mean, std)
+                logratio = dist.log_prob(b_act[idx]).sum(-1) - b_logp[idx]
+                ratio = logratio.exp()
+                with torch.no_grad():
+                    stats["approx_kl"].append(((ratio - 1) - logratio).mean().item())
+                    stats["clipfrac"].append(((ratio - 1).abs() > cfg.clip_coef).float().mean().item())
+                mb_adv = b_adv[idx]
+                if cfg.norm_adv:
+                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                pg_loss = torch.max(-mb_adv * ratio, -mb_adv * torch.clamp(
+                    ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)).mean()
+                entropy = dist.entropy().sum(-1).mean()
+                bonus = entropy / D if cfg.entropy_per_dim else entropy
+                actor_loss = pg_loss - cfg.ent_coef * bonus
+                actor_opt.zero_grad()
+                actor_loss.backward()
+                nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
+                actor_opt.step()
+
+                v_loss = ((critic(b_aoi[idx], b_csi[idx]) - b_ret[idx]) ** 2).mean()
+                critic_opt.zero_grad()
+                v_loss.backward()
+                nn.utils.clip_grad_norm_(critic.parameters(), cfg.max_grad_norm)
+                critic_opt.step()
+                stats["pg_loss"].append(pg_loss.item())
+                stats["v_loss"].append(v_loss.item())
+                stats["entropy"].append(entropy.item())
+
+        var_ret = b_ret.var().item()
+        explained_var = float("nan") if var_ret == 0 else 1 - (b_ret - b_val).var().item() / var_ret
+        avg_mse = float(cost_buf.mean())
+        window.append(avg_mse)
+        done_updates = update + 1
+        record = {
+            "update": done_updates, "episodes": min(done_updates * E, cfg.episodes),
+            "slots": done_updates * E * T, "avg_sum_mse": avg_mse,
+            "reward": float(rew_buf.mean()), "explained_variance": explained_var,
+            "std": float(std.detach().mean()), **{k: float(np.mean(v)) for k, v in stats.items()},
+            "env_s": env_time, "update_s": time.perf_counter() - tu,
+        }
+        if cfg.eval_every and (done_updates % cfg.eval_every == 0
+                               or done_updates == cfg.num_updates):
+            det = deterministic_eval()
+            record["eval_det_mse"] = det
+            if det < best["mse"]:
+                best = {"mse": det, "update": done_updates,
+                        "actor": {k: v.clone() for k, v in actor.state_dict().items()}}
+            record["eval_best_mse"], record["eval_best_update"] = best["mse"], best["update"]
+        log.write(record)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(avg_sum_mse=f"{np.mean(window):.2f}", kl=f"{record['approx_kl']:.4f}",
+                            det=f"{best['mse']:.2f}")
+        last = done_updates == cfg.num_updates
+        stopping = stop_after is not None and done_updates >= stop_after
+        if last or stopping or done_updates % cfg.checkpoint_every == 0:
+            checkpoint(done_updates, last)
+        if stopping and not last:
+            break
+    if bar is not None:
+        bar.close()
+    if start >= cfg.num_updates and ckpt is not None:
+        record = {"update": start, "note": "already complete"}
+    return {"update": record.get("update", start), "last": record,
+            "wall_s": time.perf_counter() - t0, "out": str(out)}
+
+
+def load_actor(checkpoint_path, which: str = "best") -> tuple[Actor, PPOConfig, SystemSpec]:
+    """The trained actor (eval mode), its config and its system from a PPO checkpoint.
+
+    ``which="best"``: the actor of the best periodic deterministic evaluation (falls back to
+    the last one when there was none); ``"last"``: the final parameters.
+    """
+    ckpt = load_checkpoint(checkpoint_path)
+    if ckpt.get("algo") != "ppo":
+        raise ValueError(f"{checkpoint_path}: not a PPO checkpoint (algo={ckpt.get('algo')!r})")
+    cfg = PPOConfig.from_dict(ckpt["config"])
+    spec = SystemSpec.from_json(ckpt["system"])
+    actor = Actor(cfg, spec.gain_levels_array)
+    best = ckpt.get("best") or {}
+    state = best.get("actor") if which == "best" and best.get("actor") is not None else ckpt["actor"]
+    actor.load_state_dict(state)
+    actor.selected = {"which": which if state is not ckpt["actor"] else "last",
+                      "update": best.get("update") if state is not ckpt["actor"] else ckpt["update"],
+                      "eval_det_mse": best.get("mse") if state is not ckpt["actor"] else None}
+    return actor.eval(), cfg, spec

@@ -1,0 +1,69 @@
+"""Markdown table of the shipped models from their cards: ``python -m training.report``.
+
+One row per ``models/<id>/card.json``: the PPO actor's average sum MSE (10,000 slots, CRN),
+every baseline on the same seeds, the lower bounds, and the verdict against the 5% target.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def rows(models_dir="models") -> list[dict]:
+    out = []
+    for card_path in sorted(Path(models_dir).glob("*/card.json")):
+        card = json.loads(card_path.read_text())
+        ev = card.get("evaluation")
+        if ev is None:
+            continue
+        res = ev["results"]
+        out.append({
+            "id": card["id"], "scale": (card["n_sensors"], card["n_channels"]),
+            "scenario": card["scenario"], "mapping": card["mapping"],
+            "ppo": res["ppo"]["mean"], "ci": res["ppo"]["ci95"],
+            "round_robin": res["round_robin"]["mean"], "greedy": res["greedy"]["mean"],
+            "persistent": res["persistent"]["mean"],
+            "bound": max(ev["lower_bounds"].values()),
+            "bound_name": max(ev["lower_bounds"], key=ev["lower_bounds"].get),
+            "vs_best": ev["comparison"]["vs_best_baseline"], "best": ev["best_baseline"],
+            "slots": ev["slots"], "num_envs": ev["num_envs"], "seed": ev["seed"],
+            "episodes": card["training"].get("episodes"),
+            "selected_update": card["training"].get("selected", {}).get("update"),
+        })
+    return out
+
+
+def _f(x) -> str:
+    x = float(x)
+    return f"{x:.2f}" if x < 1e6 else f"{x:.3g}"
+
+
+def markdown(models_dir="models") -> str:
+    lines = ["| model | (N,M) | PPO avg sum MSE [95% CI] | round robin | greedy | persistent "
+             "| lower bound | PPO vs best baseline | episodes |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows(models_dir):
+        verdict = f"{100 * r['vs_best']:+.1f}% vs {r['best']}"
+        verdict += " (within 5%)" if r["vs_best"] <= 0.05 else " (**short of the 5% target**)"
+        lines.append(
+            f"| {r['id']} | ({r['scale'][0]},{r['scale'][1]}) | {_f(r['ppo'])} "
+            f"[{_f(r['ci'][0])}, {_f(r['ci'][1])}] | {_f(r['round_robin'])} | {_f(r['greedy'])} "
+            f"| {_f(r['persistent'])} | {_f(r['bound'])} ({r['bound_name']}) | {verdict} "
+            f"| {r['episodes']} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> str:
+    p = argparse.ArgumentParser(prog="python -m training.report", description=__doc__)
+    p.add_argument("--models", default="models")
+    args = p.parse_args(argv)
+    text = markdown(args.models)
+    print(text)
+    return text
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
