@@ -19,7 +19,7 @@ test: $(STAMP)
 	$(PY) -m pytest tests
 
 demo: $(STAMP)
-	$(PY) -m clients.demo
+	$(PY) -m clients.demo --model s3-n10-m5
 
 bench: $(STAMP)
 	$(PY) benchmarks/env_throughput.py
