@@ -205,3 +205,27 @@ def actor_policy(mean_fn, spec: SystemSpec, scenario: int, mapping: str = "propo
         return to_allocation(scenario, mean_fn(aoi, csi), n, m, p_max, mapping)
 
     return policy
+
+
+def open_run(out_dir, algo: str, cfg, spec: SystemSpec, resume: bool):
+    """The run folder of a training run: ``(out, checkpoint path, log, checkpoint, cfg, spec)``.
+
+    On resume (and a checkpoint exists) the config and spec come from the checkpoint;
+    otherwise the config is finalised and ``config.json``, ``system.json`` and a fresh
+    ``metrics.jsonl`` are written.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+    log = MetricsLog(out / "metrics.jsonl")
+    ckpt = None
+    if resume and ckpt_path.exists():
+        ckpt = load_checkpoint(ckpt_path)
+        cfg = type(cfg).from_dict(ckpt["config"])
+        spec = SystemSpec.from_json(ckpt["system"])
+    else:
+        cfg.finalize()
+        log.truncate(0)
+        atomic_write_json(out / "config.json", {"algo": algo, **cfg.to_dict()})
+        spec.save(out / "system.json")
+    return out, ckpt_path, log, ckpt, cfg, spec

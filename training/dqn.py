@@ -18,7 +18,6 @@ import itertools
 import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -28,9 +27,9 @@ from core.env import RemoteEstimationVectorEnv
 from core.mapping import Allocation
 from core.plant import CostTable
 from core.spec import SystemSpec
-from training.common import (FORMAT_VERSION, MetricsLog, ObsNorm, atomic_write_json,
-                             hidden_sizes, load_checkpoint, mlp, paper_episodes, rollout_seed,
-                             save_checkpoint, set_torch_threads, split_obs)
+from training.common import (FORMAT_VERSION, ObsNorm, hidden_sizes, load_checkpoint, mlp,
+                             open_run, paper_episodes, rollout_seed, save_checkpoint,
+                             set_torch_threads, split_obs)
 from training.ppo import transform_reward
 
 MAX_ACTIONS = 200_000
@@ -148,20 +147,7 @@ class QNetwork(nn.Module):
 def train(cfg: DQNConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
           stop_after: int | None = None, progress: bool = True) -> dict:
     """Train the DQN benchmark; same run-folder layout and resume contract as PPO."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt_path = out / "checkpoint.pt"
-    log = MetricsLog(out / "metrics.jsonl")
-    ckpt = None
-    if resume and ckpt_path.exists():
-        ckpt = load_checkpoint(ckpt_path)
-        cfg = DQNConfig.from_dict(ckpt["config"])
-        spec = SystemSpec.from_json(ckpt["system"])
-    else:
-        cfg.finalize()
-        log.truncate(0)
-        atomic_write_json(out / "config.json", {"algo": "dqn", **cfg.to_dict()})
-        spec.save(out / "system.json")
+    out, ckpt_path, log, ckpt, cfg, spec = open_run(out_dir, "dqn", cfg, spec, resume)
     set_torch_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)

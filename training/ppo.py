@@ -23,7 +23,6 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -34,9 +33,9 @@ from core.env import RemoteEstimationVectorEnv
 from core.mapping import virtual_dim
 from core.plant import CostTable
 from core.spec import SystemSpec
-from training.common import (FORMAT_VERSION, MetricsLog, ObsNorm, atomic_write_json,
-                             hidden_sizes, load_checkpoint, mlp, paper_episodes, rollout_seed,
-                             save_checkpoint, set_torch_threads, split_obs)
+from training.common import (FORMAT_VERSION, ObsNorm, hidden_sizes, load_checkpoint, mlp,
+                             open_run, paper_episodes, rollout_seed, save_checkpoint,
+                             set_torch_threads, split_obs)
 
 REWARD_SCALES = ("none", "floor", "log")
 EVAL_SEED = 987_654  # periodic deterministic evaluation (model selection), fixed: CRN
@@ -242,20 +241,7 @@ def train(cfg: PPOConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
     -------
     dict with the final update count and the last metrics record.
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt_path = out / "checkpoint.pt"
-    log = MetricsLog(out / "metrics.jsonl")
-    ckpt = None
-    if resume and ckpt_path.exists():
-        ckpt = load_checkpoint(ckpt_path)
-        cfg = PPOConfig.from_dict(ckpt["config"])
-        spec = SystemSpec.from_json(ckpt["system"])
-    else:
-        cfg.finalize()
-        log.truncate(0)
-        atomic_write_json(out / "config.json", {"algo": "ppo", **cfg.to_dict()})
-        spec.save(out / "system.json")
+    out, ckpt_path, log, ckpt, cfg, spec = open_run(out_dir, "ppo", cfg, spec, resume)
     if (spec.n_sensors, spec.n_channels) != (cfg.n_sensors, cfg.n_channels):
         raise ValueError("config N, M do not match the system spec")
     set_torch_threads(cfg.torch_threads)
