@@ -6,6 +6,7 @@ Everything an algorithm needs that is not the algorithm itself lives here (the S
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import math
@@ -229,3 +230,16 @@ def open_run(out_dir, algo: str, cfg, spec: SystemSpec, resume: bool):
         atomic_write_json(out / "config.json", {"algo": algo, **cfg.to_dict()})
         spec.save(out / "system.json")
     return out, ckpt_path, log, ckpt, cfg, spec
+
+
+class ConfigDict:
+    """``to_dict`` / ``from_dict`` for a hyperparameter dataclass with a ``finalize()``."""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        """Rebuild (and finalise) from ``to_dict`` output; unknown keys are ignored."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names}).finalize()

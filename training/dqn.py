@@ -13,7 +13,6 @@ Every episode ends in a truncation, where the target bootstraps from the pre-res
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 import time
@@ -27,7 +26,8 @@ from core.env import RemoteEstimationVectorEnv
 from core.mapping import Allocation
 from core.plant import CostTable
 from core.spec import SystemSpec
-from training.common import (FORMAT_VERSION, ObsNorm, hidden_sizes, load_checkpoint, mlp,
+from training.common import (FORMAT_VERSION, ConfigDict, ObsNorm, hidden_sizes, load_checkpoint,
+                             mlp,
                              open_run, paper_episodes, rollout_seed, save_checkpoint,
                              set_torch_threads, split_obs)
 from training.ppo import transform_reward
@@ -36,7 +36,7 @@ MAX_ACTIONS = 200_000
 
 
 @dataclass
-class DQNConfig:
+class DQNConfig(ConfigDict):
     """Hyperparameters; defaults are Table II's DQN column unless a docstring says otherwise."""
 
     scenario: int = 1
@@ -112,13 +112,6 @@ class DQNConfig:
         self.buffer_size = self.buffer_per_nm * n * m
         return self
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "DQNConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names}).finalize()
 
 
 def action_table(n_sensors: int, n_channels: int) -> np.ndarray:

@@ -18,7 +18,6 @@ the docstring; ``training/README.md`` says which were measured and why they are 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from collections import deque
@@ -33,7 +32,8 @@ from core.env import RemoteEstimationVectorEnv
 from core.mapping import virtual_dim
 from core.plant import CostTable
 from core.spec import SystemSpec
-from training.common import (FORMAT_VERSION, ObsNorm, hidden_sizes, load_checkpoint, mlp,
+from training.common import (FORMAT_VERSION, ConfigDict, ObsNorm, hidden_sizes, load_checkpoint,
+                             mlp,
                              open_run, paper_episodes, rollout_seed, save_checkpoint,
                              set_torch_threads, split_obs)
 
@@ -43,7 +43,7 @@ VALUE_TARGETS = ("gae", "td0")
 
 
 @dataclass
-class PPOConfig:
+class PPOConfig(ConfigDict):
     """Hyperparameters; defaults are Table II unless a docstring says "deviation"."""
 
     scenario: int = 3
@@ -142,13 +142,6 @@ class PPOConfig:
         self.num_updates = math.ceil(self.episodes / self.num_envs)
         return self
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "PPOConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names}).finalize()
 
 
 # ---------------------------------------------------------------------------- networks
