@@ -27,8 +27,7 @@ from core.mapping import Allocation
 from core.plant import CostTable
 from core.spec import SystemSpec
 from training.common import (FORMAT_VERSION, ConfigDict, ObsNorm, hidden_sizes, load_checkpoint,
-                             mlp,
-                             open_run, paper_episodes, rollout_seed, save_checkpoint,
+                             mlp, open_run, paper_episodes, rollout_seed, save_checkpoint,
                              set_torch_threads, split_obs)
 from training.ppo import transform_reward
 

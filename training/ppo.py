@@ -33,8 +33,7 @@ from core.mapping import virtual_dim
 from core.plant import CostTable
 from core.spec import SystemSpec
 from training.common import (FORMAT_VERSION, ConfigDict, ObsNorm, hidden_sizes, load_checkpoint,
-                             mlp,
-                             open_run, paper_episodes, rollout_seed, save_checkpoint,
+                             mlp, open_run, paper_episodes, rollout_seed, save_checkpoint,
                              set_torch_threads, split_obs)
 
 REWARD_SCALES = ("none", "floor", "log")
