@@ -225,7 +225,7 @@ class LoadedModel:
     def ensure_costs(self, tau_max: int) -> None:
         """Make the cost table hold tau = 0..tau_max (so lookups never extend it).
 
-        Extending is a Python loop over sensors and AoI (about a second at N = 50 up to the
+        Extending costs one batched step per AoI (about half a second at N = 50 up to the
         largest AoI a request may carry); the routes call this in a worker thread.
         """
         have = self.costs.table.shape[1] - 1
@@ -247,7 +247,7 @@ class LoadedModel:
                                        self.p_max_w, self.mapping)
         else:
             allocation = self.policy(policy)(aoi, csi, slot)
-        failure = decode(self.scenario, csi, allocation, self.radio).failure() + 0.0  # no -0.0
+        failure = decode(self.scenario, csi, allocation, self.radio).failure()
         table = self.costs.table
         j_fail = table[self._rows, aoi + 1]
         # f J(tau + 1) with f = 0 is 0 even where the cost overflowed to inf.
