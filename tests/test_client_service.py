@@ -23,17 +23,7 @@ KEY = "client-test-key"
 MODEL = "s2-n4-m2"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_blas_thread():
-    """numpy is imported before clients here, so its BLAS pools have their default size: limit
-    them as the CLI does (a 2x2 solve took ~50 ms with the default threads on 2 busy cores)."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        yield
-        return
-    with threadpool_limits(1, user_api="blas"):
-        yield
+pytestmark = pytest.mark.usefixtures("one_blas_thread")
 
 
 @pytest.fixture(scope="module")
