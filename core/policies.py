@@ -162,11 +162,15 @@ def virtual_action_policy(
     actor: Callable[[np.ndarray, np.ndarray], np.ndarray], spec, scenario: int,
     mapping: str = "proposed",
 ) -> Policy:
-    """Wrap ``actor(aoi, csi) -> virtual action (B, D)`` (e.g. a trained mean) as a Policy."""
+    """Wrap ``actor(aoi, csi) -> virtual action (B, D)`` (e.g. a trained mean) as a Policy.
+
+    The actor gets float32 ``aoi`` (B, N) and ``csi`` (B, N, M), the exported actors' inputs.
+    """
     n, m, p_max = spec.n_sensors, spec.n_channels, spec.radio.p_max_w
 
     def policy(aoi, csi, slot=0) -> Allocation:
-        return to_allocation(scenario, actor(aoi, csi), n, m, p_max, mapping)
+        action = actor(np.asarray(aoi, dtype=np.float32), np.asarray(csi, dtype=np.float32))
+        return to_allocation(scenario, action, n, m, p_max, mapping)
 
     return policy
 

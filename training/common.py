@@ -18,7 +18,6 @@ import torch
 from torch import nn
 
 from core.files import atomic_write_bytes
-from core.mapping import to_allocation
 from core.spec import SystemSpec, generate
 
 #: Bumped when the checkpoint or card layout changes.
@@ -193,19 +192,6 @@ def set_torch_threads(n: int = 1) -> None:
         torch.set_num_interop_threads(n)
     except RuntimeError:  # already set in this process
         pass
-
-
-def actor_policy(mean_fn, spec: SystemSpec, scenario: int, mapping: str = "proposed"):
-    """A ``core.policies``-style callable ``policy(aoi, csi, slot) -> Allocation`` from a
-    function ``mean_fn(aoi float32 (B,N), csi float32 (B,N,M)) -> (B, D)`` virtual actions."""
-    n, m, p_max = spec.n_sensors, spec.n_channels, spec.radio.p_max_w
-
-    def policy(aoi, csi, slot=0):
-        aoi = np.asarray(aoi, dtype=np.float32).reshape(-1, n)
-        csi = np.asarray(csi, dtype=np.float32).reshape(-1, n, m)
-        return to_allocation(scenario, mean_fn(aoi, csi), n, m, p_max, mapping)
-
-    return policy
 
 
 def open_run(out_dir, algo: str, cfg, spec: SystemSpec, resume: bool):

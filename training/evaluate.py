@@ -24,9 +24,9 @@ import numpy as np
 import torch
 
 from core.evaluate import evaluate_policy
-from core.policies import BASELINES, lower_bounds, make_policy
+from core.policies import BASELINES, lower_bounds, make_policy, virtual_action_policy
 from core.spec import SystemSpec
-from training.common import actor_policy, atomic_write_json, set_torch_threads
+from training.common import atomic_write_json, set_torch_threads
 
 DEFAULT_SLOTS = 10_000
 DEFAULT_SEED = 12345  # evaluation streams, distinct from every training rollout seed
@@ -69,7 +69,7 @@ def evaluate_all(spec: SystemSpec, scenario: int, learned: dict | None = None, *
 
     Parameters
     ----------
-    learned : {name: core.policies-style policy}, e.g. {"ppo": actor_policy(...)}.
+    learned : {name: core.policies-style policy}, e.g. {"ppo": virtual_action_policy(...)}.
     mapping : the learned policies' Scenario-2 mapping (only recorded; policies return real
         allocations, so the baselines are the same for both mappings).
     cache : optional JSON file of baseline results keyed by (system hash, scenario, policy,
@@ -184,13 +184,13 @@ def main(argv=None) -> dict:
         actor, cfg, s = load_actor(path)
         adopt(s, cfg.scenario, cfg.mapping)
         name = "ppo" if len(args.checkpoint) == 1 else f"ppo:{Path(path).parent.name}"
-        learned[name] = actor_policy(torch_mean_fn(actor), s, cfg.scenario, cfg.mapping)
+        learned[name] = virtual_action_policy(torch_mean_fn(actor), s, cfg.scenario, cfg.mapping)
     for path in args.onnx:
         card = json.loads((Path(path).parent / "card.json").read_text())
         s = SystemSpec.model_validate(card["system"])
         adopt(s, card["scenario"], card["mapping"])
         name = "ppo" if len(args.onnx) == 1 and not args.checkpoint else f"onnx:{card['id']}"
-        learned[name] = actor_policy(onnx_mean_fn(path), s, card["scenario"], card["mapping"])
+        learned[name] = virtual_action_policy(onnx_mean_fn(path), s, card["scenario"], card["mapping"])
     if args.dqn:
         from training.dqn import load_dqn_policy
         policy, s = load_dqn_policy(args.dqn)

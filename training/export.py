@@ -28,9 +28,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from core.files import atomic_write_bytes
+from core.policies import virtual_action_policy
 from core.spec import SystemSpec
-from training.common import (FORMAT_VERSION, actor_policy, atomic_write_bytes, atomic_write_json,
-                             model_id, set_torch_threads)
+from training.common import FORMAT_VERSION, atomic_write_json, model_id, set_torch_threads
 
 TOLERANCE = 1e-5
 OPSET = 20
@@ -180,7 +181,7 @@ def export(checkpoint, models_dir="models", *, slots: int | None = None, seed: i
         with tempfile.TemporaryDirectory() as tmp:
             onnx_path = Path(tmp) / "actor.onnx"
             onnx_path.write_bytes(data)
-            policy = actor_policy(ev.onnx_mean_fn(onnx_path), spec, cfg.scenario, cfg.mapping)
+            policy = virtual_action_policy(ev.onnx_mean_fn(onnx_path), spec, cfg.scenario, cfg.mapping)
             t0 = time.perf_counter()
             report = ev.evaluate_all(
                 spec, cfg.scenario, {"ppo": policy}, mapping=cfg.mapping,

@@ -29,8 +29,10 @@ from torch import nn
 from torch.distributions import Normal
 
 from core.env import RemoteEstimationVectorEnv
+from core.evaluate import evaluate_policy
 from core.mapping import virtual_dim
 from core.plant import CostTable
+from core.policies import virtual_action_policy
 from core.spec import SystemSpec
 from training.common import (FORMAT_VERSION, ConfigDict, ObsNorm, hidden_sizes, load_checkpoint,
                              mlp, open_run, paper_episodes, rollout_seed, save_checkpoint,
@@ -272,14 +274,11 @@ def train(cfg: PPOConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
         best = ckpt["best"]
 
     def deterministic_eval() -> float:
-        from core.evaluate import evaluate_policy
-        from training.common import actor_policy
-
         def mean_fn(aoi, csi):
             with torch.no_grad():
                 return actor.mean(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
         r = evaluate_policy(spec, cfg.scenario,
-                            actor_policy(mean_fn, spec, cfg.scenario, cfg.mapping),
+                            virtual_action_policy(mean_fn, spec, cfg.scenario, cfg.mapping),
                             slots=cfg.eval_slots, seed=EVAL_SEED, num_envs=cfg.eval_envs)
         return float(r.mean) if math.isfinite(r.mean) else math.inf
 
