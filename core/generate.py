@@ -3,6 +3,7 @@
 Examples::
 
     python -m core.generate --sensors 10 --channels 5 --seed 0 -o sys.json
+    python -m core.generate -N 10 -M 5 --channels-preset transition -o hard.json
     python -m core.generate --check sys.json
     python -m core.generate --check sys.json --json     # the report as JSON
 
@@ -18,7 +19,7 @@ import sys
 
 from pydantic import ValidationError
 
-from core.spec import DEFAULT_GAIN_LEVELS, Radio, SystemSpec, error_summary, generate
+from core.spec import GAIN_LEVEL_PRESETS, Radio, SystemSpec, error_summary, generate
 from core.stability import DEFAULT_TOLERANCE, format_report, stability_report
 
 
@@ -30,7 +31,13 @@ def _parser() -> argparse.ArgumentParser:
     mode = p.add_mutually_exclusive_group(required=True)
     mode.add_argument("--check", metavar="SPEC", help="validate SPEC and print its report")
     mode.add_argument("--sensors", "-N", type=int, help="number of sensors N")
-    p.add_argument("--channels", "-M", type=int, help="number of channels M (with --sensors)")
+    p.add_argument("--channels", "-M", type=int,
+                   help="number of channels M (with --sensors; the channel family is "
+                        "--channels-preset)")
+    p.add_argument("--channels-preset", choices=sorted(GAIN_LEVEL_PRESETS), default="paper",
+                   help="channel family (gain levels) to draw from, DESIGN 'Channel families': "
+                        "paper = Table II's 1e-8 ... 1e-1 (default), transition = 8 levels "
+                        "over [1e-8, 1e-7]. Not --channels, which is already M")
     p.add_argument("--seed", type=int, default=0, help="RNG seed (default 0)")
     p.add_argument("-o", "--output", help="where to write the generated spec (JSON)")
     p.add_argument("--rho-min", type=float, default=1.0, help="lowest spectral radius of A")
@@ -67,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             radio = Radio(p_max_dbm=args.p_max_dbm)
             spec = generate(args.sensors, args.channels, args.seed,
-                            gain_levels=DEFAULT_GAIN_LEVELS, radio=radio,
+                            gain_levels=args.channels_preset, radio=radio,
                             rho_range=(args.rho_min, args.rho_max), state_dim=args.state_dim,
                             max_tries=args.max_tries)
         except ValidationError as exc:

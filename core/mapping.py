@@ -9,6 +9,21 @@ takes a leading batch shape ``...`` and returns an :class:`Allocation`.
 | 2 (proposed)      | N (b+1), b=ceil(log2(M+1)) | b bits -> channel code, power p_max (a+1)/2 |
 | 2 (naive)         | 2 N                | level floor((a+1)/2 (M+1)) -> channel, power    |
 | 3                 | N (M+1)            | total power split over channels by weights      |
+| 1, ``assign``     | N M                | score matrix -> best assignment (min(M, N) pairs) |
+| 2, 3, ``pack``    | N (M+2)            | priority, power, channel scores -> SIC packing  |
+
+The last two are the project's mappings beyond the paper. ``assign`` schedules the
+assignment that maximises the sum of the clamped scores (``linear_sum_assignment``).
+``pack`` reads per sensor ``[priority, power, s_1..s_M]``: weight
+``exp(PRIORITY_SCALE clamp(priority))``, power cap ``p_max (clamp(power / POWER_REACH)+1)/2``
+(so that a tanh mean reaches p_max) and allowed channels ``s_m > 0``, and plans with
+:func:`core.packing.plan` (SIC packing by decreasing weight, each sensor where it raises its
+group's weighted delivery the most, at one of the power levels cap/2^k, or the OMA assignment
+if that delivers more); it needs the CSI and the radio. With priority = log urgency, full power
+and every channel allowed it is exactly the Scenario-2/3 greedy.
+
+Every mapping has an inverse, :func:`to_virtual`: a real allocation -> a virtual action that
+maps back to that same allocation (for ``pack``, given the weights that ordered it).
 """
 
 from __future__ import annotations
@@ -17,9 +32,15 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from core.packing import plan
 
 SCENARIOS = (1, 2, 3)
-MAPPINGS = ("proposed", "naive")
+MAPPINGS = ("proposed", "naive", "assign", "pack")
+MAPPING_SCENARIOS = {"proposed": (1, 2, 3), "naive": (2,), "assign": (1,), "pack": (2, 3)}
+PRIORITY_SCALE = 100.0  # pack: weight = exp(PRIORITY_SCALE * clamp(priority)), e^-100 .. e^100
+POWER_REACH = 0.95  # pack: power = p_max unit(a / POWER_REACH), so a tanh mean reaches p_max
 
 
 @dataclass(frozen=True)
@@ -50,6 +71,10 @@ def channel_bits(n_channels: int) -> int:
 def virtual_dim(scenario: int, n_sensors: int, n_channels: int, mapping: str = "proposed") -> int:
     """Size D of the virtual action (the actor's mean output) for a scenario and mapping."""
     check_scenario(scenario, mapping)
+    if mapping == "assign":
+        return n_sensors * n_channels
+    if mapping == "pack":
+        return n_sensors * (n_channels + 2)
     if scenario == 1:
         return n_sensors
     if scenario == 2:
@@ -63,8 +88,9 @@ def check_scenario(scenario: int, mapping: str = "proposed") -> None:
         raise ValueError(f"scenario: must be one of {SCENARIOS}, got {scenario!r}")
     if mapping not in MAPPINGS:
         raise ValueError(f"mapping: must be one of {MAPPINGS}, got {mapping!r}")
-    if mapping == "naive" and scenario != 2:
-        raise ValueError("mapping: 'naive' exists only for scenario 2")
+    if scenario not in MAPPING_SCENARIOS[mapping]:
+        raise ValueError(f"mapping: {mapping!r} exists only for scenario(s) "
+                         f"{MAPPING_SCENARIOS[mapping]}, got scenario {scenario}")
 
 
 def _unit(a: np.ndarray) -> np.ndarray:
@@ -119,11 +145,56 @@ def map_irc(action, n_sensors: int, n_channels: int, p_max: float) -> Allocation
     return Allocation(None, share * (p_max * _unit(a[..., n_channels]))[..., None])
 
 
+def map_assign(action, n_sensors: int, n_channels: int, p_max: float) -> Allocation:
+    """Scenario 1, ``assign``: the min(M, N) (sensor, channel) pairs of largest total score."""
+    score = np.clip(_per_sensor(action, n_sensors, n_channels), -1.0, 1.0)
+    flat = score.reshape(-1, n_sensors, n_channels)
+    channel = np.full(flat.shape[:2], -1, dtype=np.int64)
+    for row, s in zip(channel, flat):
+        sensors, channels = linear_sum_assignment(s, maximize=True)
+        row[sensors] = channels
+    channel = channel.reshape(score.shape[:-1])
+    return Allocation(channel, np.where(channel >= 0, p_max, 0.0))
+
+
+def single_channel(scenario: int, channel, power, n_channels: int) -> Allocation:
+    """One channel per sensor (``channel`` (..., N), ``power`` (..., N) watts) as an allocation
+    of ``scenario``: unchanged in scenarios 1, 2; a (..., N, M) power matrix in scenario 3."""
+    channel, power = np.asarray(channel), np.asarray(power, dtype=np.float64)
+    if scenario in (1, 2):
+        return Allocation(channel, np.where(channel >= 0, power, 0.0))
+    onehot = (channel[..., None] == np.arange(n_channels)) & (channel[..., None] >= 0)
+    return Allocation(None, np.where(onehot, power[..., None], 0.0))
+
+
+def map_pack(action, scenario: int, n_sensors: int, n_channels: int, csi, radio) -> Allocation:
+    """Scenarios 2, 3, ``pack``: per sensor [priority, power, channel scores] -> SIC packing."""
+    if csi is None or radio is None:
+        raise ValueError("csi: the 'pack' mapping needs the CSI and the radio")
+    a = _per_sensor(action, n_sensors, n_channels + 2)
+    batch = a.shape[:-2]
+    a = a.reshape(-1, n_sensors, n_channels + 2)
+    csi = np.broadcast_to(np.asarray(csi, dtype=np.float64), (*batch, n_sensors, n_channels))
+    weight = np.exp(PRIORITY_SCALE * np.clip(a[..., 0], -1.0, 1.0))
+    cap = radio.p_max_w * _unit(a[..., 1] / POWER_REACH)
+    channel, power = plan(scenario, weight, csi.reshape(-1, n_sensors, n_channels), cap, radio,
+                          allowed=a[..., 2:] > 0)
+    alloc = single_channel(scenario, channel.reshape(*batch, n_sensors),
+                           power.reshape(*batch, n_sensors), n_channels)
+    return alloc
+
+
 def to_allocation(
-    scenario: int, action, n_sensors: int, n_channels: int, p_max: float, mapping: str = "proposed"
+    scenario: int, action, n_sensors: int, n_channels: int, p_max: float, mapping: str = "proposed",
+    *, csi=None, radio=None,
 ) -> Allocation:
-    """Dispatch to the mapping of ``scenario`` (and ``mapping`` for scenario 2)."""
+    """Dispatch to the mapping of ``scenario`` and ``mapping``; ``pack`` also needs ``csi``
+    (..., N, M) and ``radio`` (a core.spec.Radio)."""
     check_scenario(scenario, mapping)
+    if mapping == "assign":
+        return map_assign(action, n_sensors, n_channels, p_max)
+    if mapping == "pack":
+        return map_pack(action, scenario, n_sensors, n_channels, csi, radio)
     if scenario == 1:
         action = np.asarray(action, dtype=np.float64)
         if action.shape[-1:] != (n_sensors,):
@@ -133,3 +204,94 @@ def to_allocation(
         fn = map_sic_proposed if mapping == "proposed" else map_sic_naive
         return fn(action, n_sensors, n_channels, p_max)
     return map_irc(action, n_sensors, n_channels, p_max)
+
+
+# ---- inverses: real allocation -> a virtual action that maps back to it -------------------
+
+
+def _signed(x) -> np.ndarray:
+    """[0, 1] -> [-1, 1], the inverse of :func:`_unit` on its range."""
+    return 2.0 * np.asarray(x, dtype=np.float64) - 1.0
+
+
+def _not_in_image(mapping: str, why: str):
+    return ValueError(f"allocation: not in the image of the {mapping!r} mapping ({why})")
+
+
+def to_virtual(scenario: int, allocation: Allocation, n_sensors: int, n_channels: int,
+               p_max: float, mapping: str = "proposed", *, weight=None, csi=None,
+               radio=None) -> np.ndarray:
+    """The inverse of :func:`to_allocation`: a virtual action (..., D) that maps to ``allocation``.
+
+    Raises ``ValueError`` for an allocation the mapping cannot produce (e.g. Scenario 1 with
+    fewer than min(M, N) sensors scheduled, or, for the paper's sort mapping, channels that
+    are not 0..min(M, N)-1). ``pack`` needs ``weight`` (..., N) > 0, the weights that ordered
+    the plan (e.g. the greedy's urgencies), and ``csi`` and ``radio``: it returns the least
+    restrictive action that maps back (every channel allowed at full power, where the plan then
+    reproduces the row, as for every greedy allocation; else the scheduled channel only, at
+    the allocation's power). The round trip holds for allocations the plan can make with that
+    mask and cap (e.g. every greedy and persistent allocation).
+    """
+    check_scenario(scenario, mapping)
+    n, m, k = n_sensors, n_channels, min(n_sensors, n_channels)
+    channel = None if allocation.channel is None else np.asarray(allocation.channel)
+    power = np.asarray(allocation.power, dtype=np.float64)
+    if scenario == 1:
+        if ((channel >= 0).sum(-1) != k).any():
+            raise _not_in_image(mapping, f"Scenario 1 schedules exactly min(M, N) = {k} sensors")
+        if mapping == "assign":
+            hit = channel[..., None] == np.arange(m)
+            return np.where(hit, 1.0, -1.0).reshape(*channel.shape[:-1], n * m)
+        if (np.sort(np.where(channel >= 0, channel, m), -1)[..., :k] != np.arange(k)).any():
+            raise _not_in_image(mapping, "the sort mapping uses channels 0..min(M, N)-1")
+        return np.where(channel >= 0, 1.0 - channel / k, -1.0)
+    if mapping == "pack":
+        return _pack_virtual(scenario, channel, power, m, p_max, weight, csi, radio)
+    if scenario == 2:
+        sent = (channel >= 0) & (power > 0)
+        p = _signed(np.where(sent, power / p_max, 0.0))
+        if mapping == "naive":
+            level = np.where(sent, channel + 1, 0)
+            first = _signed((level + 0.5) / (m + 1))
+            return np.stack([first, p], -1).reshape(*channel.shape[:-1], 2 * n)
+        b = channel_bits(m)
+        code = np.where(sent, channel + 1, 0)
+        bits = (code[..., None] >> np.arange(b - 1, -1, -1)) & 1
+        return np.concatenate([np.where(bits > 0, 1.0, -1.0), p[..., None]], -1).reshape(
+            *channel.shape[:-1], n * (b + 1))
+    total = power.sum(-1)  # scenario 3, the paper's split
+    top = power.max(-1, keepdims=True)
+    weights = np.divide(power, top, out=np.zeros_like(power), where=top > 0)
+    out = np.concatenate([_signed(weights), _signed(total / p_max)[..., None]], -1)
+    return out.reshape(*power.shape[:-2], n * (m + 1))
+
+
+def _pack_virtual(scenario, channel, power, m, p_max, weight, csi, radio) -> np.ndarray:
+    if weight is None or csi is None or radio is None:
+        raise ValueError("weight: the inverse of 'pack' needs the packing weights, csi and radio")
+    if scenario == 3:
+        channel, power = _one_channel(power)
+    n = channel.shape[-1]
+    log_w = np.log(np.asarray(weight, dtype=np.float64))
+    priority = np.clip((log_w - log_w.mean(-1, keepdims=True)) / PRIORITY_SCALE, -1.0, 1.0)
+    strict = np.where(channel[..., None] == np.arange(m), 1.0, -1.0)
+
+    def virtual(p, scores):
+        return np.concatenate([priority[..., None], POWER_REACH * _signed(p / p_max)[..., None], scores],
+                              -1).reshape(*channel.shape[:-1], n * (m + 2))
+
+    loose = virtual(np.full(power.shape, p_max), np.ones_like(strict))
+    back = map_pack(loose, scenario, n, m, csi, radio)
+    back_channel, back_power = (back.channel, back.power) if scenario == 2 else _one_channel(
+        back.power)
+    same = ((back_channel == channel) & np.isclose(back_power, np.where(channel >= 0, power, 0.0))
+            ).all(-1)
+    return np.where(same[..., None], loose, virtual(power, strict))
+
+
+def _one_channel(power: np.ndarray):
+    """(..., N, M) power matrix with at most one channel per sensor -> channel, power (..., N)."""
+    if ((power > 0).sum(-1) > 1).any():
+        raise _not_in_image("pack", "pack uses one channel per sensor")
+    channel = np.where(power.max(-1) > 0, power.argmax(-1), -1)
+    return channel, power.max(-1)

@@ -8,9 +8,10 @@ Every policy returns the real allocation format of its scenario (``channel`` + p
 - ``round_robin``: min(M, N) sensors in cyclic order, channels 0.. in that order, full power.
 - ``greedy``: scenario 1 maximises the expected cost reduction
   ``(1 - eps_nm) (J_n(tau_n + 1) - J_n(1))`` over assignments (``linear_sum_assignment``);
-  scenarios 2 and 3 pack sensors onto channels at full power, most urgent first, each onto the
-  channel where it raises the expected cost reduction of that channel's SIC group the most, and
-  only if it does (so that the packets it schedules decode).
+  scenarios 2 and 3 pack sensors onto channels (:func:`core.packing.pack`), most urgent
+  first, each onto the channel and power level (p_max / 2^k, k < 4) where it raises the
+  expected cost reduction of that channel's SIC group the most, and only if it does; a slot
+  takes the Scenario-1 assignment instead where that reduces the expected cost more.
 - ``persistent``: the policy of the proof of Proposition 1: transmit the sensor with the
   largest AoI (ties: lower index) on its best channel at full power until it gets through.
   With AoI ties broken by index this is exactly "sensor 1 until success, then sensor 2, ...",
@@ -23,11 +24,9 @@ from __future__ import annotations
 from typing import Callable, Protocol
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
-from core.access import sic_decoding
-from core.bler import block_error_rate
-from core.mapping import Allocation, check_scenario, to_allocation
+from core.mapping import Allocation, check_scenario, single_channel, to_allocation
+from core.packing import assign, plan
 from core.plant import CostTable
 
 BASELINES = ("round_robin", "greedy", "persistent")
@@ -35,16 +34,6 @@ BASELINES = ("round_robin", "greedy", "persistent")
 
 class Policy(Protocol):
     def __call__(self, aoi: np.ndarray, csi: np.ndarray, slot) -> Allocation: ...
-
-
-def _as_scenario(scenario: int, channel: np.ndarray, p_max: float, n_channels: int) -> Allocation:
-    """Channel assignment at full power -> the allocation format of ``scenario``."""
-    if scenario in (1, 2):
-        return Allocation(channel, np.where(channel >= 0, p_max, 0.0))
-    power = np.zeros((*channel.shape, n_channels))
-    rows, sensors = np.nonzero(channel >= 0)
-    power[rows, sensors, channel[rows, sensors]] = p_max
-    return Allocation(None, power)
 
 
 class _Baseline:
@@ -63,7 +52,8 @@ class _Baseline:
         aoi = np.asarray(aoi, dtype=np.int64)
         csi = np.asarray(csi, dtype=np.float64)
         channel = self.channels(aoi, csi, np.broadcast_to(np.asarray(slot), aoi.shape[:1]))
-        return _as_scenario(self.scenario, channel, self.radio.p_max_w, self.n_channels)
+        power = np.where(channel >= 0, self.radio.p_max_w, 0.0)
+        return single_channel(self.scenario, channel, power, self.n_channels)
 
 
 class RoundRobin(_Baseline):
@@ -92,60 +82,20 @@ class Persistent(_Baseline):
 
 
 class Greedy(_Baseline):
-    def channels(self, aoi, csi, slot):
+    """Scenario 1: the best assignment. Scenarios 2 and 3: :func:`core.packing.plan` with the
+    urgencies as weights at full power (SIC packing over power levels, or the Scenario-1
+    assignment where that delivers more in the slot, so never worse than OMA per slot)."""
+
+    def __call__(self, aoi, csi, slot=0) -> Allocation:
+        aoi = np.asarray(aoi, dtype=np.int64)
+        csi = np.asarray(csi, dtype=np.float64)
         gain = self.urgency(aoi)
+        p_max = self.radio.p_max_w
         if self.scenario == 1:
-            return np.stack([self._assign(gain[b], csi[b]) for b in range(aoi.shape[0])])
-        return self._pack(gain, csi)
-
-    def _assign(self, gain, csi):
-        r = self.radio
-        ok = 1.0 - block_error_rate(csi * (r.p_max_w / r.noise_w), r.blocklength, r.rate)
-        sensors, channels = linear_sum_assignment(ok * gain[:, None], maximize=True)
-        channel = np.full(self.n_sensors, -1, dtype=np.int64)
-        channel[sensors] = channels
-        return channel
-
-    def _pack(self, gain, csi):
-        """Most urgent first, each onto the channel where the expected cost reduction
-        ``sum (1 - f_k) gain_k`` of that channel's SIC group rises most, if it rises at all.
-
-        Rows of the batch are packed side by side, and each candidate is tried on all M
-        channels in one call of :func:`core.access.sic_decoding` on the M small single-channel
-        groups (members kept in sensor order, so ties break as in the real decoder).
-        """
-        r = self.radio
-        b, n, m = csi.shape
-        rows = np.arange(b)[:, None]
-        members = np.full((b, m, n), n)  # sensor ids per channel group, n = empty
-        received = np.zeros((b, m, n))  # their received powers, watts
-        count = np.zeros((b, m), dtype=np.int64)
-        value = np.zeros((b, m))  # expected cost reduction of each group
-        channel = np.full((b, n), -1, dtype=np.int64)
-        weight_of = np.concatenate([gain, np.zeros((b, 1))], axis=1)  # id n weighs 0
-        for sensor in np.argsort(-gain, axis=-1, kind="stable").T:  # (B,) j-th most urgent
-            k = int(count.max()) + 1
-            ids = np.concatenate([members[:, :, : k - 1], np.broadcast_to(sensor[:, None, None],
-                                                                           (b, m, 1))], axis=-1)
-            rx = np.concatenate([received[:, :, : k - 1],
-                                 csi[rows[:, 0], sensor][:, :, None] * r.p_max_w], axis=-1)
-            by_id = np.argsort(ids, axis=-1, kind="stable")
-            ids, rx = np.take_along_axis(ids, by_id, -1), np.take_along_axis(rx, by_id, -1)
-            failure = sic_decoding(np.ones((b, m, k, 1)), np.zeros((b, m, k), dtype=np.int64),
-                                   rx, r.noise_w, r.blocklength, r.rate).failure()
-            weight = np.take_along_axis(weight_of, ids.reshape(b, -1), 1).reshape(b, m, k)
-            gain_now = ((1.0 - failure) * weight).sum(-1) - value  # (B, M)
-            best = np.argmax(gain_now, axis=-1)
-            take = np.flatnonzero(gain_now[np.arange(b), best] > 0)
-            if take.size == 0:
-                continue
-            c, s_ = best[take], sensor[take]
-            members[take, c, count[take, c]] = s_
-            received[take, c, count[take, c]] = csi[take, s_, c] * r.p_max_w
-            count[take, c] += 1
-            value[take, c] += gain_now[take, c]
-            channel[take, s_] = c
-        return channel
+            channel = assign(gain, csi, np.full(gain.shape, p_max), self.radio)
+            return single_channel(1, channel, np.where(channel >= 0, p_max, 0.0), self.n_channels)
+        channel, power = plan(self.scenario, gain, csi, p_max, self.radio)
+        return single_channel(self.scenario, channel, power, self.n_channels)
 
 
 _POLICIES = {"round_robin": RoundRobin, "greedy": Greedy, "persistent": Persistent}
@@ -170,7 +120,7 @@ def virtual_action_policy(
 
     def policy(aoi, csi, slot=0) -> Allocation:
         action = actor(np.asarray(aoi, dtype=np.float32), np.asarray(csi, dtype=np.float32))
-        return to_allocation(scenario, action, n, m, p_max, mapping)
+        return to_allocation(scenario, action, n, m, p_max, mapping, csi=csi, radio=spec.radio)
 
     return policy
 

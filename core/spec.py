@@ -33,6 +33,26 @@ from core.plant import steady_state_covariance
 #: Table II: channel power gain levels 1e-8, 1e-7, ..., 1e-1 (H = 8).
 DEFAULT_GAIN_LEVELS: tuple[float, ...] = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1)
 
+#: DESIGN, "Channel families": H = 8 levels log-spaced over one decade [1e-8, 1e-7]. With
+#: Table II's radio the SNR at p_max is 2 ... 20 and eps is 1.0, 0.80, 0.0026, then ~0.
+TRANSITION_GAIN_LEVELS: tuple[float, ...] = tuple(float(g) for g in np.logspace(-8, -7, 8))
+
+#: The named channel families ``generate(..., gain_levels=NAME)`` accepts.
+GAIN_LEVEL_PRESETS: dict[str, tuple[float, ...]] = {
+    "paper": DEFAULT_GAIN_LEVELS,
+    "transition": TRANSITION_GAIN_LEVELS,
+}
+
+
+def gain_levels_preset(name: str) -> tuple[float, ...]:
+    """The gain levels of the channel family ``name`` (a key of :data:`GAIN_LEVEL_PRESETS`)."""
+    try:
+        return GAIN_LEVEL_PRESETS[name]
+    except (KeyError, TypeError):
+        names = ", ".join(repr(k) for k in GAIN_LEVEL_PRESETS)
+        raise ValueError(f"gain_levels: must be one of {names} or a sequence of gains, "
+                         f"got {name!r}") from None
+
 #: Rows of a transition matrix must sum to 1 within this.
 ROW_SUM_TOLERANCE = 1e-6
 # Relative tolerances of the matrix checks (rounding in user-written JSON is fine).
@@ -449,8 +469,10 @@ def generate(n_sensors: int, n_channels: int, seed, *,
     seed : int or numpy SeedSequence
         Seeds ``np.random.default_rng``; the result is a deterministic function of it and of
         the other arguments. The global RNG is never used.
-    gain_levels : sequence of float
-        H power gain levels, strictly increasing (default Table II: 1e-8 ... 1e-1).
+    gain_levels : str or sequence of float
+        A channel family named in :data:`GAIN_LEVEL_PRESETS` (``"paper"``: Table II's
+        1e-8 ... 1e-1, the default; ``"transition"``: 8 levels over [1e-8, 1e-7]), or H power
+        gain levels, strictly increasing.
     radio : Radio, optional
         Default Table II: 23 dBm, -60 dBm, blocklength 200, rate 2.
     rho_range : (float, float)
@@ -475,6 +497,8 @@ def generate(n_sensors: int, n_channels: int, seed, *,
     if not (np.isfinite(lo) and np.isfinite(hi) and 0.0 < lo <= hi):
         raise ValueError(f"rho_range must satisfy 0 < low <= high, got {rho_range}")
     radio = Radio() if radio is None else radio
+    if isinstance(gain_levels, str):
+        gain_levels = gain_levels_preset(gain_levels)
     gains = _check_gain_levels(gain_levels, "gain_levels")  # PydanticCustomError is a ValueError
     h, l = gains.size, state_dim
     psi = stability.level_error_probabilities(gains, radio.p_max_w, radio.noise_w,

@@ -30,7 +30,7 @@ import orjson
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from core.access import decode
-from core.mapping import Allocation, check_scenario, to_allocation, virtual_dim
+from core.mapping import MAPPINGS, Allocation, check_scenario, to_allocation, virtual_dim
 from core.plant import CostTable
 from core.policies import BASELINES, make_policy
 from core.spec import SystemSpec, error_summary
@@ -59,7 +59,7 @@ class ModelCard(BaseModel):
 
     id: str
     scenario: Literal[1, 2, 3]
-    mapping: Literal["proposed", "naive"]
+    mapping: Literal[MAPPINGS]
     policy: str | None = None
     n_sensors: int = Field(ge=1)
     n_channels: int = Field(ge=1)
@@ -244,7 +244,7 @@ class LoadedModel:
                 raise ApiError(500, "model", f"the actor of {self.id!r} returned non-finite "
                                              "actions for this state")
             allocation = to_allocation(self.scenario, action, self.n_sensors, self.n_channels,
-                                       self.p_max_w, self.mapping)
+                                       self.p_max_w, self.mapping, csi=csi, radio=self.radio)
         else:
             allocation = self.policy(policy)(aoi, csi, slot)
         failure = decode(self.scenario, csi, allocation, self.radio).failure()

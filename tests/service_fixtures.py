@@ -25,6 +25,9 @@ GOOD = {
     "s2naive-n4-m2": (2, "naive", N, M),
     "s3-n4-m2": (3, "proposed", N, M),
     "s3-n5-m3": (3, "proposed", 5, 3),
+    "s1assign-n4-m2": (1, "assign", N, M),
+    "s2pack-n4-m2": (2, "pack", N, M),
+    "s3pack-n5-m3": (3, "pack", 5, 3),
 }
 #: id -> a word the logged reason must contain.
 BAD = {

@@ -15,8 +15,10 @@ import pytest
 from pydantic import ValidationError
 
 from core import generate as cli
-from core.spec import (DEFAULT_GAIN_LEVELS, Channel, Plant, Radio, SystemSpec, error_summary,
-                       generate, load_spec)
+from core.bler import block_error_rate
+from core.spec import (DEFAULT_GAIN_LEVELS, GAIN_LEVEL_PRESETS, TRANSITION_GAIN_LEVELS, Channel,
+                       Plant, Radio, SystemSpec, error_summary, gain_levels_preset, generate,
+                       load_spec)
 from core.stability import stability_report
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -260,6 +262,52 @@ def test_row_sum_tolerance(raw):
         SystemSpec.model_validate(raw)
 
 
+# ------------------------------------------------------------------- channel families
+
+
+def test_transition_levels_are_one_decade_log_spaced():
+    assert np.array_equal(np.array(TRANSITION_GAIN_LEVELS), np.logspace(-8, -7, 8))
+    assert GAIN_LEVEL_PRESETS == {"paper": DEFAULT_GAIN_LEVELS,
+                                  "transition": TRANSITION_GAIN_LEVELS}
+    assert gain_levels_preset("paper") == DEFAULT_GAIN_LEVELS
+    assert gain_levels_preset("transition") == TRANSITION_GAIN_LEVELS
+
+
+def test_transition_error_rates_at_p_max_with_table_ii_radio():
+    radio = Radio()  # 23 dBm, -60 dBm, blocklength 200, rate 2
+    snr = np.array(TRANSITION_GAIN_LEVELS) * radio.p_max_w / radio.noise_w  # 2.0 ... 20.0
+    eps = block_error_rate(snr, radio.blocklength, radio.rate)
+    # Measured: 0.999993, 0.805, 2.6e-3, 1.7e-11, 1.1e-26, ... 7.3e-122 (DESIGN: 1.0, 0.81,
+    # 0.003, then 0): only the bottom three levels are uncertain.
+    assert eps[0] > 0.99
+    assert 0.7 < eps[1] < 0.9
+    assert 1e-4 < eps[2] < 1e-2
+    assert np.all(eps[3:] < 1e-6)
+    assert np.all(np.diff(eps) < 0)
+
+
+def test_generate_transition_family_is_valid_stable_and_deterministic():
+    spec = generate(10, 5, seed=0, gain_levels="transition")
+    assert spec.channel.gain_levels == list(TRANSITION_GAIN_LEVELS)
+    assert (spec.n_sensors, spec.n_channels, spec.n_levels) == (10, 5, 8)
+    assert SystemSpec.from_json(spec.to_json()) == spec
+    assert stability_report(spec).sufficient is True
+    assert generate(10, 5, seed=0, gain_levels="transition") == spec
+    # The same as passing the levels themselves; "paper" is the default.
+    assert generate(10, 5, seed=0, gain_levels=np.logspace(-8, -7, 8)) == spec
+    assert generate(10, 5, seed=0, gain_levels="paper") == generate(10, 5, seed=0)
+
+
+@pytest.mark.parametrize("name", ["Transition", "table2", ""])
+def test_unknown_gain_level_preset_is_rejected(name):
+    with pytest.raises(ValueError, match="^gain_levels: must be one of 'paper', 'transition' "
+                                         "or a sequence of gains, got ") as info:
+        generate(3, 2, seed=0, gain_levels=name)
+    assert repr(name) in str(info.value)
+    with pytest.raises(ValueError, match="^gain_levels: "):
+        gain_levels_preset(name)
+
+
 # -------------------------------------------------------------------------------- CLI
 
 
@@ -305,3 +353,20 @@ def test_cli_in_process_paths(tmp_path, capsys, spec):
     with pytest.raises(SystemExit) as info:
         cli.main(["--sensors", "3"])
     assert info.value.code == 2
+
+
+def test_cli_channels_preset_transition(tmp_path, capsys):
+    out = tmp_path / "t.json"
+    assert cli.main(["--sensors", "10", "--channels", "5", "--channels-preset", "transition",
+                     "-o", str(out)]) == 0
+    assert "wrote" in capsys.readouterr().out
+    spec = SystemSpec.load(out)
+    assert spec.channel.gain_levels == list(TRANSITION_GAIN_LEVELS)
+    assert spec == generate(10, 5, seed=0, gain_levels="transition")
+    assert cli.main(["--sensors", "3", "--channels", "2", "-o", str(tmp_path / "p.json")]) == 0
+    assert SystemSpec.load(tmp_path / "p.json").channel.gain_levels == list(DEFAULT_GAIN_LEVELS)
+    with pytest.raises(SystemExit) as info:
+        cli.main(["--sensors", "3", "--channels", "2", "--channels-preset", "nope", "-o",
+                  str(tmp_path / "n.json")])
+    assert info.value.code == 2
+    assert "--channels-preset" in capsys.readouterr().err

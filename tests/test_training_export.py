@@ -11,17 +11,20 @@ ort = pytest.importorskip("onnxruntime")
 from core.mapping import virtual_dim  # noqa: E402
 from core.spec import generate  # noqa: E402
 from training.export import DeployedActor, check_onnx, random_states, to_onnx_bytes  # noqa: E402
-from training.ppo import Actor, PPOConfig  # noqa: E402
+from training.ppo import PPOConfig, make_actor  # noqa: E402
 
 
-@pytest.fixture(scope="module", params=[(3, "proposed"), (1, "proposed")])
+@pytest.fixture(scope="module", params=[(3, "proposed", "mlp"), (1, "proposed", "mlp"),
+                                        (1, "assign", "pairs"), (2, "pack", "pairs"),
+                                        (3, "proposed", "pairs")])
 def exported(request):
-    scenario, mapping = request.param
+    scenario, mapping, structure = request.param
     n, m = 4, 3
     spec = generate(n, m, seed=2)
-    cfg = PPOConfig(scenario=scenario, n_sensors=n, n_channels=m, mapping=mapping).finalize()
+    cfg = PPOConfig(scenario=scenario, n_sensors=n, n_channels=m, mapping=mapping,
+                    actor=structure, pair_hidden=16).finalize()
     torch.manual_seed(0)
-    actor = Actor(cfg, spec.gain_levels_array)
+    actor = make_actor(cfg, spec)
     # Push the weights away from the near-zero head init so the comparison is not trivial.
     with torch.no_grad():
         for p in actor.parameters():
@@ -65,10 +68,14 @@ def test_normalisation_is_inside_the_graph(exported):
     # The graph takes raw gains: feeding raw vs pre-normalised inputs must differ, and the
     # graph on raw gains must equal the torch actor, whose first layer is the normaliser.
     spec, cfg, actor, data = exported
-    assert type(actor.norm).__name__ == "ObsNorm" and cfg.obs_norm == "log"
     model = onnx.load_from_string(data)
     ops = {node.op_type for node in model.graph.node}
     assert "Log" in ops or any("log" in op.lower() for op in ops)
+    if cfg.actor == "mlp":
+        assert type(actor.norm).__name__ == "ObsNorm" and cfg.obs_norm == "log"
+    else:  # the system's features: error rate (Erf) and the cost table (a gather) in-graph
+        assert type(actor.features).__name__ == "SystemFeatures"
+        assert "Erf" in ops and "GatherElements" in ops
 
 
 def test_check_onnx_accepts_and_reports_difference(exported):

@@ -17,7 +17,11 @@ from training.export import export  # noqa: E402
 TINY = ["--episodes", "4", "--num-envs", "2", "--set", "episode_length=16",
         "--set", "eval_every=1", "--set", "eval_slots=20", "--set", "eval_envs=1",
         "--no-progress"]
-CASES = [(1, "proposed"), (2, "proposed"), (2, "naive"), (3, "proposed")]
+# the project's recipe with cloning shrunk to a few states and steps
+OURS = ["--set", "bc_rounds=2", "--set", "bc_envs=2", "--set", "bc_steps=8",
+        "--set", "bc_grad_steps=5", "--set", "critic_warmup=1", "--set", "pair_hidden=8"]
+CASES = [(1, "proposed", "paper"), (2, "proposed", "paper"), (2, "naive", "paper"),
+         (3, "proposed", "paper"), (1, "assign", "ours"), (2, "pack", "ours"), (3, "pack", "ours")]
 
 
 @pytest.fixture(scope="module")
@@ -31,14 +35,20 @@ def _records(run):
     return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
 
 
-@pytest.mark.parametrize("scenario,mapping", CASES)
-def test_train_evaluate_export(system, tmp_path, scenario, mapping):
+@pytest.mark.parametrize("scenario,mapping,recipe", CASES)
+def test_train_evaluate_export(system, tmp_path, scenario, mapping, recipe):
     run = tmp_path / "run"
-    tr.main(["--scenario", str(scenario), "--sensors", "3", "--channels", "2",
-             "--mapping", mapping, "--system", system, "--out", str(run), *TINY])
+    tr.main(["--scenario", str(scenario), "--sensors", "3", "--channels", "2", "--recipe", recipe,
+             "--mapping", mapping, "--system", system, "--out", str(run), *TINY,
+             *(OURS if recipe == "ours" else [])])
     for name in ("config.json", "system.json", "metrics.jsonl", "checkpoint.pt"):
         assert (run / name).exists(), name
     recs = _records(run)
+    if recipe == "ours":  # cloning rounds, then the start's evaluation as update 0
+        assert [r["bc_round"] for r in recs[:2]] == [1, 2]
+        assert recs[2]["update"] == 0 and recs[2]["eval_best_update"] == 0
+        assert recs[3]["critic_only"] and not recs[4]["critic_only"]
+        recs = recs[3:]
     assert [r["update"] for r in recs] == [1, 2]
     for key in ("avg_sum_mse", "approx_kl", "clipfrac", "explained_variance", "eval_det_mse"):
         assert key in recs[-1]
@@ -51,12 +61,14 @@ def test_train_evaluate_export(system, tmp_path, scenario, mapping):
     assert json.loads((tmp_path / "eval.json").read_text())["slots"] == 30
 
     folder = export(run / "checkpoint.pt", tmp_path / "models", slots=30, num_envs=1)
-    expected_id = f"s{scenario}{'naive' if mapping == 'naive' else ''}-n3-m2"
+    expected_id = {"paper": "paper-", "ours": ""}[recipe] * (mapping != "naive") + \
+        f"s{scenario}{'naive' if mapping == 'naive' else ''}-n3-m2"
     assert folder.name == expected_id
     assert sorted(p.name for p in folder.iterdir()) == ["actor.onnx", "card.json"]
     card = json.loads((folder / "card.json").read_text())
     assert card["id"] == expected_id and card["scenario"] == scenario
-    assert card["mapping"] == mapping and card["policy"] == "ppo"
+    assert card["mapping"] == mapping and card["policy"] == "ppo" and card["recipe"] == recipe
+    assert card["actor"]["structure"] == ("pairs" if recipe == "ours" else "mlp")
     assert (card["n_sensors"], card["n_channels"]) == (3, 2)
     assert card["system"] == json.loads(open(system).read())
     assert set(card["evaluation"]["results"]) == {"ppo", "round_robin", "greedy", "persistent"}
@@ -76,7 +88,7 @@ def test_dqn_train_and_evaluate(system, tmp_path):
     assert len(recs) == 2 and recs[-1]["loss"] is not None
     assert recs[-1]["epsilon"] == pytest.approx(0.999 ** 32)
     tr.main(["--scenario", "1", "--sensors", "3", "--channels", "2", "--system", system,
-             "--out", str(ppo_run), *TINY])
+             "--recipe", "paper", "--out", str(ppo_run), *TINY])
     report = ev.main(["--checkpoint", str(ppo_run / "checkpoint.pt"),
                       "--dqn", str(run / "checkpoint.pt"), "--slots", "20", "--num-envs", "1"])
     assert {"ppo", "dqn", "greedy"} <= set(report["results"])
@@ -104,6 +116,8 @@ def test_paper_sizes():
     assert hidden_sizes(10, 5) == [256, 183, 110]
     assert paper_episodes(10, 5) == 3536 and paper_episodes(6, 3) == 2122
     assert model_id(3, 10, 5) == "s3-n10-m5" and model_id(2, 10, 5, "naive") == "s2naive-n10-m5"
+    assert model_id(1, 10, 5, recipe="paper") == "paper-s1-n10-m5"
+    assert model_id(2, 10, 5, "pack", hard=True) == "hard-s2-n10-m5"
     np.testing.assert_equal(hidden_sizes(20, 10), [343, 245, 147])
 
 
@@ -138,6 +152,7 @@ def test_plot_writes_png_from_jsonl_logs(tmp_path):
 def test_export_cli_trains_when_no_checkpoint_is_given(system, tmp_path):
     from training import export as ex
     folder = ex.main(["--scenario", "3", "--sensors", "3", "--channels", "2", "--system", system,
+                      "--recipe", "paper", "--id", "s3-n3-m2",
                       "--episodes", "2", "--set", "episode_length=16", "--set", "num_envs=2",
                       "--set", "eval_every=0", "--run-dir", str(tmp_path / "run"),
                       "--models", str(tmp_path / "models"), "--slots", "20",
@@ -147,3 +162,55 @@ def test_export_cli_trains_when_no_checkpoint_is_given(system, tmp_path):
     card = json.loads((folder / "card.json").read_text())
     assert card["training"]["selected"]["which"] == "last"  # eval_every=0: no model selection
     assert card["evaluation"]["slots"] == 20
+
+
+def test_time_budget_stops_cleanly_and_keeps_the_start(system, tmp_path):
+    """A budget spent by the expert start: PPO stops after one update, the checkpoint holds
+    the start as the best actor, and --resume continues from there."""
+    run = tmp_path / "run"
+    out = tr.main(["--scenario", "2", "--system", system, "--out", str(run), "--episodes", "40",
+                   "--time-budget", "0.0001", *TINY[2:], *OURS])
+    assert out["update"] == 1
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ckpt["best"]["update"] == 0 and not ckpt["done"]
+    out = tr.main(["--scenario", "2", "--system", system, "--out", str(run), "--episodes", "40",
+                   "--resume", "--stop-after", "2", *TINY[2:], *OURS])
+    assert out["update"] == 2
+
+
+def test_bad_system_is_one_line_naming_the_field(tmp_path):
+    bad = tmp_path / "bad.json"
+    spec = json.loads(generate(3, 2, seed=0).to_json())
+    spec["radio"]["blocklength"] = -5
+    bad.write_text(json.dumps(spec))
+    with pytest.raises(SystemExit, match="blocklength"):
+        tr.main(["--scenario", "1", "--system", str(bad), "--no-progress"])
+
+
+def test_export_with_only_a_scenario_trains_the_default_system(tmp_path):
+    """`python -m training.export --scenario 3`, as DESIGN types it: (10,5), our recipe."""
+    from training import export as ex
+    folder = ex.main(["--scenario", "3", "--episodes", "2", "--set", "episode_length=8",
+                      "--set", "num_envs=2", "--set", "eval_every=0", *OURS,
+                      "--run-dir", str(tmp_path / "run"), "--models", str(tmp_path / "models"),
+                      "--no-eval", "--no-progress"])
+    assert folder == tmp_path / "models" / "s3-n10-m5"
+    card = json.loads((folder / "card.json").read_text())
+    assert (card["n_sensors"], card["n_channels"], card["mapping"]) == (10, 5, "pack")
+
+
+def test_exploding_costs_keep_losses_finite_and_warn(tmp_path):
+    """PPO from scratch on a system whose costs blow up: rewards are clipped, the losses stay
+    finite, and every clipped update is reported loudly."""
+    spec = json.loads(generate(3, 2, seed=0).to_json())
+    for plant in spec["plants"]:
+        plant["A"] = [[40.0, 0.0], [0.0, 40.0]]  # J(tau) ~ 40^(2 tau): inf within 100 slots
+    path = tmp_path / "wild.json"
+    path.write_text(json.dumps(spec))
+    with pytest.warns(RuntimeWarning, match="rewards clipped"):
+        tr.main(["--scenario", "1", "--recipe", "paper", "--system", str(path),
+                 "--out", str(tmp_path / "run"), "--episodes", "4", "--num-envs", "2",
+                 "--set", "episode_length=64", "--set", "eval_every=0", "--no-progress"])
+    recs = _records(tmp_path / "run")
+    assert all(np.isfinite(r["pg_loss"]) and np.isfinite(r["v_loss"]) for r in recs)
+    assert sum(r["clipped_rewards"] for r in recs) > 0

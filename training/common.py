@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from core.files import atomic_write_bytes
-from core.spec import SystemSpec, generate
+from core.spec import TRANSITION_GAIN_LEVELS, SystemSpec, generate
 
 #: Bumped when the checkpoint or card layout changes.
 FORMAT_VERSION = 1
@@ -43,10 +43,25 @@ def paper_episodes(n_sensors: int, n_channels: int) -> int:
     return math.ceil(250 * n_sensors / n_channels * math.sqrt(n_sensors * n_channels))
 
 
-def model_id(scenario: int, n_sensors: int, n_channels: int, mapping: str = "proposed") -> str:
-    """``s3-n10-m5``; the naive Scenario-2 benchmark is ``s2naive-n10-m5``."""
+def model_id(scenario: int, n_sensors: int, n_channels: int, mapping: str = "proposed",
+             recipe: str = "ours", hard: bool = False) -> str:
+    """DESIGN's ids: ``s3-n10-m5`` (the project's recipe), ``paper-s3-n10-m5`` (the paper's),
+    ``s2naive-n10-m5`` (the paper's naive benchmark), ``hard-`` first on transition channels."""
     tag = f"s{scenario}" + ("naive" if mapping == "naive" else "")
-    return f"{tag}-n{n_sensors}-m{n_channels}"
+    if recipe == "paper" and mapping != "naive":
+        tag = f"paper-{tag}"
+    return f"{'hard-' if hard else ''}{tag}-n{n_sensors}-m{n_channels}"
+
+
+def recipe_of(cfg) -> str:
+    """"paper" for the paper's flat MLP trained from scratch, else "ours"."""
+    return "paper" if cfg.actor == "mlp" and cfg.expert == "none" else "ours"
+
+
+def is_hard(spec) -> bool:
+    """Whether ``spec`` is on the ``transition`` channel family."""
+    levels, hard = spec.gain_levels_array, np.asarray(TRANSITION_GAIN_LEVELS)
+    return levels.shape == hard.shape and bool(np.allclose(levels, hard))
 
 
 # ---------------------------------------------------------------------- normalisation

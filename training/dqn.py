@@ -26,10 +26,10 @@ from core.env import RemoteEstimationVectorEnv
 from core.mapping import Allocation
 from core.plant import CostTable
 from core.spec import SystemSpec
-from training.common import (FORMAT_VERSION, ConfigDict, ObsNorm, hidden_sizes, load_checkpoint,
-                             mlp, open_run, paper_episodes, rollout_seed, save_checkpoint,
-                             set_torch_threads, split_obs)
+from training.common import (ConfigDict, ObsNorm, hidden_sizes, load_checkpoint, mlp,
+                             paper_episodes, rollout_seed, set_torch_threads, split_obs)
 from training.ppo import transform_reward
+from training.runner import Run
 
 MAX_ACTIONS = 200_000
 
@@ -136,76 +136,75 @@ class QNetwork(nn.Module):
         return self.net(self.norm(aoi, csi))
 
 
-def train(cfg: DQNConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
-          stop_after: int | None = None, progress: bool = True) -> dict:
-    """Train the DQN benchmark; same run-folder layout and resume contract as PPO."""
-    out, ckpt_path, log, ckpt, cfg, spec = open_run(out_dir, "dqn", cfg, spec, resume)
-    set_torch_threads(cfg.torch_threads)
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    n, m, E, T = cfg.n_sensors, cfg.n_channels, cfg.num_envs, cfg.episode_length
-    gains = spec.gain_levels_array
-    q, target = QNetwork(cfg, gains), QNetwork(cfg, gains)
-    target.load_state_dict(q.state_dict())
-    opt = torch.optim.Adam(q.parameters(), lr=cfg.lr)
-    table = action_table(n, m)
-    p_max = spec.radio.p_max_w
-    obs_dim = n + n * m
-    buf_obs = np.zeros((cfg.buffer_size, obs_dim), np.float32)
-    buf_next = np.zeros((cfg.buffer_size, obs_dim), np.float32)
-    buf_act = np.zeros(cfg.buffer_size, np.int64)
-    buf_rew = np.zeros(cfg.buffer_size, np.float32)
-    state = {"pos": 0, "full": False, "eps": cfg.eps_start, "grad_steps": 0}
-    start = 0
-    if ckpt is not None:
-        q.load_state_dict(ckpt["q"])
-        target.load_state_dict(ckpt["target"])
-        opt.load_state_dict(ckpt["opt"])
-        rng.bit_generator.state = ckpt["rng"]
-        torch.set_rng_state(ckpt["torch_rng"])
-        for name, arr in (("obs", buf_obs), ("next", buf_next), ("act", buf_act), ("rew", buf_rew)):
-            arr[:] = ckpt["buffer"][name]
-        state.update(ckpt["state"])
-        start = ckpt["update"]
-        log.truncate(ckpt["log_offset"])
+class DQN:
+    """The DQN benchmark as a :class:`training.runner.Algorithm`."""
 
-    floor = CostTable(spec.plant_matrices()).floor()
-    envs = RemoteEstimationVectorEnv(spec, 1, num_envs=E, episode_length=T)
+    name = "dqn"
 
-    def checkpoint(next_update: int, done: bool) -> None:
-        save_checkpoint(ckpt_path, {
-            "format": FORMAT_VERSION, "algo": "dqn", "config": cfg.to_dict(),
-            "system": spec.to_json(), "update": next_update, "done": done,
-            "q": q.state_dict(), "target": target.state_dict(), "opt": opt.state_dict(),
-            "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-            "buffer": {"obs": buf_obs, "next": buf_next, "act": buf_act, "rew": buf_rew},
-            "state": dict(state), "log_offset": log.offset()})
+    def __init__(self, cfg: DQNConfig, spec: SystemSpec, run: Run):
+        self.cfg, self.spec = cfg, spec
+        set_torch_threads(cfg.torch_threads)
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        n, m = cfg.n_sensors, cfg.n_channels
+        gains = spec.gain_levels_array
+        self.q, self.target = QNetwork(cfg, gains), QNetwork(cfg, gains)
+        self.target.load_state_dict(self.q.state_dict())
+        self.opt = torch.optim.Adam(self.q.parameters(), lr=cfg.lr)
+        self.table = action_table(n, m)
+        obs_dim = n + n * m
+        self.buffer = {"obs": np.zeros((cfg.buffer_size, obs_dim), np.float32),
+                       "next": np.zeros((cfg.buffer_size, obs_dim), np.float32),
+                       "act": np.zeros(cfg.buffer_size, np.int64),
+                       "rew": np.zeros(cfg.buffer_size, np.float32)}
+        self.state = {"pos": 0, "full": False, "eps": cfg.eps_start, "grad_steps": 0}
+        self.num_updates = cfg.num_updates
+        if run.ckpt is not None:
+            ckpt = run.ckpt
+            self.q.load_state_dict(ckpt["q"])
+            self.target.load_state_dict(ckpt["target"])
+            self.opt.load_state_dict(ckpt["opt"])
+            self.rng.bit_generator.state = ckpt["rng"]
+            torch.set_rng_state(ckpt["torch_rng"])
+            for name, arr in self.buffer.items():
+                arr[:] = ckpt["buffer"][name]
+            self.state.update(ckpt["state"])
+        self.floor = CostTable(spec.plant_matrices()).floor()
+        self.envs = RemoteEstimationVectorEnv(spec, 1, num_envs=cfg.num_envs,
+                                              episode_length=cfg.episode_length)
 
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=cfg.num_updates, initial=start, unit="upd", dynamic_ncols=True,
-                   desc=f"dqn s1 ({n},{m})")
-    record: dict = {}
-    t0 = time.perf_counter()
-    for update in range(start, cfg.num_updates):
+    def state_dict(self) -> dict:
+        return {"q": self.q.state_dict(), "target": self.target.state_dict(),
+                "opt": self.opt.state_dict(), "rng": self.rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(), "buffer": self.buffer,
+                "state": dict(self.state)}
+
+    def postfix(self, record: dict) -> dict:
+        return {"avg_sum_mse": f"{record['avg_sum_mse']:.2f}", "eps": f"{record['epsilon']:.3f}"}
+
+    def update(self, update: int) -> dict:
+        cfg, q, target, rng, state, buf = self.cfg, self.q, self.target, self.rng, self.state, \
+            self.buffer
+        n, m, E, T = cfg.n_sensors, cfg.n_channels, cfg.num_envs, cfg.episode_length
+        p_max = self.spec.radio.p_max_w
         tu = time.perf_counter()
-        obs, _ = envs.reset(seed=rollout_seed(cfg.seed, update, E))
+        obs, _ = self.envs.reset(seed=rollout_seed(cfg.seed, update, E))
         costs, losses = [], []
         for _ in range(T):
             with torch.no_grad():
                 greedy = q(*split_obs(torch.from_numpy(obs), n, m)).argmax(-1).numpy()
             explore = rng.random(E) < state["eps"]
             action = np.where(explore, rng.integers(0, cfg.n_actions, E), greedy)
-            channel = table[action]
+            channel = self.table[action]
             alloc = Allocation(channel, np.where(channel >= 0, p_max, 0.0))
-            nxt, _, _, trunc, info = envs.step_allocation(alloc)
+            nxt, _, _, trunc, info = self.envs.step_allocation(alloc)
             boot = nxt.copy()
             if trunc.any():
                 boot[info["_final_obs"]] = info["final_obs"][info["_final_obs"]]
-            reward = transform_reward(info["cost"], cfg.reward_scale, floor)
+            reward = transform_reward(info["cost"], cfg.reward_scale, self.floor)
             idx = (state["pos"] + np.arange(E)) % cfg.buffer_size
-            buf_obs[idx], buf_next[idx], buf_act[idx], buf_rew[idx] = obs, boot, action, reward
+            buf["obs"][idx], buf["next"][idx], buf["act"][idx], buf["rew"][idx] = \
+                obs, boot, action, reward
             state["full"] = state["full"] or state["pos"] + E >= cfg.buffer_size
             state["pos"] = int((state["pos"] + E) % cfg.buffer_size)
             obs = nxt
@@ -214,39 +213,36 @@ def train(cfg: DQNConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
             size = cfg.buffer_size if state["full"] else state["pos"]
             if size >= max(cfg.learning_starts, cfg.minibatch_size):
                 b = rng.integers(0, size, cfg.minibatch_size)
-                o, o2 = torch.from_numpy(buf_obs[b]), torch.from_numpy(buf_next[b])
+                o, o2 = torch.from_numpy(buf["obs"][b]), torch.from_numpy(buf["next"][b])
                 with torch.no_grad():  # no termination: always bootstrap
-                    y = torch.from_numpy(buf_rew[b]) + cfg.gamma * target(
+                    y = torch.from_numpy(buf["rew"][b]) + cfg.gamma * target(
                         *split_obs(o2, n, m)).max(-1).values
-                qa = q(*split_obs(o, n, m)).gather(1, torch.from_numpy(buf_act[b])[:, None])[:, 0]
+                qa = q(*split_obs(o, n, m)).gather(1, torch.from_numpy(buf["act"][b])[:, None])[:, 0]
                 loss = nn.functional.smooth_l1_loss(qa, y)
-                opt.zero_grad()
+                self.opt.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(q.parameters(), cfg.max_grad_norm)
-                opt.step()
+                self.opt.step()
                 losses.append(loss.item())
                 state["grad_steps"] += 1
                 if state["grad_steps"] % cfg.target_every == 0:
                     target.load_state_dict(q.state_dict())
         done_updates = update + 1
-        record = {"update": done_updates, "episodes": min(done_updates * E, cfg.episodes),
-                  "slots": done_updates * E * T, "avg_sum_mse": float(np.mean(costs)),
-                  "loss": float(np.mean(losses)) if losses else None,
-                  "epsilon": state["eps"], "update_s": time.perf_counter() - tu}
-        log.write(record)
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(avg_sum_mse=f"{record['avg_sum_mse']:.2f}", eps=f"{state['eps']:.3f}")
-        last = done_updates == cfg.num_updates
-        stopping = stop_after is not None and done_updates >= stop_after
-        if last or stopping or done_updates % cfg.checkpoint_every == 0:
-            checkpoint(done_updates, last)
-        if stopping and not last:
-            break
-    if bar is not None:
-        bar.close()
-    return {"update": record.get("update", start), "last": record,
-            "wall_s": time.perf_counter() - t0, "out": str(out)}
+        return {"update": done_updates, "episodes": min(done_updates * E, cfg.episodes),
+                "slots": done_updates * E * T, "avg_sum_mse": float(np.mean(costs)),
+                "loss": float(np.mean(losses)) if losses else None,
+                "epsilon": state["eps"], "update_s": time.perf_counter() - tu}
+
+
+def train(cfg: DQNConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
+          stop_after: int | None = None, progress: bool = True,
+          time_budget_s: float | None = None) -> dict:
+    """Train the DQN benchmark; same run folder, resume contract and runner as PPO."""
+    run = Run(out_dir, "dqn", cfg, spec, resume, time_budget_s)
+    algo = DQN(run.cfg, run.spec, run)
+    cfg = run.cfg
+    return run.learn(algo, checkpoint_every=cfg.checkpoint_every, stop_after=stop_after,
+                     progress=progress, desc=f"dqn s1 ({cfg.n_sensors},{cfg.n_channels})")
 
 
 def load_dqn_policy(checkpoint_path):

@@ -2,7 +2,8 @@
 
 ::
 
-    python -m training.export --scenario 3 --sensors 10 --channels 5     # trains first
+    python -m training.export --scenario 3                               # trains (10,5) first
+    python -m training.export --scenario 1 --sensors 20 --channels 10 --recipe paper
     python -m training.export --checkpoint runs/s3-n10-m5/checkpoint.pt  # exports a run
 
 The graph takes ``aoi`` float32 [batch, N] and ``csi`` float32 [batch, N, M] (raw power
@@ -31,7 +32,8 @@ from torch import nn
 from core.files import atomic_write_bytes
 from core.policies import virtual_action_policy
 from core.spec import SystemSpec
-from training.common import FORMAT_VERSION, atomic_write_json, model_id, set_torch_threads
+from training.common import (FORMAT_VERSION, atomic_write_json, is_hard, model_id, recipe_of,
+                             set_torch_threads)
 
 TOLERANCE = 1e-5
 OPSET = 20
@@ -125,6 +127,7 @@ def _training_summary(cfg, run_dir: Path | None) -> dict:
     log = None if run_dir is None else run_dir / "metrics.jsonl"
     if log is not None and log.exists():
         rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        rows = [r for r in rows if "avg_sum_mse" in r]  # PPO updates, not expert-start records
         if rows:
             tail = rows[-max(1, len(rows) // 20):]
             summary.update({
@@ -161,11 +164,16 @@ def export(checkpoint, models_dir="models", *, slots: int | None = None, seed: i
     from training.ppo import load_actor
     set_torch_threads(1)
     actor, cfg, spec = load_actor(checkpoint)
-    mid = model_name or model_id(cfg.scenario, cfg.n_sensors, cfg.n_channels, cfg.mapping)
+    recipe = recipe_of(cfg)
+    mid = model_name or model_id(cfg.scenario, cfg.n_sensors, cfg.n_channels, cfg.mapping,
+                                 recipe, is_hard(spec))
     data = to_onnx_bytes(actor, cfg.n_sensors, cfg.n_channels)
     max_diff = check_onnx(data, actor, spec)
     card = {
         "id": mid, "scenario": cfg.scenario, "mapping": cfg.mapping, "policy": "ppo",
+        "recipe": recipe,
+        "actor": {"structure": cfg.actor, "expert_start": cfg.expert,
+                  "parameters": sum(p.numel() for p in actor.parameters())},
         "n_sensors": cfg.n_sensors, "n_channels": cfg.n_channels,
         "virtual_dim": cfg.action_dim,
         "inputs": {"aoi": ["batch", cfg.n_sensors], "csi": ["batch", cfg.n_sensors, cfg.n_channels]},
@@ -205,49 +213,35 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m training.export", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", help="PPO checkpoint to export (else: train first)")
-    p.add_argument("--scenario", type=int, choices=(1, 2, 3))
-    p.add_argument("--sensors", type=int)
-    p.add_argument("--channels", type=int)
-    p.add_argument("--mapping", default="proposed", choices=("proposed", "naive"))
-    p.add_argument("--system", help="system spec JSON for training (default: generate)")
-    p.add_argument("--system-seed", type=int, default=0)
-    p.add_argument("--episodes", type=int, default=0)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
-    p.add_argument("--run-dir", help="training run folder when training (default runs/<id>)")
     p.add_argument("--models", default="models", help="models folder")
+    p.add_argument("--id", dest="model_name", help="model id (default: DESIGN's id)")
     p.add_argument("--slots", type=int, default=None, help="evaluation slots (10,000)")
     p.add_argument("--eval-seed", type=int, default=None)
     p.add_argument("--no-eval", action="store_true", help="skip the card's evaluation")
     p.add_argument("--baseline-cache", default="runs/baseline_cache.json",
                    help="JSON cache of baseline evaluations shared between exports ('' = off)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--run-dir", help="training run folder when training (default runs/<id>)")
     return p
 
 
 def main(argv=None) -> Path:
-    args = build_parser().parse_args(argv)
+    """Export ``--checkpoint``, or train first with ``python -m training.train``'s options
+    (any option not listed here goes to it, e.g. ``--scenario 3 --time-budget 10``)."""
+    args, train_argv = build_parser().parse_known_args(argv)
     checkpoint = args.checkpoint
     if checkpoint is None:
-        if None in (args.scenario, args.sensors, args.channels):
-            raise SystemExit("give --checkpoint, or --scenario --sensors --channels to train")
         from training import train as tr
-        mid = model_id(args.scenario, args.sensors, args.channels, args.mapping)
-        run_dir = args.run_dir or f"runs/{mid}"
-        argv_train = ["--scenario", str(args.scenario), "--sensors", str(args.sensors),
-                      "--channels", str(args.channels), "--mapping", args.mapping,
-                      "--episodes", str(args.episodes), "--seed", str(args.seed),
-                      "--system-seed", str(args.system_seed), "--out", run_dir, "--resume"]
-        if args.system:
-            argv_train += ["--system", args.system]
-        for s in args.set:
-            argv_train += ["--set", s]
-        if args.no_progress:
-            argv_train.append("--no-progress")
-        tr.main(argv_train)
-        checkpoint = str(Path(run_dir) / "checkpoint.pt")
+        if not train_argv:
+            raise SystemExit("give --checkpoint, or the training options (at least --scenario)")
+        targs = tr.build_parser().parse_args(train_argv)
+        if args.run_dir:
+            targs.out = args.run_dir
+        targs.resume = True  # an interrupted export picks up where it stopped
+        result = tr.run(targs)
+        checkpoint = str(Path(result["out"]) / "checkpoint.pt")
     folder = export(checkpoint, args.models, slots=args.slots, seed=args.eval_seed,
-                    evaluate=not args.no_eval, baseline_cache=args.baseline_cache or None)
+                    evaluate=not args.no_eval, baseline_cache=args.baseline_cache or None,
+                    model_name=args.model_name)
     card = json.loads((folder / "card.json").read_text())
     print(f"wrote {folder}/actor.onnx and card.json")
     if "evaluation" in card:

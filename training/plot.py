@@ -55,11 +55,12 @@ def plot(runs, out, *, smooth: int = 10, log: bool = False, title: str | None = 
     curves, dots = [], []
     for i, run in enumerate(map(Path, runs)):
         rows = read_jsonl(run / "metrics.jsonl")
-        if not rows:
+        updates = [r for r in rows if "avg_sum_mse" in r]  # not the expert-start records
+        if not updates:
             continue
         color = f"C{i}"
-        ep = np.array([r["episodes"] for r in rows], dtype=float)
-        mse = np.array([r["avg_sum_mse"] for r in rows], dtype=float)
+        ep = np.array([r["episodes"] for r in updates], dtype=float)
+        mse = np.array([r["avg_sum_mse"] for r in updates], dtype=float)
         curve = moving_average(mse, smooth)
         curves.append(curve)
         ax.plot(ep, curve, color=color, lw=1.4, label=_label(run))

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -28,17 +29,20 @@ import torch
 from torch import nn
 from torch.distributions import Normal
 
-from core.env import RemoteEstimationVectorEnv
+from core.env import RemoteEstimationVectorEnv, split_observation
 from core.evaluate import evaluate_policy
-from core.mapping import virtual_dim
+from core.mapping import check_scenario, virtual_dim
 from core.plant import CostTable
-from core.policies import virtual_action_policy
+from core.policies import BASELINES, make_policy, virtual_action_policy
 from core.spec import SystemSpec
-from training.common import (FORMAT_VERSION, ConfigDict, ObsNorm, hidden_sizes, load_checkpoint,
-                             mlp, open_run, paper_episodes, rollout_seed, save_checkpoint,
-                             set_torch_threads, split_obs)
+from training.actors import FlatFeatures, PairActor, PairCritic
+from training.common import (ConfigDict, ObsNorm, hidden_sizes, load_checkpoint, mlp,
+                             paper_episodes, rollout_seed, set_torch_threads, split_obs)
+from training.expert import clone, expert_targets
+from training.runner import Run
 
 REWARD_SCALES = ("none", "floor", "log")
+ACTORS = ("mlp", "features", "pairs")
 EVAL_SEED = 987_654  # periodic deterministic evaluation (model selection), fixed: CRN
 VALUE_TARGETS = ("gae", "td0")
 
@@ -120,6 +124,38 @@ class PPOConfig(ConfigDict):
     """Updates between atomic checkpoints (and always at the end)."""
     torch_threads: int = 1
     """torch intra-op threads (the machine is shared; small MLPs)."""
+    actor: str = "mlp"
+    """Network: "mlp" (the paper's flat MLP over the N(M+1) inputs, via obs_norm), "features"
+    (the same flat MLP over training.actors' in-graph system features, an ablation) or "pairs"
+    (training.actors: shared per-pair weights, pooled contexts, the same features)."""
+    pair_hidden: int = 64
+    """Width of the "pairs" networks."""
+    expert: str = "none"
+    """Expert start (training.expert): "none" (the paper: PPO from scratch) or a
+    core.policies baseline ("greedy") cloned with DAgger before PPO."""
+    bc_rounds: int = 4
+    """Behaviour-cloning rounds: round 0 on the expert's states, then DAgger rounds."""
+    bc_envs: int = 32
+    """Envs per cloning round."""
+    bc_steps: int = 64
+    """Slots per env per cloning round."""
+    bc_grad_steps: int = 400
+    """Adam steps per cloning round, on all states so far."""
+    bc_batch: int = 128
+    """Cloning minibatch size."""
+    bc_lr: float = 1e-3
+    """Cloning learning rate."""
+    expert_coef: float = 0.0
+    """Weight of a behaviour-cloning term ||mean - expert action||^2 in the PPO actor loss,
+    on the rollout's states labelled by the expert (0 = off, pure PPO after the start)."""
+    expert_decay: float = 0.99
+    """expert_coef is multiplied by this after every update."""
+    critic_warmup: int = 10
+    """After an expert start, updates that fit only the critic (the actor is held), so the
+    first policy gradients use a critic of the expert's values rather than of noise."""
+    reward_clip: float = 1e4
+    """Rewards are clipped at -reward_clip (in floor units): a diverging rollout's costs
+    (up to inf) keep the losses finite. Every clipped rollout is counted and reported."""
 
     # derived (filled by finalize) ------------------------------------------------------
     action_dim: int = field(default=0, metadata={"derived": True})
@@ -135,6 +171,11 @@ class PPOConfig(ConfigDict):
             raise ValueError(f"reward_scale: must be one of {REWARD_SCALES}")
         if self.value_target not in VALUE_TARGETS:
             raise ValueError(f"value_target: must be one of {VALUE_TARGETS}")
+        if self.actor not in ACTORS:
+            raise ValueError(f"actor: must be one of {ACTORS}, got {self.actor!r}")
+        if self.expert not in ("none", *BASELINES):
+            raise ValueError(f"expert: must be 'none' or one of {BASELINES}, got {self.expert!r}")
+        check_scenario(self.scenario, self.mapping)
         if self.episodes <= 0:
             self.episodes = paper_episodes(self.n_sensors, self.n_channels)
         self.hidden_multipliers = tuple(self.hidden_multipliers)
@@ -151,10 +192,10 @@ class PPOConfig(ConfigDict):
 class Actor(nn.Module):
     """(AoI, CSI) -> mean (tanh) and std (softplus) of the virtual action, (B, D) each."""
 
-    def __init__(self, cfg: PPOConfig, gain_levels):
+    def __init__(self, cfg: PPOConfig, gain_levels, norm: nn.Module | None = None):
         super().__init__()
-        self.norm = ObsNorm(cfg.n_sensors, cfg.n_channels, cfg.obs_norm, gain_levels,
-                            cfg.aoi_scale)
+        self.norm = norm if norm is not None else ObsNorm(
+            cfg.n_sensors, cfg.n_channels, cfg.obs_norm, gain_levels, cfg.aoi_scale)
         *body, _ = mlp(self.norm.in_dim, list(cfg.hidden), 1)  # hidden layers + ReLUs
         self.body = nn.Sequential(*body)
         self.mean_head = nn.Linear(cfg.hidden[-1], cfg.action_dim)
@@ -173,13 +214,29 @@ class Actor(nn.Module):
         return torch.tanh(self.mean_head(self.body(self.norm(aoi, csi))))
 
 
+def make_actor(cfg: PPOConfig, spec: SystemSpec) -> nn.Module:
+    """The actor of ``cfg.actor`` for ``spec``."""
+    if cfg.actor == "pairs":
+        return PairActor(spec, cfg.scenario, cfg.mapping, cfg.pair_hidden, cfg.init_std)
+    norm = FlatFeatures(spec) if cfg.actor == "features" else None
+    return Actor(cfg, spec.gain_levels_array, norm)
+
+
+def make_critic(cfg: PPOConfig, spec: SystemSpec) -> nn.Module:
+    """The critic of ``cfg.actor`` for ``spec``."""
+    if cfg.actor == "pairs":
+        return PairCritic(spec, cfg.pair_hidden)
+    norm = FlatFeatures(spec) if cfg.actor == "features" else None
+    return Critic(cfg, spec.gain_levels_array, norm)
+
+
 class Critic(nn.Module):
     """(AoI, CSI) -> V(s), shape (B,)."""
 
-    def __init__(self, cfg: PPOConfig, gain_levels):
+    def __init__(self, cfg: PPOConfig, gain_levels, norm: nn.Module | None = None):
         super().__init__()
-        self.norm = ObsNorm(cfg.n_sensors, cfg.n_channels, cfg.obs_norm, gain_levels,
-                            cfg.aoi_scale)
+        self.norm = norm if norm is not None else ObsNorm(
+            cfg.n_sensors, cfg.n_channels, cfg.obs_norm, gain_levels, cfg.aoi_scale)
         self.net = mlp(self.norm.in_dim, list(cfg.hidden), 1, out_gain=1.0)
 
     def forward(self, aoi: torch.Tensor, csi: torch.Tensor) -> torch.Tensor:
@@ -218,127 +275,137 @@ def transform_reward(cost: np.ndarray, mode: str, floor: float) -> np.ndarray:
 # ------------------------------------------------------------------------------ training
 
 
-def train(cfg: PPOConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
-          stop_after: int | None = None, progress: bool = True) -> dict:
-    """Train PPO; write ``config.json``, ``system.json``, ``metrics.jsonl``, ``checkpoint.pt``.
+class PPO:
+    """PPO as a :class:`training.runner.Algorithm`: set-up (and the expert start) in the
+    constructor, one rollout + learning phase per :meth:`update`."""
 
-    Parameters
-    ----------
-    cfg : PPOConfig (finalized here)
-    spec : core.spec.SystemSpec; on resume the run folder's own spec is used.
-    out_dir : run folder.
-    resume : continue from ``out_dir/checkpoint.pt`` exactly where it was written.
-    stop_after : stop (as if killed, after a checkpoint) once this many updates are done.
-    progress : show a tqdm bar with the running average sum MSE.
+    name = "ppo"
 
-    Returns
-    -------
-    dict with the final update count and the last metrics record.
-    """
-    out, ckpt_path, log, ckpt, cfg, spec = open_run(out_dir, "ppo", cfg, spec, resume)
-    if (spec.n_sensors, spec.n_channels) != (cfg.n_sensors, cfg.n_channels):
-        raise ValueError("config N, M do not match the system spec")
-    set_torch_threads(cfg.torch_threads)
-    torch.manual_seed(cfg.seed)
-    gen = torch.Generator().manual_seed(cfg.seed)
+    def __init__(self, cfg: PPOConfig, spec: SystemSpec, run: Run):
+        if (spec.n_sensors, spec.n_channels) != (cfg.n_sensors, cfg.n_channels):
+            raise ValueError("config N, M do not match the system spec")
+        self.cfg, self.spec = cfg, spec
+        set_torch_threads(cfg.torch_threads)
+        torch.manual_seed(cfg.seed)
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.actor, self.critic = make_actor(cfg, spec), make_critic(cfg, spec)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, eps=1e-5)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=1e-5)
+        self.num_updates = cfg.num_updates
+        self.best = {"mse": math.inf, "update": 0, "actor": None}
+        ckpt = run.ckpt
+        if ckpt is not None:
+            self.actor.load_state_dict(ckpt["actor"])
+            self.critic.load_state_dict(ckpt["critic"])
+            self.actor_opt.load_state_dict(ckpt["actor_opt"])
+            self.critic_opt.load_state_dict(ckpt["critic_opt"])
+            self.gen.set_state(ckpt["generator"])
+            self.best = ckpt.get("best") or self.best
+        self.floor = CostTable(spec.plant_matrices()).floor()
+        self.envs = RemoteEstimationVectorEnv(spec, cfg.scenario, num_envs=cfg.num_envs,
+                                              mapping=cfg.mapping,
+                                              episode_length=cfg.episode_length)
+        self.use_expert = cfg.expert != "none" and cfg.expert_coef > 0
+        self.expert = make_policy(cfg.expert, spec, cfg.scenario) if self.use_expert else None
+        self.window = deque(maxlen=20)
+        if ckpt is None and cfg.expert != "none":
+            # Expert start, then the start is the best so far: selection never ships worse.
+            clone(self.actor, spec, cfg, cfg.seed, run.deadline, run.log.write)
+            mse = self.deterministic_eval()
+            self.best = {"mse": mse, "update": 0, "actor": self._actor_copy()}
+            run.log.write({"update": 0, "episodes": 0, "slots": 0, "eval_det_mse": mse,
+                           "eval_best_mse": mse, "eval_best_update": 0, "update_s": 0.0,
+                           "expert_start": cfg.expert})
+            run.checkpoint(self, 0, False)
 
-    gains = spec.gain_levels_array
-    actor, critic = Actor(cfg, gains), Critic(cfg, gains)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr, eps=1e-5)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr, eps=1e-5)
-    start = 0
-    if ckpt is not None:
-        actor.load_state_dict(ckpt["actor"])
-        critic.load_state_dict(ckpt["critic"])
-        actor_opt.load_state_dict(ckpt["actor_opt"])
-        critic_opt.load_state_dict(ckpt["critic_opt"])
-        gen.set_state(ckpt["generator"])
-        start = ckpt["update"]
-        log.truncate(ckpt["log_offset"])  # drop records written after the checkpoint
+    def _actor_copy(self) -> dict:
+        return {k: v.clone() for k, v in self.actor.state_dict().items()}
 
-    floor = CostTable(spec.plant_matrices()).floor()
-    envs = RemoteEstimationVectorEnv(spec, cfg.scenario, num_envs=cfg.num_envs,
-                                     mapping=cfg.mapping, episode_length=cfg.episode_length)
-    T, E, D = cfg.episode_length, cfg.num_envs, cfg.action_dim
-    obs_dim = envs.single_observation_space.shape[0]
-    obs_buf = torch.zeros((T, E, obs_dim))
-    boot_buf = torch.zeros((T, E, obs_dim))  # s_{t+1} of the same episode (pre-reset at a cut)
-    act_buf = torch.zeros((T, E, D))
-    logp_buf = torch.zeros((T, E))
-    rew_buf = torch.zeros((T, E))
-    cut_buf = torch.zeros((T, E), dtype=torch.bool)
-    cost_buf = np.zeros((T, E))
+    def state_dict(self) -> dict:
+        return {"best": self.best, "actor": self.actor.state_dict(),
+                "critic": self.critic.state_dict(), "actor_opt": self.actor_opt.state_dict(),
+                "critic_opt": self.critic_opt.state_dict(), "generator": self.gen.get_state()}
 
-    best = {"mse": math.inf, "update": 0, "actor": None}
-    if ckpt is not None and ckpt.get("best") is not None:
-        best = ckpt["best"]
+    def postfix(self, record: dict) -> dict:
+        return {"avg_sum_mse": f"{np.mean(self.window):.2f}", "kl": f"{record['approx_kl']:.4f}",
+                "det": f"{self.best['mse']:.2f}"}
 
-    def deterministic_eval() -> float:
+    def deterministic_eval(self) -> float:
+        """Average sum MSE of the actor's mean on the fixed evaluation seed (CRN)."""
         def mean_fn(aoi, csi):
             with torch.no_grad():
-                return actor.mean(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
-        r = evaluate_policy(spec, cfg.scenario,
-                            virtual_action_policy(mean_fn, spec, cfg.scenario, cfg.mapping),
+                return self.actor.mean(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
+        cfg = self.cfg
+        r = evaluate_policy(self.spec, cfg.scenario,
+                            virtual_action_policy(mean_fn, self.spec, cfg.scenario, cfg.mapping),
                             slots=cfg.eval_slots, seed=EVAL_SEED, num_envs=cfg.eval_envs)
         return float(r.mean) if math.isfinite(r.mean) else math.inf
 
-    def checkpoint(next_update: int, done: bool) -> None:
-        save_checkpoint(ckpt_path, {"best": best,
-            "format": FORMAT_VERSION, "algo": "ppo", "config": cfg.to_dict(),
-            "system": spec.to_json(), "update": next_update, "done": done,
-            "actor": actor.state_dict(), "critic": critic.state_dict(),
-            "actor_opt": actor_opt.state_dict(), "critic_opt": critic_opt.state_dict(),
-            "generator": gen.get_state(), "log_offset": log.offset()})
-
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=cfg.num_updates, initial=start, unit="upd", dynamic_ncols=True,
-                   desc=f"ppo s{cfg.scenario}{'naive' if cfg.mapping == 'naive' else ''} "
-                        f"({cfg.n_sensors},{cfg.n_channels})")
-    window = deque(maxlen=20)
-    record: dict = {}
-    t0 = time.perf_counter()
-    update = start
-    for update in range(start, cfg.num_updates):
-        tu = time.perf_counter()
-        # ---- experience generation: one episode per env ----------------------------
-        obs, _ = envs.reset(seed=rollout_seed(cfg.seed, update, E))
+    def rollout(self, update: int) -> dict:
+        """One episode of T slots in each env, sampled from the current policy."""
+        cfg, actor = self.cfg, self.actor
+        n, m = cfg.n_sensors, cfg.n_channels
+        T, E, D = cfg.episode_length, cfg.num_envs, cfg.action_dim
+        obs_dim = n + n * m
+        buf = {"obs": torch.zeros((T, E, obs_dim)),
+               "boot": torch.zeros((T, E, obs_dim)),  # s_{t+1} of the same episode
+               "act": torch.zeros((T, E, D)), "logp": torch.zeros((T, E)),
+               "cut": torch.zeros((T, E), dtype=torch.bool), "expert": torch.zeros((T, E, D))}
+        cost = np.zeros((T, E))
+        obs, _ = self.envs.reset(seed=rollout_seed(cfg.seed, update, E))
         for t in range(T):
             obs_t = torch.as_tensor(obs, dtype=torch.float32)
             with torch.no_grad():
-                mean, std = actor(*split_obs(obs_t, cfg.n_sensors, cfg.n_channels))
-                action = mean + std * torch.randn(mean.shape, generator=gen)
+                mean, std = actor(*split_obs(obs_t, n, m))
+                action = mean + std * torch.randn(mean.shape, generator=self.gen)
                 logp = Normal(mean, std).log_prob(action).sum(-1)
-            obs, _, _, trunc, info = envs.step(action.numpy())
+            if self.use_expert:
+                aoi_np, csi_np = split_observation(obs_t.numpy(), n, m)
+                buf["expert"][t] = torch.as_tensor(expert_targets(
+                    self.expert, cfg.scenario, cfg.mapping, self.spec, aoi_np, csi_np),
+                    dtype=torch.float32)
+            obs, _, _, trunc, info = self.envs.step(action.numpy())
             boot = obs.copy()
             if trunc.any():
                 boot[info["_final_obs"]] = info["final_obs"][info["_final_obs"]]
-            obs_buf[t], act_buf[t], logp_buf[t] = obs_t, action, logp
-            boot_buf[t] = torch.as_tensor(boot, dtype=torch.float32)
-            cut_buf[t] = torch.as_tensor(trunc)
-            cost_buf[t] = info["cost"]
-        rew_buf[:] = torch.as_tensor(transform_reward(cost_buf, cfg.reward_scale, floor),
-                                     dtype=torch.float32)
+            buf["obs"][t], buf["act"][t], buf["logp"][t] = obs_t, action, logp
+            buf["boot"][t] = torch.as_tensor(boot, dtype=torch.float32)
+            buf["cut"][t] = torch.as_tensor(trunc)
+            cost[t] = info["cost"]
+        buf["cost"] = cost
+        return buf
+
+    def update(self, update: int) -> dict:
+        cfg, actor, critic = self.cfg, self.actor, self.critic
+        n, m = cfg.n_sensors, cfg.n_channels
+        T, E, D = cfg.episode_length, cfg.num_envs, cfg.action_dim
+        tu = time.perf_counter()
+        buf = self.rollout(update)
+        cost = buf["cost"]
+        reward = transform_reward(cost, cfg.reward_scale, self.floor)
+        clipped = int((reward < -cfg.reward_clip).sum())
+        rew = torch.as_tensor(np.maximum(reward, -cfg.reward_clip), dtype=torch.float32)
         env_time = time.perf_counter() - tu
 
-        # ---- advantages and critic targets -------------------------------------------
-        flat_obs = obs_buf.reshape(T * E, obs_dim)
+        # ---- advantages and critic targets ---------------------------------------------
+        flat_obs = buf["obs"].reshape(T * E, -1)
         with torch.no_grad():
-            values = critic(*split_obs(flat_obs, cfg.n_sensors, cfg.n_channels)).reshape(T, E)
-            next_values = critic(*split_obs(boot_buf.reshape(T * E, obs_dim), cfg.n_sensors,
-                                            cfg.n_channels)).reshape(T, E)
-        adv = gae(rew_buf, values, next_values, cut_buf, cfg.gamma, cfg.gae_lambda)
-        returns = adv + values if cfg.value_target == "gae" else rew_buf + cfg.gamma * next_values
+            values = critic(*split_obs(flat_obs, n, m)).reshape(T, E)
+            next_values = critic(*split_obs(buf["boot"].reshape(T * E, -1), n, m)).reshape(T, E)
+        adv = gae(rew, values, next_values, buf["cut"], cfg.gamma, cfg.gae_lambda)
+        returns = adv + values if cfg.value_target == "gae" else rew + cfg.gamma * next_values
 
-        # ---- policy update ---------------------------------------------------------
-        b_aoi, b_csi = split_obs(flat_obs, cfg.n_sensors, cfg.n_channels)
-        b_act, b_logp = act_buf.reshape(T * E, D), logp_buf.reshape(-1)
+        # ---- policy and critic update ----------------------------------------------------
+        b_aoi, b_csi = split_obs(flat_obs, n, m)
+        b_act, b_logp = buf["act"].reshape(T * E, D), buf["logp"].reshape(-1)
         b_adv, b_ret, b_val = adv.reshape(-1), returns.reshape(-1), values.reshape(-1)
+        b_expert = buf["expert"].reshape(T * E, D)
+        expert_w = cfg.expert_coef * cfg.expert_decay ** update if self.use_expert else 0.0
+        warming_up = cfg.expert != "none" and update < cfg.critic_warmup
         n_batch = T * E
         stats = {"pg_loss": [], "v_loss": [], "entropy": [], "approx_kl": [], "clipfrac": []}
         for _ in range(cfg.update_epochs):
-            perm = torch.randperm(n_batch, generator=gen)
+            perm = torch.randperm(n_batch, generator=self.gen)
             for lo in range(0, n_batch, cfg.minibatch_size):
                 idx = perm[lo:lo + cfg.minibatch_size]
                 mean, std = actor(b_aoi[idx], b_csi[idx])
@@ -356,57 +423,79 @@ def train(cfg: PPOConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
                 entropy = dist.entropy().sum(-1).mean()
                 bonus = entropy / D if cfg.entropy_per_dim else entropy
                 actor_loss = pg_loss - cfg.ent_coef * bonus
-                actor_opt.zero_grad()
-                actor_loss.backward()
-                nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
-                actor_opt.step()
+                if expert_w > 0:
+                    actor_loss = actor_loss + expert_w * ((mean - b_expert[idx]) ** 2).mean()
+                if not warming_up:
+                    self.actor_opt.zero_grad()
+                    actor_loss.backward()
+                    nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
+                    self.actor_opt.step()
 
                 v_loss = ((critic(b_aoi[idx], b_csi[idx]) - b_ret[idx]) ** 2).mean()
-                critic_opt.zero_grad()
+                self.critic_opt.zero_grad()
                 v_loss.backward()
                 nn.utils.clip_grad_norm_(critic.parameters(), cfg.max_grad_norm)
-                critic_opt.step()
+                self.critic_opt.step()
                 stats["pg_loss"].append(pg_loss.item())
                 stats["v_loss"].append(v_loss.item())
                 stats["entropy"].append(entropy.item())
 
         var_ret = b_ret.var().item()
         explained_var = float("nan") if var_ret == 0 else 1 - (b_ret - b_val).var().item() / var_ret
-        avg_mse = float(cost_buf.mean())
-        window.append(avg_mse)
+        avg_mse = float(cost.mean())
+        self.window.append(avg_mse)
         done_updates = update + 1
         record = {
             "update": done_updates, "episodes": min(done_updates * E, cfg.episodes),
             "slots": done_updates * E * T, "avg_sum_mse": avg_mse,
-            "reward": float(rew_buf.mean()), "explained_variance": explained_var,
+            "reward": float(rew.mean()), "explained_variance": explained_var,
             "std": float(std.detach().mean()), **{k: float(np.mean(v)) for k, v in stats.items()},
             "env_s": env_time, "update_s": time.perf_counter() - tu,
+            "clipped_rewards": clipped, "critic_only": warming_up,
         }
+        if clipped or not all(math.isfinite(record[k]) for k in ("pg_loss", "v_loss")):
+            warnings.warn(f"update {done_updates}: {clipped} rewards clipped at "
+                          f"-{cfg.reward_clip:g} (costs up to {float(cost.max()):.3g}); "
+                          f"pg_loss {record['pg_loss']:.3g}, v_loss {record['v_loss']:.3g}: "
+                          "the policy is diverging", RuntimeWarning, stacklevel=2)
         if cfg.eval_every and (done_updates % cfg.eval_every == 0
                                or done_updates == cfg.num_updates):
-            det = deterministic_eval()
+            det = self.deterministic_eval()
             record["eval_det_mse"] = det
-            if det < best["mse"]:
-                best = {"mse": det, "update": done_updates,
-                        "actor": {k: v.clone() for k, v in actor.state_dict().items()}}
-            record["eval_best_mse"], record["eval_best_update"] = best["mse"], best["update"]
-        log.write(record)
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(avg_sum_mse=f"{np.mean(window):.2f}", kl=f"{record['approx_kl']:.4f}",
-                            det=f"{best['mse']:.2f}")
-        last = done_updates == cfg.num_updates
-        stopping = stop_after is not None and done_updates >= stop_after
-        if last or stopping or done_updates % cfg.checkpoint_every == 0:
-            checkpoint(done_updates, last)
-        if stopping and not last:
-            break
-    if bar is not None:
-        bar.close()
-    if start >= cfg.num_updates and ckpt is not None:
-        record = {"update": start, "note": "already complete"}
-    return {"update": record.get("update", start), "last": record,
-            "wall_s": time.perf_counter() - t0, "out": str(out)}
+            if det < self.best["mse"]:
+                self.best = {"mse": det, "update": done_updates, "actor": self._actor_copy()}
+            record["eval_best_mse"] = self.best["mse"]
+            record["eval_best_update"] = self.best["update"]
+        return record
+
+
+def train(cfg: PPOConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
+          stop_after: int | None = None, progress: bool = True,
+          time_budget_s: float | None = None) -> dict:
+    """Train PPO; write ``config.json``, ``system.json``, ``metrics.jsonl``, ``checkpoint.pt``.
+
+    Parameters
+    ----------
+    cfg : PPOConfig (finalized here)
+    spec : core.spec.SystemSpec; on resume the run folder's own spec is used.
+    out_dir : run folder.
+    resume : continue from ``out_dir/checkpoint.pt`` exactly where it was written.
+    stop_after : stop (as if killed, after a checkpoint) once this many updates are done.
+    progress : show a tqdm bar with the running average sum MSE.
+    time_budget_s : stop cleanly (checkpoint, best actor kept) after the first update that
+        ends past this many seconds of this call (expert start included).
+
+    Returns
+    -------
+    dict with the final update count, the last metrics record and why it stopped
+    (:meth:`training.runner.Run.learn`).
+    """
+    run = Run(out_dir, "ppo", cfg, spec, resume, time_budget_s)
+    algo = PPO(run.cfg, run.spec, run)
+    cfg = run.cfg
+    desc = f"ppo s{cfg.scenario} {cfg.mapping} ({cfg.n_sensors},{cfg.n_channels})"
+    return run.learn(algo, checkpoint_every=cfg.checkpoint_every, stop_after=stop_after,
+                     progress=progress, desc=desc)
 
 
 def load_actor(checkpoint_path, which: str = "best") -> tuple[Actor, PPOConfig, SystemSpec]:
@@ -420,7 +509,7 @@ def load_actor(checkpoint_path, which: str = "best") -> tuple[Actor, PPOConfig, 
         raise ValueError(f"{checkpoint_path}: not a PPO checkpoint (algo={ckpt.get('algo')!r})")
     cfg = PPOConfig.from_dict(ckpt["config"])
     spec = SystemSpec.from_json(ckpt["system"])
-    actor = Actor(cfg, spec.gain_levels_array)
+    actor = make_actor(cfg, spec)
     best = ckpt.get("best") or {}
     state = best.get("actor") if which == "best" and best.get("actor") is not None else ckpt["actor"]
     actor.load_state_dict(state)

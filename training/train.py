@@ -2,10 +2,19 @@
 
 Examples::
 
+    python -m training.train --scenario 3                 # (10,5), the project's recipe
     python -m training.train --scenario 3 --sensors 10 --channels 5 --out runs/s3-n10-m5
+    python -m training.train --scenario 1 --recipe paper  # the paper's: flat MLP, pure PPO
+    python -m training.train --scenario 2 --system hard.json --time-budget 20
     python -m training.train --scenario 2 --mapping naive --sensors 10 --channels 5
     python -m training.train --scenario 1 --algo dqn --sensors 6 --channels 3
     python -m training.train ... --out runs/x --resume      # continue a killed run exactly
+
+Recipes: ``ours`` (default) is the structured actor (``actor=pairs``), an expert start cloned
+from the greedy (``expert=greedy``), then PPO fine-tuning, with the ``assign`` mapping in
+Scenario 1 and ``pack`` in Scenarios 2 and 3; ``paper`` is the paper's flat MLP, paper
+mappings and pure PPO (Table II with the documented deviations). ``--mapping`` and ``--set``
+override either.
 
 The run folder gets ``config.json``, ``system.json``, ``metrics.jsonl`` (one record per
 update) and ``checkpoint.pt`` (atomic; ``--resume`` continues from it bit for bit).
@@ -20,7 +29,25 @@ import json
 import sys
 from pathlib import Path
 
-from training.common import load_or_generate, model_id
+from pydantic import ValidationError
+
+from core.mapping import MAPPINGS
+from core.spec import SystemSpec, error_summary
+from training.common import is_hard, load_or_generate, model_id, recipe_of
+
+RECIPES = ("ours", "paper")
+DEFAULT_SENSORS, DEFAULT_CHANNELS = 10, 5
+OURS_EPISODES = 800  # PPO fine-tuning after the expert start (the paper's E is from scratch)
+
+
+def recipe_fields(recipe: str, scenario: int) -> dict:
+    """PPOConfig fields of a recipe (before ``--mapping`` / ``--set`` overrides)."""
+    if recipe == "paper":
+        return {"actor": "mlp", "expert": "none", "mapping": "proposed"}
+    # pack starts exactly at the greedy (training.actors), so one cloning round checks it
+    return {"actor": "pairs", "expert": "greedy", "mapping": "assign" if scenario == 1 else "pack",
+            "episodes": OURS_EPISODES, "init_std": 0.02, "actor_lr": 3e-5, "critic_warmup": 20,
+            "bc_rounds": 4 if scenario == 1 else 1, "eval_every": 10, "eval_slots": 1000}
 
 
 def _coerce(cls, key: str, value: str):
@@ -39,13 +66,21 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m training.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenario", type=int, required=True, choices=(1, 2, 3))
-    p.add_argument("--sensors", type=int, required=True, help="N")
-    p.add_argument("--channels", type=int, required=True, help="M")
+    p.add_argument("--sensors", type=int, default=None, help=f"N (default {DEFAULT_SENSORS}, "
+                   "or the --system's)")
+    p.add_argument("--channels", type=int, default=None, help=f"M (default {DEFAULT_CHANNELS})")
+    p.add_argument("--recipe", default="ours", choices=RECIPES,
+                   help="ours: structured actor + expert start + PPO; paper: flat MLP, pure PPO")
     p.add_argument("--system", help="system spec JSON (default: core.spec.generate)")
     p.add_argument("--system-seed", type=int, default=0, help="seed of the generated system")
-    p.add_argument("--mapping", default="proposed", choices=("proposed", "naive"))
+    p.add_argument("--mapping", default=None, choices=MAPPINGS,
+                   help="virtual action mapping (default: the recipe's)")
     p.add_argument("--algo", default="ppo", choices=("ppo", "dqn"))
-    p.add_argument("--episodes", type=int, default=0, help="E (0 = Table II)")
+    p.add_argument("--episodes", type=int, default=None,
+                   help=f"E (0 = Table II; default: Table II for paper, {OURS_EPISODES} for ours)")
+    p.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",
+                   help="stop cleanly after this many minutes (checkpoint written, best actor "
+                        "kept; --resume continues)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--num-envs", type=int, default=None)
     p.add_argument("--out", help="run folder (default runs/<id>)")
@@ -58,34 +93,64 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def resolve_size(args) -> None:
+    """Fill ``--sensors`` / ``--channels`` from ``--system`` or the defaults."""
+    if args.system and (args.sensors is None or args.channels is None):
+        spec = SystemSpec.load(args.system)
+        args.sensors = spec.n_sensors if args.sensors is None else args.sensors
+        args.channels = spec.n_channels if args.channels is None else args.channels
+    args.sensors = DEFAULT_SENSORS if args.sensors is None else args.sensors
+    args.channels = DEFAULT_CHANNELS if args.channels is None else args.channels
+
+
 def main(argv=None) -> dict:
-    args = build_parser().parse_args(argv)
+    return run(build_parser().parse_args(argv))
+
+
+def run(args) -> dict:
+    """Train from parsed arguments; bad systems and settings exit with one ``error:`` line."""
+    try:
+        return _run(args)
+    except ValidationError as exc:
+        raise SystemExit(f"error: {args.system}: {error_summary(exc)}") from None
+    except (OSError, ValueError) as exc:
+        raise SystemExit(f"error: {exc}") from None
+
+
+def _run(args) -> dict:
+    resolve_size(args)
     if args.algo == "dqn":
         from training.dqn import DQNConfig as Config, train
         if args.scenario != 1:
             raise SystemExit("--algo dqn: the DQN benchmark is for scenario 1 only")
+        fields = {"episodes": args.episodes or 0}
     else:
         from training.ppo import PPOConfig as Config, train
-    overrides = {}
+        fields = recipe_fields(args.recipe, args.scenario)
+        if args.mapping is not None:
+            fields["mapping"] = args.mapping
+        if args.episodes is not None:
+            fields["episodes"] = args.episodes
     for item in args.set:
         key, _, value = item.partition("=")
-        overrides[key] = _coerce(Config, key, value)
+        fields[key] = _coerce(Config, key, value)
     if args.num_envs is not None:
-        overrides["num_envs"] = args.num_envs
+        fields["num_envs"] = args.num_envs
     cfg = Config(scenario=args.scenario, n_sensors=args.sensors, n_channels=args.channels,
-                 seed=args.seed, episodes=args.episodes, **overrides)
-    if args.algo == "ppo":
-        cfg.mapping = args.mapping
-    tag = model_id(args.scenario, args.sensors, args.channels, args.mapping)
-    out = Path(args.out or f"runs/{tag}{'-dqn' if args.algo == 'dqn' else ''}")
-    spec = None
-    if not (args.resume and (out / "checkpoint.pt").exists()):
-        spec = load_or_generate(args.system, args.sensors, args.channels, args.system_seed)
+                 seed=args.seed, **fields)
+    spec = load_or_generate(args.system, args.sensors, args.channels, args.system_seed)
+    if args.algo == "dqn":
+        tag = model_id(1, args.sensors, args.channels, recipe="paper", hard=is_hard(spec)) + "-dqn"
+    else:
+        tag = model_id(args.scenario, args.sensors, args.channels, cfg.mapping,
+                       recipe_of(cfg), is_hard(spec))
+    out = Path(args.out or f"runs/{tag}")
+    budget = None if args.time_budget is None else 60.0 * args.time_budget
     result = train(cfg, spec, out, resume=args.resume, stop_after=args.stop_after,
-                   progress=not args.no_progress)
+                   progress=not args.no_progress, time_budget_s=budget)
     print(json.dumps({"out": str(out), "update": result["update"],
                       "avg_sum_mse": result["last"].get("avg_sum_mse"),
-                      "wall_s": round(result["wall_s"], 2)}))
+                      "stopped": result["stopped"], "wall_s": round(result["wall_s"], 2)}))
     return result
 
 

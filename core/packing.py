@@ -1,0 +1,145 @@
+"""Single-channel plans for NOMA: sequential SIC packing, or the OMA assignment.
+
+The model-based core of the Scenario-2/3 greedy (``core.policies``) and of the learned
+``pack`` mapping (``core.mapping``), so that the two are one rule: :func:`pack` visits sensors
+in decreasing ``weight`` and puts each on the (channel, power level) that raises its channel's
+SIC-group value ``sum_k (1 - f_k) w_k`` the most, if it raises it at all (``f_k`` the exact
+failure probabilities of the group's single-channel SIC decoder, so a sensor is only added
+where the packets already there still pay off); :func:`plan` takes that packing or the best
+one-sensor-per-channel assignment, whichever delivers the larger expected weight under the
+scenario's own decoder.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from core.access import irc_sic_decoding, sic_decoding
+from core.bler import block_error_rate
+
+POWER_LEVELS = 4  # plan: power levels cap / 2^k, k < this, tried per inserted sensor
+
+TIE = 1e-9  # rises (values) within this fraction of the weight (value) are ties
+
+
+def pack(weight, csi, power_levels, radio, allowed=None):
+    """Pack a batch of slots.
+
+    Parameters
+    ----------
+    weight : (B, N) float >= 0
+        Value of delivering each sensor's packet now; sensors are visited in decreasing
+        weight (ties: lower index). A sensor of weight 0 is never scheduled.
+    csi : (B, N, M) float
+        Channel power gains.
+    power_levels : (B, N, L) float
+        Candidate transmit powers of each sensor, watts. Ties (within ``TIE`` of the sensor's
+        weight) go to the lower channel, then the lower level index.
+    radio : anything with ``noise_w``, ``blocklength`` and ``rate`` (a core.spec.Radio).
+    allowed : (B, N, M) bool or None
+        Channels each sensor may use (None: all).
+
+    Returns
+    -------
+    channel : (B, N) int, -1 = not scheduled.
+    power : (B, N) float, watts; 0 where not scheduled.
+    """
+    weight = np.asarray(weight, dtype=np.float64)
+    csi = np.asarray(csi, dtype=np.float64)
+    levels = np.asarray(power_levels, dtype=np.float64)
+    b, n, m = csi.shape
+    n_levels = levels.shape[-1]
+    rows = np.arange(b)
+    members = np.full((b, m, n), n)  # sensor ids per channel group, n = empty
+    received = np.zeros((b, m, n))  # their received powers, watts
+    count = np.zeros((b, m), dtype=np.int64)
+    value = np.zeros((b, m))  # sum_k (1 - f_k) w_k of each group
+    channel = np.full((b, n), -1, dtype=np.int64)
+    power = np.zeros((b, n))
+    weight_of = np.concatenate([weight, np.zeros((b, 1))], axis=1)  # id n weighs 0
+    for sensor in np.argsort(-weight, axis=-1, kind="stable").T:  # (B,) j-th heaviest
+        k = int(count.max()) + 1
+        # candidate groups (channel, level), channel-major: (B, M, L, k)
+        ids = np.concatenate([np.broadcast_to(members[:, :, None, : k - 1], (b, m, n_levels, k - 1)),
+                              np.broadcast_to(sensor[:, None, None, None], (b, m, n_levels, 1))], -1)
+        new_rx = csi[rows, sensor][:, :, None] * levels[rows, sensor][:, None, :]  # (B, M, L)
+        rx = np.concatenate([np.broadcast_to(received[:, :, None, : k - 1], (b, m, n_levels, k - 1)),
+                             new_rx[..., None]], -1)
+        by_id = np.argsort(ids, axis=-1, kind="stable")  # sensor order: the decoder's tie rule
+        ids, rx = np.take_along_axis(ids, by_id, -1), np.take_along_axis(rx, by_id, -1)
+        failure = sic_decoding(np.ones((*rx.shape, 1)), np.zeros(rx.shape, dtype=np.int64), rx,
+                               radio.noise_w, radio.blocklength, radio.rate).failure()
+        w = np.take_along_axis(weight_of, ids.reshape(b, -1), 1).reshape(ids.shape)
+        rise = ((1.0 - failure) * w).sum(-1) - value[:, :, None]  # (B, M, L)
+        if allowed is not None:
+            rise = np.where(np.asarray(allowed)[rows, sensor][:, :, None], rise, -np.inf)
+        # Near-ties (rounding in the group sums) go to the first candidate, whatever the
+        # scale of the weights: the packing depends only on their order and ratios.
+        flat = rise.reshape(b, m * n_levels)
+        top = flat.max(-1, keepdims=True)
+        best = np.argmax(flat >= top - TIE * weight[rows, sensor][:, None], axis=-1)
+        c, lvl = np.divmod(best, n_levels)
+        take = np.flatnonzero(rise[rows, c, lvl] > 0)
+        if take.size == 0:
+            continue
+        c, lvl, s_ = c[take], lvl[take], sensor[take]
+        slot = count[take, c]
+        members[take, c, slot] = s_
+        received[take, c, slot] = new_rx[take, c, lvl]
+        count[take, c] += 1
+        value[take, c] += rise[take, c, lvl]
+        channel[take, s_] = c
+        power[take, s_] = levels[take, s_, lvl]
+    return channel, power
+
+
+def assign(weight, csi, cap, radio, allowed=None):
+    """Best one-sensor-per-channel assignment of the allowed pairs at power ``cap`` (B, N):
+    maximises ``sum w_n (1 - eps(g_nm cap_n / noise))``; returns channel (B, N), -1 = none."""
+    ok = 1.0 - block_error_rate(csi * (cap / radio.noise_w)[..., None], radio.blocklength,
+                                radio.rate)
+    value = weight[..., None] * ok
+    if allowed is not None:
+        value = np.where(allowed, value, 0.0)
+    # Relative to the row's largest value and rounded, so that near-equal assignments are
+    # equal and the solver breaks the tie the same way whatever the scale of the weights.
+    top = value.max((-2, -1), keepdims=True)
+    value = np.round(np.divide(value, top, out=np.zeros_like(value), where=top > 0), 9)
+    channel = np.full(weight.shape, -1, dtype=np.int64)
+    for row, v, a in zip(channel, value, np.ones_like(value, bool) if allowed is None else allowed):
+        sensors, channels = linear_sum_assignment(v, maximize=True)
+        keep = a[sensors, channels]
+        row[sensors[keep]] = channels[keep]
+    return channel
+
+
+def expected_delivery(scenario: int, weight, csi, channel, power, radio) -> np.ndarray:
+    """(B,) ``sum_n w_n (1 - f_n)`` of a one-channel-per-sensor plan under scenario 2 or 3."""
+    args = (radio.noise_w, radio.blocklength, radio.rate)
+    if scenario == 2:
+        failure = sic_decoding(csi, channel, power, *args).failure()
+    else:
+        onehot = (channel[..., None] == np.arange(csi.shape[-1])) & (channel[..., None] >= 0)
+        failure = irc_sic_decoding(csi, np.where(onehot, power[..., None], 0.0), *args).failure()
+    return ((1.0 - failure) * weight).sum(-1)
+
+
+def plan(scenario: int, weight, csi, cap, radio, allowed=None, levels: int = POWER_LEVELS):
+    """The better of :func:`pack` (power levels ``cap / 2^k``, k < ``levels``) and
+    :func:`assign` (at ``cap``), per batch row, by :func:`expected_delivery`.
+
+    ``weight`` (B, N) >= 0, ``csi`` (B, N, M), ``cap`` (B, N) watts, ``allowed`` (B, N, M)
+    bool or None. Returns channel (B, N) (-1 = none) and power (B, N) watts.
+    """
+    weight, csi = np.asarray(weight, dtype=np.float64), np.asarray(csi, dtype=np.float64)
+    cap = np.broadcast_to(np.asarray(cap, dtype=np.float64), weight.shape)
+    tried = cap[..., None] / 2.0 ** np.arange(levels)
+    channel, power = pack(weight, csi, tried, radio, allowed)
+    oma = assign(weight, csi, cap, radio, allowed)
+    oma_power = np.where(oma >= 0, cap, 0.0)
+    packed_value = expected_delivery(scenario, weight, csi, channel, power, radio)
+    use_oma = (expected_delivery(scenario, weight, csi, oma, oma_power, radio)
+               > packed_value + TIE * np.abs(packed_value))  # near-ties: the packing
+    return (np.where(use_oma[:, None], oma, channel),
+            np.where(use_oma[:, None], oma_power, power))

@@ -1,0 +1,83 @@
+"""core.packing against a slow loop oracle, and the greedy's guarantees built on it."""
+
+import numpy as np
+import pytest
+
+from core.access import decode
+from core.packing import pack
+from core.policies import make_policy
+from core.spec import generate
+from oracles import sic_failure_loop
+
+
+def pack_loop(weight, csi, levels, radio, allowed=None):
+    """One row, plain loops: the documented packing rule, read literally."""
+    n, m = csi.shape
+    groups = [[] for _ in range(m)]  # (sensor, power) per channel
+    channel, power = np.full(n, -1), np.zeros(n)
+    order = sorted(range(n), key=lambda s: (-weight[s], s))
+    for s in order:
+        best, best_rise = None, 0.0
+        for c in range(m):
+            if allowed is not None and not allowed[s, c]:
+                continue
+            base = _group_value(groups[c], c, weight, csi, radio)
+            for lvl in levels[s]:
+                rise = _group_value(groups[c] + [(s, lvl)], c, weight, csi, radio) - base
+                if rise > best_rise + 1e-9 * weight[s]:
+                    best, best_rise = (c, lvl), rise
+        if best is not None:
+            groups[best[0]].append((s, best[1]))
+            channel[s], power[s] = best
+    return channel, power
+
+
+def _group_value(group, c, weight, csi, radio):
+    """sum (1 - f_k) w_k of one channel's SIC group, with the oracle's SIC decoder."""
+    if not group:
+        return 0.0
+    n = csi.shape[0]
+    ch, pw = np.full(n, -1), np.zeros(n)
+    for s, p in group:
+        ch[s], pw[s] = 0, p
+    fail = sic_failure_loop(csi[:, [c]], ch, pw, radio.noise_w, radio.blocklength, radio.rate)
+    return float(sum((1 - fail[s]) * weight[s] for s, _ in group))
+
+
+@pytest.mark.parametrize("family", ["paper", "transition"])
+def test_pack_matches_loop_oracle(family):
+    spec = generate(6, 3, seed=3, gain_levels=family)
+    radio = spec.radio
+    rng = np.random.default_rng(11)
+    b, n, m = 30, 6, 3
+    csi = spec.gain_levels_array[rng.integers(0, 8, (b, n, m))]
+    weight = rng.lognormal(0, 2, (b, n))
+    levels = radio.p_max_w / 2.0 ** rng.integers(0, 4, (b, n, 3))
+    allowed = rng.random((b, n, m)) < 0.8
+    channel, power = pack(weight, csi, levels, radio, allowed)
+    for i in range(b):
+        want_c, want_p = pack_loop(weight[i], csi[i], levels[i], radio, allowed[i])
+        np.testing.assert_array_equal(channel[i], want_c)
+        np.testing.assert_allclose(power[i], want_p)
+
+
+@pytest.mark.parametrize("scenario", [2, 3])
+@pytest.mark.parametrize("family", ["paper", "transition"])
+def test_noma_greedy_never_worse_than_the_oma_assignment(scenario, family):
+    """Per slot, the S2/S3 greedy's expected cost reduction >= the S1 greedy's assignment's
+    (a valid S2/S3 allocation), under the scenario's own decoder."""
+    spec = generate(8, 4, seed=5, gain_levels=family)
+    rng = np.random.default_rng(scenario)
+    aoi = rng.integers(1, 8, (50, 8))
+    csi = spec.gain_levels_array[rng.integers(0, 8, (50, 8, 4))]
+    noma, oma = make_policy("greedy", spec, scenario), make_policy("greedy", spec, 1)
+    weight = noma.urgency(aoi)
+    got = noma(aoi, csi)
+    a1 = oma(aoi, csi)
+    as_noma = a1 if scenario == 2 else type(a1)(None, np.where(
+        a1.channel[..., None] == np.arange(4), spec.radio.p_max_w, 0.0))
+
+    def value(alloc):
+        return ((1 - decode(scenario, csi, alloc, spec.radio).failure()) * weight).sum(-1)
+
+    assert (value(got) >= value(as_noma) * (1 - 1e-8)).all()  # ties within core.packing.TIE

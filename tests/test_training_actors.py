@@ -1,0 +1,59 @@
+"""training.actors: the in-graph system features against core (numpy), and the layouts."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from core.bler import block_error_rate  # noqa: E402
+from core.mapping import MAPPING_SCENARIOS, MAPPINGS, PRIORITY_SCALE, virtual_dim  # noqa: E402
+from core.plant import CostTable  # noqa: E402
+from core.spec import generate  # noqa: E402
+from training.actors import TAU_CAP, PairActor, PairCritic, SystemFeatures  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return generate(5, 3, seed=4)
+
+
+def test_features_equal_core(spec):
+    rng = np.random.default_rng(0)
+    aoi = rng.integers(0, 2 * TAU_CAP, (16, 5))
+    csi = 10.0 ** rng.uniform(-9, 0, (16, 5, 3))  # any positive gain, levels or not
+    pair, sensor = SystemFeatures(spec)(torch.tensor(aoi, dtype=torch.float32),
+                                        torch.tensor(csi, dtype=torch.float32))
+    r = spec.radio
+    ok = 1 - block_error_rate(csi.astype(np.float32).astype(np.float64) * r.p_max_w / r.noise_w,
+                              r.blocklength, r.rate)
+    np.testing.assert_allclose(pair[..., 2].numpy(), ok, atol=2e-6)
+    # the log is accurate far into the tail, where 1 - eps itself underflows float32
+    log_ok = np.log(np.maximum(ok, 1e-30))
+    assert np.abs(pair[..., 3].numpy() * 10 - log_ok)[ok > 1e-25].max() < 2e-2
+    costs = CostTable(spec.plant_matrices())
+    tau = np.clip(aoi, 1, TAU_CAP)
+    log_u = np.log(costs(tau + 1) - costs.table[:, 1])
+    np.testing.assert_allclose(sensor[..., 0].numpy() * 10, log_u - log_u.mean(-1, keepdims=True),
+                               atol=2e-4)
+
+
+@pytest.mark.parametrize("scenario,mapping", [(s, mp) for mp in MAPPINGS
+                                              for s in MAPPING_SCENARIOS[mp]])
+def test_pair_actor_layout_and_critic(spec, scenario, mapping):
+    actor = PairActor(spec, scenario, mapping, hidden=8)
+    aoi, csi = torch.ones(7, 5), torch.full((7, 5, 3), 1e-4)
+    mean, std = actor(aoi, csi)
+    d = virtual_dim(scenario, 5, 3, mapping)
+    assert mean.shape == std.shape == (7, d) and (std > 0).all() and (mean.abs() <= 1).all()
+    assert PairCritic(spec, hidden=8)(aoi, csi).shape == (7,)
+
+
+def test_pack_actor_starts_at_the_greedy_order(spec):
+    """Untrained, the pack actor's priorities are the state's relative log urgencies / 100."""
+    actor = PairActor(spec, 2, "pack", hidden=8)
+    aoi = torch.tensor([[1.0, 4, 2, 9, 3]])
+    with torch.no_grad():
+        pri = actor.mean(aoi, torch.full((1, 5, 3), 1e-4)).reshape(5, 5)[:, 0].numpy()
+    costs = CostTable(spec.plant_matrices())
+    log_u = np.log(costs(aoi.numpy().astype(int) + 1) - costs.table[:, 1])[0]
+    np.testing.assert_allclose(pri, (log_u - log_u.mean()) / PRIORITY_SCALE, atol=1e-6)

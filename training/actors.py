@@ -1,0 +1,219 @@
+"""The project's structured actor and critic: weights shared across sensors and (sensor, channel)
+pairs, a pooled context over sensors, and features computed inside the graph.
+
+``SystemFeatures`` turns the raw state (``aoi`` (B, N), ``csi`` (B, N, M) power gains) into
+what a per-pair rule needs and a flat MLP cannot easily compute, with the system's constants
+baked in as buffers (so they end up in the ONNX graph):
+
+- the log cost increase ``log(J_n(tau_n + 1) - J_n(1))`` from the cost table, tau clipped to
+  ``[1, TAU_CAP]``, relative to its mean over the sensors of the state (per sensor);
+- the standardised ``log10 g`` (per pair);
+- the decoding success ``1 - eps(g p_max / noise)`` at full power and its log (per pair),
+  computed with the same normal approximation as ``core.bler`` (Erf in the graph);
+- their sum, the log expected cost reduction of scheduling the pair alone (the OMA greedy's
+  score).
+
+``PairNet`` embeds every pair with one shared MLP, pools the embeddings over sensors (per
+channel: mean and max) and over channels (per sensor: mean), and a second shared MLP reads each
+pair with its contexts. Its outputs per sensor and per pair are laid out in the virtual action
+of the mapping (``LAYOUTS``). Nothing in it depends on N or M except the baked constants.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from core.mapping import PRIORITY_SCALE, channel_bits
+from core.plant import CostTable
+from training.common import mlp
+
+TAU_CAP = 100  # AoI above this reads as TAU_CAP in the features
+LOG_OK_FLOOR = 1e-30  # success probabilities below this read as this in the log features
+PAIR_FEATURES, SENSOR_FEATURES = 5, 2
+PRIORITY_NOISE = 0.2  # pack: initial policy std of a priority, in nats of its weight
+
+
+def layout(scenario: int, mapping: str, n_channels: int) -> tuple[int, int, bool]:
+    """(outputs per sensor, outputs per pair, pair outputs first) of a mapping's virtual action."""
+    if mapping == "assign":
+        return 0, 1, False
+    if mapping == "pack":
+        return 2, 1, False  # [priority, power, s_1..s_M]
+    if mapping == "naive":
+        return 2, 0, False
+    if scenario == 1:
+        return 1, 0, False  # the paper's sort score
+    if scenario == 2:
+        return channel_bits(n_channels) + 1, 0, False
+    return 1, 1, True  # scenario 3, the paper's split: [w_1..w_M, total]
+
+
+class SystemFeatures(nn.Module):
+    """(aoi (B, N), csi (B, N, M)) -> pair features (B, N, M, 5), sensor features (B, N, 2)."""
+
+    def __init__(self, spec, costs: CostTable | None = None):
+        super().__init__()
+        costs = CostTable(spec.plant_matrices()) if costs is None else costs
+        costs.extend(TAU_CAP + 1)
+        table = costs.table[:, : TAU_CAP + 2]
+        urgency = table[:, 2:] - table[:, 1:2]  # J(tau + 1) - J(1), tau = 1..TAU_CAP
+        with np.errstate(divide="ignore", invalid="ignore"):
+            log_urgency = np.clip(np.nan_to_num(np.log(urgency), nan=700.0), -700.0, 700.0)
+        log_urgency = np.concatenate([log_urgency[:, :1], log_urgency], 1)  # [n, tau]; 0 reads as 1
+        self.register_buffer("log_urgency", torch.tensor(log_urgency, dtype=torch.float32))
+        logs = np.log10(spec.gain_levels_array)
+        self.log_centre = float((logs.max() + logs.min()) / 2)
+        self.log_scale = float(max((logs.max() - logs.min()) / 2, 0.5))
+        r = spec.radio
+        self.snr_per_gain = float(r.p_max_w / r.noise_w)
+        self.blocklength, self.rate = float(r.blocklength), float(r.rate)
+
+    def log_success(self, csi: torch.Tensor) -> torch.Tensor:
+        """log(1 - eps(g p_max / noise)) = log Phi(x), elementwise (core.bler's approximation).
+
+        Below x = -3, 1 + erf(x / sqrt 2) cancels in float32 (and differs between torch and
+        onnxruntime); there the asymptotic series of log Phi is used instead.
+        """
+        snr = csi * self.snr_per_gain
+        log1p = torch.log1p(snr)
+        capacity = log1p / math.log(2.0)
+        dispersion = torch.clamp(-torch.expm1(-2.0 * log1p), min=1e-12) / math.log(2.0) ** 2
+        x = (capacity - self.rate) * math.sqrt(self.blocklength) / torch.sqrt(dispersion)
+        near = torch.log(torch.clamp(0.5 * (1.0 + torch.erf(torch.clamp(x, min=-3.0) / math.sqrt(2.0))),
+                                     min=LOG_OK_FLOOR))
+        t = torch.clamp(x, max=-3.0)
+        tail = -0.5 * t * t - torch.log(-t * math.sqrt(2.0 * math.pi)) + torch.log1p(
+            -1.0 / (t * t) + 3.0 / t ** 4)
+        return torch.clamp(torch.where(x < -3.0, tail, near), min=math.log(LOG_OK_FLOOR))
+
+    def rel_log_urgency(self, aoi: torch.Tensor) -> torch.Tensor:
+        """(B, N) log(J_n(tau_n + 1) - J_n(1)) minus its mean over the state's sensors."""
+        tau = torch.clamp(aoi, 0, TAU_CAP).long()[..., None]  # (B, N, 1)
+        table = self.log_urgency.expand(aoi.shape[0], -1, -1)  # (B, N, TAU_CAP + 1)
+        log_u = torch.gather(table, 2, tau)[..., 0]
+        return log_u - log_u.mean(-1, keepdim=True)
+
+    def forward(self, aoi: torch.Tensor, csi: torch.Tensor):
+        rel_u = self.rel_log_urgency(aoi)
+        log_ok = self.log_success(csi)
+        ok = torch.exp(log_ok)
+        log_g = (torch.log10(torch.clamp(csi, min=1e-30)) - self.log_centre) / self.log_scale
+        rel = rel_u[..., None].expand_as(csi)
+        pair = torch.stack([rel / 10, log_g, ok, log_ok / 10, (rel + log_ok) / 10], -1)
+        sensor = torch.stack([rel_u / 10, torch.clamp(aoi, max=TAU_CAP) / 10], -1)
+        return pair, sensor
+
+
+class FlatFeatures(nn.Module):
+    """``SystemFeatures`` flattened, (B, N M 5 + N 2): the input of a flat MLP (an ablation)."""
+
+    def __init__(self, spec, costs: CostTable | None = None):
+        super().__init__()
+        self.features = SystemFeatures(spec, costs)
+        self.in_dim = spec.n_sensors * (spec.n_channels * PAIR_FEATURES + SENSOR_FEATURES)
+
+    def forward(self, aoi: torch.Tensor, csi: torch.Tensor) -> torch.Tensor:
+        pair, sensor = self.features(aoi, csi)
+        return torch.cat([pair.flatten(1), sensor.flatten(1)], -1)
+
+
+class PairNet(nn.Module):
+    """Shared per-pair trunk with sensor and channel contexts; see the module docstring.
+
+    ``forward`` returns per-pair hidden states (B, N, M, H) and per-sensor ones (B, N, H).
+    """
+
+    def __init__(self, hidden: int = 64):
+        super().__init__()
+        self.embed = mlp(PAIR_FEATURES + SENSOR_FEATURES, [hidden], hidden)
+        self.mix = mlp(4 * hidden, [hidden], hidden)
+        self.sensor = mlp(3 * hidden, [hidden], hidden)
+
+    def forward(self, pair: torch.Tensor, sensor: torch.Tensor):
+        m = pair.shape[2]
+        x = torch.cat([pair, sensor[:, :, None, :].expand(-1, -1, m, -1)], -1)
+        e = torch.relu(self.embed(x))  # (B, N, M, H)
+        per_channel_mean = e.mean(1, keepdim=True).expand_as(e)
+        per_channel_max = e.max(1, keepdim=True).values.expand_as(e)
+        per_sensor = e.mean(2, keepdim=True).expand_as(e)
+        h = torch.relu(self.mix(torch.cat([e, per_channel_mean, per_channel_max, per_sensor], -1)))
+        s = torch.cat([h.mean(2), h.max(2).values, h.mean((1, 2))[:, None].expand(-1, h.shape[1], -1)], -1)
+        return h, torch.relu(self.sensor(s))
+
+
+class PairActor(nn.Module):
+    """(AoI, CSI) -> mean (tanh) and std (softplus) of the virtual action of ``mapping``."""
+
+    def __init__(self, spec, scenario: int, mapping: str, hidden: int = 64, init_std: float = 0.05,
+                 costs: CostTable | None = None):
+        super().__init__()
+        self.features = SystemFeatures(spec, costs)
+        self.net = PairNet(hidden)
+        self.per_sensor, self.per_pair, self.pair_first = layout(scenario, mapping, spec.n_channels)
+        self.pair_head = nn.Linear(hidden, 2 * self.per_pair) if self.per_pair else None
+        self.sensor_head = nn.Linear(hidden, 2 * self.per_sensor) if self.per_sensor else None
+        for head in (self.pair_head, self.sensor_head):
+            if head is not None:
+                nn.init.orthogonal_(head.weight, 0.01)
+                nn.init.zeros_(head.bias)
+                k = head.out_features // 2
+                nn.init.constant_(head.bias[k:], math.log(math.expm1(init_std)))
+        self.priority_prior = mapping == "pack"
+        if self.priority_prior:  # start at full power, every channel allowed
+            with torch.no_grad():
+                self.sensor_head.weight[0] = 0.0  # the prior alone at init
+                self.sensor_head.bias[1] = 2.0
+                self.pair_head.bias[0] = 2.0
+                # priorities act as exp(PRIORITY_SCALE a): explore them in log-weight units
+                self.sensor_head.bias[2] = math.log(math.expm1(PRIORITY_NOISE / PRIORITY_SCALE))
+
+    def _raw(self, aoi, csi):
+        pair, sensor = self.features(aoi, csi)
+        h, s = self.net(pair, sensor)
+        b, n = aoi.shape[0], aoi.shape[1]
+        parts = []
+        if self.per_pair:
+            out = self.pair_head(h)  # (B, N, M, 2 k)
+            k = self.per_pair
+            parts.append((out[..., :k].reshape(b, n, -1), out[..., k:].reshape(b, n, -1)))
+        if self.per_sensor:
+            out = self.sensor_head(s)  # (B, N, 2 k)
+            k = self.per_sensor
+            parts.append((out[..., :k], out[..., k:]))
+        if not self.pair_first:
+            parts = parts[::-1]
+        if self.priority_prior:  # pack: start from the exact greedy order (log urgency)
+            rel_u = sensor[..., 0] * 10  # SystemFeatures' first sensor feature is rel_u / 10
+            prior = torch.atanh(torch.clamp(rel_u / PRIORITY_SCALE, -0.999, 0.999))
+            first = parts[0][0]
+            parts[0] = (torch.cat([first[..., :1] + prior[..., None], first[..., 1:]], -1),
+                        parts[0][1])
+        mean = torch.cat([p[0] for p in parts], -1).reshape(b, -1)
+        std = torch.cat([p[1] for p in parts], -1).reshape(b, -1)
+        return mean, std
+
+    def forward(self, aoi, csi):
+        mean, std = self._raw(aoi, csi)
+        return torch.tanh(mean), nn.functional.softplus(std) + 1e-5
+
+    def mean(self, aoi, csi):
+        """The deterministic deployment action."""
+        return torch.tanh(self._raw(aoi, csi)[0])
+
+
+class PairCritic(nn.Module):
+    """(AoI, CSI) -> V(s) (B,): a sum over sensors of a shared per-sensor value."""
+
+    def __init__(self, spec, hidden: int = 64, costs: CostTable | None = None):
+        super().__init__()
+        self.features = SystemFeatures(spec, costs)
+        self.net = PairNet(hidden)
+        self.head = nn.Linear(hidden, 1)
+
+    def forward(self, aoi, csi):
+        _, s = self.net(*self.features(aoi, csi))
+        return self.head(s).squeeze(-1).sum(-1)

@@ -1,0 +1,86 @@
+"""Expert start: behaviour cloning and DAgger from a model-based policy (``core.policies``).
+
+The expert's real allocation is turned into the virtual action of the actor's mapping by the
+mapping's exact inverse (``core.mapping.to_virtual``), and the actor's mean is regressed on
+it. Round 0 visits the states of the expert's own rollouts; every later round (DAgger) visits
+the states of the current actor's deterministic rollouts, labels them with the expert, adds
+them to the data set and refits, so the actor learns to recover from its own mistakes.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from core.env import RemoteEstimationVectorEnv, split_observation
+from core.mapping import to_virtual
+from core.policies import make_policy
+
+
+def expert_targets(expert, scenario: int, mapping: str, spec, aoi, csi) -> np.ndarray:
+    """(B, D) virtual actions that map back to the expert's allocation of each state."""
+    allocation = expert(aoi, csi)
+    return to_virtual(scenario, allocation, spec.n_sensors, spec.n_channels, spec.radio.p_max_w,
+                      mapping, weight=expert.urgency(aoi), csi=csi, radio=spec.radio)
+
+
+def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None) -> dict:
+    """Behaviour-clone ``cfg.expert`` into ``actor`` (in place) with ``cfg.bc_rounds`` rounds.
+
+    Parameters
+    ----------
+    actor : a training.ppo / training.actors actor (``mean(aoi, csi)``, ``parameters()``).
+    spec : core.spec.SystemSpec; cfg : training.ppo.PPOConfig (the ``bc_*`` fields).
+    seed : seeds the rollouts and the minibatches.
+    deadline : ``time.perf_counter()`` value after which no new round starts.
+    log : optional callable(record dict), one record per round.
+
+    Returns
+    -------
+    dict: ``rounds``, ``states``, ``loss`` (last round's mean squared error), ``wall_s``.
+    """
+    t0 = time.perf_counter()
+    n, m = spec.n_sensors, spec.n_channels
+    expert = make_policy(cfg.expert, spec, cfg.scenario)
+    env = RemoteEstimationVectorEnv(spec, cfg.scenario, num_envs=cfg.bc_envs, mapping=cfg.mapping,
+                                    episode_length=cfg.episode_length)
+    gen = torch.Generator().manual_seed(seed)
+    opt = torch.optim.Adam(actor.parameters(), lr=cfg.bc_lr)
+    states_aoi, states_csi, targets = [], [], []
+    done, loss = 0, float("nan")
+    for round_ in range(cfg.bc_rounds):
+        if time.perf_counter() > deadline:
+            break
+        obs, _ = env.reset(seed=seed * 7919 + round_ * cfg.bc_envs)
+        for _ in range(cfg.bc_steps):
+            aoi, csi = split_observation(obs, n, m)
+            states_aoi.append(aoi.astype(np.float32))
+            states_csi.append(csi.astype(np.float32))
+            targets.append(expert_targets(expert, cfg.scenario, cfg.mapping, spec, aoi, csi))
+            if round_ == 0:
+                obs, *_ = env.step_allocation(expert(aoi, csi))
+            else:
+                with torch.no_grad():
+                    action = actor.mean(torch.from_numpy(states_aoi[-1]),
+                                        torch.from_numpy(states_csi[-1])).numpy()
+                obs, *_ = env.step(action)
+        x_aoi = torch.from_numpy(np.concatenate(states_aoi))
+        x_csi = torch.from_numpy(np.concatenate(states_csi))
+        y = torch.as_tensor(np.concatenate(targets), dtype=torch.float32)
+        losses = []
+        for _ in range(cfg.bc_grad_steps):
+            idx = torch.randint(0, y.shape[0], (cfg.bc_batch,), generator=gen)
+            err = ((actor.mean(x_aoi[idx], x_csi[idx]) - y[idx]) ** 2).mean()
+            opt.zero_grad()
+            err.backward()
+            opt.step()
+            losses.append(err.item())
+        loss = float(np.mean(losses[-max(1, len(losses) // 10):]))
+        done = round_ + 1
+        if log is not None:
+            log({"bc_round": done, "bc_states": int(y.shape[0]), "bc_loss": loss,
+                 "bc_s": round(time.perf_counter() - t0, 2)})
+    return {"rounds": done, "states": sum(len(a) for a in states_aoi), "loss": loss,
+            "wall_s": time.perf_counter() - t0}
