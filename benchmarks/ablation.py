@@ -112,7 +112,7 @@ def main(argv=None) -> list[dict]:
         for scenario in args.scenarios:
             rows += run_case(n, m, scenario, args.slots, Path(args.models))
             print(f"done ({n},{m}) S{scenario}", file=sys.stderr, flush=True)
-    print(f"| scale | S | row | mapping | avg sum MSE | / best baseline | training min |")
+    print("| scale | S | row | mapping | avg sum MSE | / best baseline | training min |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         t = "-" if r["train_min"] is None else f"{r['train_min']:.1f}"

@@ -1,7 +1,7 @@
-"""Time to quality: CPU minutes from the start of training to a deterministic actor within 1%
-of the greedy (the best baseline on the paper's channels), per scenario, at (20,10).
+"""Time to quality: minutes from the start of training to a deterministic actor within 1% of
+the greedy (the best baseline on the paper's channels), per scenario, at (20,10).
 
-The clock is the run's own log: cloning time (``bc_s``) plus the time of every PPO update up
+The clock is the run's own log (wall time of a one-thread run, so at least its CPU time): cloning time (``bc_s``) plus the time of every PPO update up
 to the first periodic deterministic evaluation at or below 1.01x the greedy's average on the
 same evaluation seed and slots (the update-0 evaluation is the expert start). Runs the recipe
 ``ours`` in a temporary folder, or reads finished run folders with ``--runs``.
@@ -75,7 +75,7 @@ def main(argv=None) -> list[dict]:
                          "--no-progress"])
                 rows.append(measure(out))
     print("| run | S | greedy (eval seed) | start / greedy | reached <= 1.01x at update | "
-          "CPU minutes |")
+          "minutes |")
     print("|---|---|---|---|---|---|")
     for r in rows:
         upd, minutes = r["reached"] if r["reached"] else ("not reached", float("nan"))

@@ -179,9 +179,8 @@ def map_pack(action, scenario: int, n_sensors: int, n_channels: int, csi, radio)
     cap = radio.p_max_w * _unit(a[..., 1] / POWER_REACH)
     channel, power = plan(scenario, weight, csi.reshape(-1, n_sensors, n_channels), cap, radio,
                           allowed=a[..., 2:] > 0)
-    alloc = single_channel(scenario, channel.reshape(*batch, n_sensors),
-                           power.reshape(*batch, n_sensors), n_channels)
-    return alloc
+    return single_channel(scenario, channel.reshape(*batch, n_sensors),
+                          power.reshape(*batch, n_sensors), n_channels)
 
 
 def to_allocation(
@@ -277,8 +276,9 @@ def _pack_virtual(scenario, channel, power, m, p_max, weight, csi, radio) -> np.
     strict = np.where(channel[..., None] == np.arange(m), 1.0, -1.0)
 
     def virtual(p, scores):
-        return np.concatenate([priority[..., None], POWER_REACH * _signed(p / p_max)[..., None], scores],
-                              -1).reshape(*channel.shape[:-1], n * (m + 2))
+        cap = POWER_REACH * _signed(p / p_max)
+        return np.concatenate([priority[..., None], cap[..., None], scores], -1).reshape(
+            *channel.shape[:-1], n * (m + 2))
 
     loose = virtual(np.full(power.shape, p_max), np.ones_like(strict))
     back = map_pack(loose, scenario, n, m, csi, radio)

@@ -61,10 +61,11 @@ def pack(weight, csi, power_levels, radio, allowed=None):
     for sensor in np.argsort(-weight, axis=-1, kind="stable").T:  # (B,) j-th heaviest
         k = int(count.max()) + 1
         # candidate groups (channel, level), channel-major: (B, M, L, k)
-        ids = np.concatenate([np.broadcast_to(members[:, :, None, : k - 1], (b, m, n_levels, k - 1)),
-                              np.broadcast_to(sensor[:, None, None, None], (b, m, n_levels, 1))], -1)
+        shape = (b, m, n_levels, k - 1)
+        ids = np.concatenate([np.broadcast_to(members[:, :, None, : k - 1], shape),
+                              np.broadcast_to(sensor[:, None, None, None], (*shape[:3], 1))], -1)
         new_rx = csi[rows, sensor][:, :, None] * levels[rows, sensor][:, None, :]  # (B, M, L)
-        rx = np.concatenate([np.broadcast_to(received[:, :, None, : k - 1], (b, m, n_levels, k - 1)),
+        rx = np.concatenate([np.broadcast_to(received[:, :, None, : k - 1], shape),
                              new_rx[..., None]], -1)
         by_id = np.argsort(ids, axis=-1, kind="stable")  # sensor order: the decoder's tie rule
         ids, rx = np.take_along_axis(ids, by_id, -1), np.take_along_axis(rx, by_id, -1)

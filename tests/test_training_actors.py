@@ -57,3 +57,39 @@ def test_pack_actor_starts_at_the_greedy_order(spec):
     costs = CostTable(spec.plant_matrices())
     log_u = np.log(costs(aoi.numpy().astype(int) + 1) - costs.table[:, 1])[0]
     np.testing.assert_allclose(pri, (log_u - log_u.mean()) / PRIORITY_SCALE, atol=1e-6)
+
+
+def test_cloning_reaches_the_greedy_assignment():
+    """A few seconds of DAgger make the pair actor's assign allocation as good as the greedy's
+    (expected cost reduction in the slot) on states it never saw: the expert start of our
+    recipe, Scenario 1. Equal-value assignments differ in channels, so values are compared."""
+    from core.env import RemoteEstimationVectorEnv, split_observation
+    from core.mapping import to_allocation
+    from core.policies import make_policy
+    from training.expert import clone
+    from training.ppo import PPOConfig, make_actor
+    spec = generate(5, 2, seed=1)
+    cfg = PPOConfig(scenario=1, n_sensors=5, n_channels=2, mapping="assign", actor="pairs",
+                    expert="greedy", pair_hidden=32, bc_rounds=2, bc_envs=8, bc_steps=32,
+                    bc_grad_steps=300).finalize()
+    torch.manual_seed(0)
+    actor = make_actor(cfg, spec)
+    stats = clone(actor, spec, cfg, seed=0)
+    assert stats["rounds"] == 2 and stats["states"] == 2 * 8 * 32
+    env = RemoteEstimationVectorEnv(spec, 1, num_envs=16, mapping="assign")
+    obs, _ = env.reset(seed=99)
+    from core.access import decode
+    greedy, got_value, want_value = make_policy("greedy", spec, 1), [], []
+    for _ in range(20):
+        aoi, csi = split_observation(obs, 5, 2)
+        with torch.no_grad():
+            a = actor.mean(torch.tensor(aoi, dtype=torch.float32),
+                           torch.tensor(csi, dtype=torch.float32)).numpy()
+        want = greedy(aoi, csi)
+        got = to_allocation(1, a, 5, 2, spec.radio.p_max_w, "assign")
+        for alloc, out in ((got, got_value), (want, want_value)):
+            ok = 1 - decode(1, csi, alloc, spec.radio).failure()
+            out.append((ok * greedy.urgency(aoi)).sum(-1))
+        obs, *_ = env.step_allocation(want)
+    ratio = np.sum(got_value) / np.sum(want_value)
+    assert 0.98 <= ratio <= 1 + 1e-9  # the greedy is the best assignment: never beaten

@@ -81,3 +81,13 @@ def test_normalisation_is_inside_the_graph(exported):
 def test_check_onnx_accepts_and_reports_difference(exported):
     spec, _, actor, data = exported
     assert check_onnx(data, actor, spec) <= 1e-5
+
+
+def test_verdict_of_a_diverging_actor_is_a_sentence():
+    from training.export import verdict
+    ev = {"results": {"ppo": {"mean": "inf"}, "greedy": {"mean": 57.2},
+                      "round_robin": {"mean": 77.7}},
+          "best_baseline": "greedy", "lower_bounds": {"floor": 39.7}}
+    assert "FALLS SHORT" in verdict(ev) and "inf" in verdict(ev)
+    ev["results"]["ppo"]["mean"] = 57.3
+    assert "within 1%" in verdict(ev)

@@ -214,3 +214,42 @@ def test_exploding_costs_keep_losses_finite_and_warn(tmp_path):
     recs = _records(tmp_path / "run")
     assert all(np.isfinite(r["pg_loss"]) and np.isfinite(r["v_loss"]) for r in recs)
     assert sum(r["clipped_rewards"] for r in recs) > 0
+
+
+def test_warm_start_from_a_smaller_system(system, tmp_path):
+    """init_from carries a pair actor's weights to another (N, M); a flat actor is refused."""
+    small = tmp_path / "small"
+    tr.main(["--scenario", "1", "--system", system, "--out", str(small), *TINY, *OURS])
+    big = tmp_path / "big"
+    tr.main(["--scenario", "1", "--sensors", "6", "--channels", "3", "--out", str(big), *TINY,
+             *OURS, "--set", f"init_from={small / 'checkpoint.pt'}", "--set", "bc_rounds=1"])
+    before = torch.load(small / "checkpoint.pt", weights_only=False)["best"]["actor"]
+    after = torch.load(big / "checkpoint.pt", weights_only=False)["actor"]
+    drift = (after["net.embed.0.weight"] - before["net.embed.0.weight"]).abs().max()
+    assert drift < 0.05  # a few cloning and PPO steps away from the source, not a fresh init
+    paper = tmp_path / "paper"
+    tr.main(["--scenario", "1", "--system", system, "--recipe", "paper", "--out", str(paper),
+             *TINY])
+    with pytest.raises(SystemExit, match="init_from"):
+        tr.main(["--scenario", "1", "--system", system, "--out", str(tmp_path / "x"), *TINY,
+                 *OURS, "--set", f"init_from={paper / 'checkpoint.pt'}"])
+
+
+def test_final_check_keeps_the_start_over_a_noisy_selection(system, tmp_path):
+    """A selected actor that is worse than the expert start on the confirmation seed is
+    dropped: the run ships its start (model selection never ships worse than the start)."""
+    from training.ppo import PPO, PPOConfig
+    from training.runner import Run
+    cfg = PPOConfig(scenario=2, n_sensors=3, n_channels=2, mapping="pack", actor="pairs",
+                    expert="greedy", pair_hidden=8, bc_rounds=1, bc_envs=2, bc_steps=4,
+                    bc_grad_steps=2, eval_slots=20, eval_envs=1, confirm_slots=200)
+    run = Run(tmp_path / "run", "ppo", cfg, generate(3, 2, seed=0), resume=False)
+    algo = PPO(run.cfg, run.spec, run)
+    worse = {k: v.clone() for k, v in algo.start.items()}
+    worse["sensor_head.bias"][0] = -50.0  # every priority clamps to -1: a different plan
+    worse["pair_head.bias"][0] = -50.0  # and no channel is allowed: nothing is sent
+    algo.best = {"mse": 0.0, "update": 7, "actor": worse}
+    record = algo.finish()
+    assert record["kept"] == "start" and algo.best["update"] == 0
+    assert record["confirm_best_mse"] > record["confirm_start_mse"]
+    assert algo.finish() is None  # nothing left to check

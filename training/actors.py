@@ -83,8 +83,8 @@ class SystemFeatures(nn.Module):
         capacity = log1p / math.log(2.0)
         dispersion = torch.clamp(-torch.expm1(-2.0 * log1p), min=1e-12) / math.log(2.0) ** 2
         x = (capacity - self.rate) * math.sqrt(self.blocklength) / torch.sqrt(dispersion)
-        near = torch.log(torch.clamp(0.5 * (1.0 + torch.erf(torch.clamp(x, min=-3.0) / math.sqrt(2.0))),
-                                     min=LOG_OK_FLOOR))
+        phi = 0.5 * (1.0 + torch.erf(torch.clamp(x, min=-3.0) / math.sqrt(2.0)))
+        near = torch.log(torch.clamp(phi, min=LOG_OK_FLOOR))
         t = torch.clamp(x, max=-3.0)
         tail = -0.5 * t * t - torch.log(-t * math.sqrt(2.0 * math.pi)) + torch.log1p(
             -1.0 / (t * t) + 3.0 / t ** 4)
@@ -141,7 +141,8 @@ class PairNet(nn.Module):
         per_channel_max = e.max(1, keepdim=True).values.expand_as(e)
         per_sensor = e.mean(2, keepdim=True).expand_as(e)
         h = torch.relu(self.mix(torch.cat([e, per_channel_mean, per_channel_max, per_sensor], -1)))
-        s = torch.cat([h.mean(2), h.max(2).values, h.mean((1, 2))[:, None].expand(-1, h.shape[1], -1)], -1)
+        everything = h.mean((1, 2))[:, None].expand(-1, h.shape[1], -1)
+        s = torch.cat([h.mean(2), h.max(2).values, everything], -1)
         return h, torch.relu(self.sensor(s))
 
 

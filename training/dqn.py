@@ -182,6 +182,9 @@ class DQN:
     def postfix(self, record: dict) -> dict:
         return {"avg_sum_mse": f"{record['avg_sum_mse']:.2f}", "eps": f"{record['epsilon']:.3f}"}
 
+    def finish(self) -> None:
+        return None
+
     def update(self, update: int) -> dict:
         cfg, q, target, rng, state, buf = self.cfg, self.q, self.target, self.rng, self.state, \
             self.buffer

@@ -26,7 +26,8 @@ def expert_targets(expert, scenario: int, mapping: str, spec, aoi, csi) -> np.nd
                       mapping, weight=expert.urgency(aoi), csi=csi, radio=spec.radio)
 
 
-def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None) -> dict:
+def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
+          progress: bool = False) -> dict:
     """Behaviour-clone ``cfg.expert`` into ``actor`` (in place) with ``cfg.bc_rounds`` rounds.
 
     Parameters
@@ -36,6 +37,7 @@ def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None)
     seed : seeds the rollouts and the minibatches.
     deadline : ``time.perf_counter()`` value after which no new round starts.
     log : optional callable(record dict), one record per round.
+    progress : show a tqdm bar over the rounds (with the time they will take).
 
     Returns
     -------
@@ -50,7 +52,11 @@ def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None)
     opt = torch.optim.Adam(actor.parameters(), lr=cfg.bc_lr)
     states_aoi, states_csi, targets = [], [], []
     done, loss = 0, float("nan")
-    for round_ in range(cfg.bc_rounds):
+    rounds = range(cfg.bc_rounds)
+    if progress:
+        from tqdm import tqdm
+        rounds = tqdm(rounds, unit="round", dynamic_ncols=True, desc=f"expert start ({cfg.expert})")
+    for round_ in rounds:
         if time.perf_counter() > deadline:
             break
         obs, _ = env.reset(seed=seed * 7919 + round_ * cfg.bc_envs)
@@ -79,6 +85,8 @@ def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None)
             losses.append(err.item())
         loss = float(np.mean(losses[-max(1, len(losses) // 10):]))
         done = round_ + 1
+        if progress:
+            rounds.set_postfix(loss=f"{loss:.4f}", states=int(y.shape[0]))
         if log is not None:
             log({"bc_round": done, "bc_states": int(y.shape[0]), "bc_loss": loss,
                  "bc_s": round(time.perf_counter() - t0, 2)})

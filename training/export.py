@@ -127,25 +127,32 @@ def _training_summary(cfg, run_dir: Path | None) -> dict:
     log = None if run_dir is None else run_dir / "metrics.jsonl"
     if log is not None and log.exists():
         rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        start_s = max([r["bc_s"] for r in rows if "bc_s" in r], default=0.0)
         rows = [r for r in rows if "avg_sum_mse" in r]  # PPO updates, not expert-start records
+        if start_s:
+            summary["expert_start_s"] = round(float(start_s), 1)
         if rows:
             tail = rows[-max(1, len(rows) // 20):]
             summary.update({
                 "updates": rows[-1]["update"], "episodes": rows[-1]["episodes"],
                 "slots": rows[-1]["slots"],
                 "final_avg_sum_mse_train": float(np.mean([r["avg_sum_mse"] for r in tail])),
-                "wall_s": round(float(sum(r["update_s"] for r in rows)), 1)})
+                "wall_s": round(float(start_s + sum(r["update_s"] for r in rows)), 1)})
     return summary
 
 
 def verdict(evaluation: dict) -> str:
-    """One honest sentence on how the PPO actor compares with the baselines and the bound."""
+    """One honest sentence on how the PPO actor compares with the baselines and the bound.
+
+    Means may be the JSON-safe strings "inf" / "nan" of a diverging actor."""
     res, best = evaluation["results"], evaluation["best_baseline"]
-    ppo, b, rr = res["ppo"]["mean"], res[best]["mean"], res["round_robin"]["mean"]
+    ppo, b, rr = (float(res[k]["mean"]) for k in ("ppo", best, "round_robin"))
     bound = max(evaluation["lower_bounds"].values())
     rel = (ppo - b) / b
     if rel <= 0:
         head = f"PPO beats the best baseline ({best}, {b:.3f}) by {-100 * rel:.2f}%"
+    elif rel <= 0.01:
+        head = f"PPO is within 1% of the best baseline ({best}, {b:.3f}): +{100 * rel:.2f}%"
     elif rel <= 0.05:
         head = f"PPO is within 5% of the best baseline ({best}, {b:.3f}): +{100 * rel:.2f}%"
     else:

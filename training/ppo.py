@@ -44,6 +44,7 @@ from training.runner import Run
 REWARD_SCALES = ("none", "floor", "log")
 ACTORS = ("mlp", "features", "pairs")
 EVAL_SEED = 987_654  # periodic deterministic evaluation (model selection), fixed: CRN
+CONFIRM_SEED = 555_555  # the final check of the selected actor against the start
 VALUE_TARGETS = ("gae", "td0")
 
 
@@ -120,6 +121,10 @@ class PPOConfig(ConfigDict):
     """Slots per env of the periodic deterministic evaluation."""
     eval_envs: int = 4
     """Envs of the periodic deterministic evaluation."""
+    confirm_slots: int = 2000
+    """After an expert start, when the run ends, the selected actor is evaluated against the
+    start for this many slots per env on another seed, and the start is kept unless the
+    selected actor is better there too (a selection on eval_slots can be noise)."""
     checkpoint_every: int = 25
     """Updates between atomic checkpoints (and always at the end)."""
     torch_threads: int = 1
@@ -130,6 +135,10 @@ class PPOConfig(ConfigDict):
     (training.actors: shared per-pair weights, pooled contexts, the same features)."""
     pair_hidden: int = 64
     """Width of the "pairs" networks."""
+    init_from: str = ""
+    """Warm start (recipe "ours"): a PPO checkpoint of a "pairs" actor, e.g. trained on a
+    smaller system, whose weights (not its system's baked constants) initialise this actor
+    before the expert start. The pair network has no N- or M-sized weight."""
     expert: str = "none"
     """Expert start (training.expert): "none" (the paper: PPO from scratch) or a
     core.policies baseline ("greedy") cloned with DAgger before PPO."""
@@ -281,7 +290,7 @@ class PPO:
 
     name = "ppo"
 
-    def __init__(self, cfg: PPOConfig, spec: SystemSpec, run: Run):
+    def __init__(self, cfg: PPOConfig, spec: SystemSpec, run: Run, progress: bool = False):
         if (spec.n_sensors, spec.n_channels) != (cfg.n_sensors, cfg.n_channels):
             raise ValueError("config N, M do not match the system spec")
         self.cfg, self.spec = cfg, spec
@@ -293,6 +302,7 @@ class PPO:
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=1e-5)
         self.num_updates = cfg.num_updates
         self.best = {"mse": math.inf, "update": 0, "actor": None}
+        self.start = None  # the expert start's weights, kept for the final check
         ckpt = run.ckpt
         if ckpt is not None:
             self.actor.load_state_dict(ckpt["actor"])
@@ -301,6 +311,7 @@ class PPO:
             self.critic_opt.load_state_dict(ckpt["critic_opt"])
             self.gen.set_state(ckpt["generator"])
             self.best = ckpt.get("best") or self.best
+            self.start = ckpt.get("start")
         self.floor = CostTable(spec.plant_matrices()).floor()
         self.envs = RemoteEstimationVectorEnv(spec, cfg.scenario, num_envs=cfg.num_envs,
                                               mapping=cfg.mapping,
@@ -308,21 +319,37 @@ class PPO:
         self.use_expert = cfg.expert != "none" and cfg.expert_coef > 0
         self.expert = make_policy(cfg.expert, spec, cfg.scenario) if self.use_expert else None
         self.window = deque(maxlen=20)
+        if ckpt is None and cfg.init_from:
+            self._warm_start(cfg.init_from)
         if ckpt is None and cfg.expert != "none":
             # Expert start, then the start is the best so far: selection never ships worse.
-            clone(self.actor, spec, cfg, cfg.seed, run.deadline, run.log.write)
+            clone(self.actor, spec, cfg, cfg.seed, run.deadline, run.log.write, progress)
             mse = self.deterministic_eval()
             self.best = {"mse": mse, "update": 0, "actor": self._actor_copy()}
+            self.start = self._actor_copy()
             run.log.write({"update": 0, "episodes": 0, "slots": 0, "eval_det_mse": mse,
                            "eval_best_mse": mse, "eval_best_update": 0, "update_s": 0.0,
                            "expert_start": cfg.expert})
             run.checkpoint(self, 0, False)
 
+    def _warm_start(self, path) -> None:
+        source, source_cfg, _ = load_actor(path)
+        if (source_cfg.actor, source_cfg.scenario, source_cfg.mapping) != (
+                self.cfg.actor, self.cfg.scenario, self.cfg.mapping) or self.cfg.actor != "pairs":
+            raise ValueError(f"init_from: {path} holds a {source_cfg.actor} actor for scenario "
+                             f"{source_cfg.scenario} ({source_cfg.mapping}); a 'pairs' actor of "
+                             f"this scenario and mapping is needed")
+        weights = {k: v for k, v in source.state_dict().items() if not k.startswith("features.")}
+        missing = [k for k in self.actor.load_state_dict(weights, strict=False).missing_keys
+                   if not k.startswith("features.")]
+        if missing:
+            raise ValueError(f"init_from: {path} lacks {missing}")
+
     def _actor_copy(self) -> dict:
         return {k: v.clone() for k, v in self.actor.state_dict().items()}
 
     def state_dict(self) -> dict:
-        return {"best": self.best, "actor": self.actor.state_dict(),
+        return {"best": self.best, "start": self.start, "actor": self.actor.state_dict(),
                 "critic": self.critic.state_dict(), "actor_opt": self.actor_opt.state_dict(),
                 "critic_opt": self.critic_opt.state_dict(), "generator": self.gen.get_state()}
 
@@ -330,16 +357,35 @@ class PPO:
         return {"avg_sum_mse": f"{np.mean(self.window):.2f}", "kl": f"{record['approx_kl']:.4f}",
                 "det": f"{self.best['mse']:.2f}"}
 
-    def deterministic_eval(self) -> float:
-        """Average sum MSE of the actor's mean on the fixed evaluation seed (CRN)."""
+    def deterministic_eval(self, weights: dict | None = None, slots: int | None = None,
+                           seed: int = EVAL_SEED) -> float:
+        """Average sum MSE of the actor's mean (or of ``weights``) on a fixed seed (CRN)."""
+        cfg = self.cfg
+        actor = self.actor
+        if weights is not None:
+            actor = make_actor(cfg, self.spec)
+            actor.load_state_dict(weights)
+
         def mean_fn(aoi, csi):
             with torch.no_grad():
-                return self.actor.mean(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
-        cfg = self.cfg
+                return actor.mean(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
         r = evaluate_policy(self.spec, cfg.scenario,
                             virtual_action_policy(mean_fn, self.spec, cfg.scenario, cfg.mapping),
-                            slots=cfg.eval_slots, seed=EVAL_SEED, num_envs=cfg.eval_envs)
+                            slots=slots or cfg.eval_slots, seed=seed, num_envs=cfg.eval_envs)
         return float(r.mean) if math.isfinite(r.mean) else math.inf
+
+    def finish(self) -> dict | None:
+        """Keep the expert start unless the selected actor also beats it on a fresh seed."""
+        if self.start is None or self.best["update"] == 0:
+            return None
+        start, chosen = (self.deterministic_eval(w, self.cfg.confirm_slots, CONFIRM_SEED)
+                         for w in (self.start, self.best["actor"]))
+        record = {"confirm_start_mse": start, "confirm_best_mse": chosen,
+                  "confirm_best_update": self.best["update"], "kept": "best"}
+        if not chosen < start:
+            self.best = {"mse": self.best["mse"], "update": 0, "actor": self.start}
+            record["kept"] = "start"
+        return record
 
     def rollout(self, update: int) -> dict:
         """One episode of T slots in each env, sampled from the current policy."""
@@ -491,7 +537,7 @@ def train(cfg: PPOConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
     (:meth:`training.runner.Run.learn`).
     """
     run = Run(out_dir, "ppo", cfg, spec, resume, time_budget_s)
-    algo = PPO(run.cfg, run.spec, run)
+    algo = PPO(run.cfg, run.spec, run, progress)
     cfg = run.cfg
     desc = f"ppo s{cfg.scenario} {cfg.mapping} ({cfg.n_sensors},{cfg.n_channels})"
     return run.learn(algo, checkpoint_every=cfg.checkpoint_every, stop_after=stop_after,

@@ -1,7 +1,8 @@
 """Markdown table of the shipped models from their cards: ``python -m training.report``.
 
-One row per ``models/<id>/card.json``: the PPO actor's average sum MSE (10,000 slots, CRN),
-every baseline on the same seeds, the lower bounds, and the verdict against the 5% target.
+One row per ``models/<id>/card.json``: the actor's average sum MSE (10,000 slots, CRN), every
+baseline on the same seeds, the lower bounds, the actor's ratio to the best baseline, and how it
+was trained (recipe, mapping, minutes).
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ def rows(models_dir="models") -> list[dict]:
             "vs_best": ev["comparison"]["vs_best_baseline"], "best": ev["best_baseline"],
             "slots": ev["slots"], "num_envs": ev["num_envs"], "seed": ev["seed"],
             "episodes": card["training"].get("episodes"),
+            "recipe": card.get("recipe", "paper"),
+            "minutes": (card["training"].get("wall_s") or float("nan")) / 60,
             "selected_update": card["training"].get("selected", {}).get("update"),
         })
     return out
@@ -42,17 +45,16 @@ def _f(x) -> str:
 
 
 def markdown(models_dir="models") -> str:
-    lines = ["| model | (N,M) | PPO avg sum MSE [95% CI] | round robin | greedy | persistent "
-             "| lower bound | PPO vs best baseline | episodes |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| model | (N,M) | recipe | mapping | actor avg sum MSE [95% CI] | round robin "
+             "| greedy | persistent | lower bound | actor / best baseline | training min |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows(models_dir):
-        verdict = f"{100 * r['vs_best']:+.1f}% vs {r['best']}"
-        verdict += " (within 5%)" if r["vs_best"] <= 0.05 else " (**short of the 5% target**)"
+        ratio = 1 + r["vs_best"]
         lines.append(
-            f"| {r['id']} | ({r['scale'][0]},{r['scale'][1]}) | {_f(r['ppo'])} "
-            f"[{_f(r['ci'][0])}, {_f(r['ci'][1])}] | {_f(r['round_robin'])} | {_f(r['greedy'])} "
-            f"| {_f(r['persistent'])} | {_f(r['bound'])} ({r['bound_name']}) | {verdict} "
-            f"| {r['episodes']} |")
+            f"| {r['id']} | ({r['scale'][0]},{r['scale'][1]}) | {r['recipe']} | {r['mapping']} "
+            f"| {_f(r['ppo'])} [{_f(r['ci'][0])}, {_f(r['ci'][1])}] | {_f(r['round_robin'])} "
+            f"| {_f(r['greedy'])} | {_f(r['persistent'])} | {_f(r['bound'])} ({r['bound_name']}) "
+            f"| {ratio:.4f} ({r['best']}) | {r['minutes']:.1f} |")
     return "\n".join(lines)
 
 

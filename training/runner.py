@@ -10,6 +10,8 @@ An algorithm supplies its own state and one update::
         def update(self, update: int) -> dict        # one collect + learn; the log record
         def state_dict(self) -> dict                 # all it needs to resume bit for bit
         def postfix(self, record: dict) -> dict      # progress-bar fields
+        def finish(self) -> dict | None              # once, when the run ends (last update
+                                                     # or time budget): a last log record
 
 Its constructor does the set-up, including any start phase (the expert start of
 ``training.expert``), and loads ``state_dict`` from a checkpoint on resume.
@@ -33,6 +35,8 @@ class Algorithm(Protocol):
     def state_dict(self) -> dict: ...
 
     def postfix(self, record: dict) -> dict: ...
+
+    def finish(self) -> dict | None: ...
 
 
 class Run:
@@ -84,6 +88,10 @@ class Run:
                 stopped = "stop_after"
             elif time.perf_counter() > self.deadline:
                 stopped = "time budget"
+            if last or stopped == "time budget":
+                final = algo.finish()
+                if final is not None:
+                    self.log.write(final)
             if last or stopped != "done" or done_updates % checkpoint_every == 0:
                 self.checkpoint(algo, done_updates, last)
             if stopped != "done" and not last:
