@@ -7,8 +7,8 @@ Every policy returns the real allocation format of its scenario (``channel`` + p
 
 - ``round_robin``: min(M, N) sensors in cyclic order, channels 0.. in that order, full power.
 - ``greedy``: scenario 1 maximises the expected cost reduction
-  ``(1 - eps_nm) (J_n(tau_n + 1) - J_n(1))`` over assignments (``linear_sum_assignment``);
-  scenarios 2 and 3 pack sensors onto channels (:func:`core.packing.pack`), most urgent
+  ``(1 - eps_nm) (J_n(tau_n + 1) - J_n(1))`` over assignments (:func:`core.packing.assign`);
+  scenarios 2 and 3 (:func:`core.packing.plan`) pack sensors onto channels, most urgent
   first, each onto the channel and power level (p_max / 2^k, k < 4) where it raises the
   expected cost reduction of that channel's SIC group the most, and only if it does; a slot
   takes the Scenario-1 assignment instead where that reduces the expected cost more.
