@@ -50,7 +50,7 @@ def _mapping(kind: str, scenario: int) -> str:
 
 
 def _shipped(models: Path, mid: str):
-    """(policy, training minutes, mapping) of a shipped model, or None."""
+    """(policy, training minutes, mapping, spec) of a shipped model, or None."""
     folder = models / mid
     if not (folder / "card.json").exists():
         return None

@@ -84,6 +84,7 @@ class Simulator:
         self.costs = CostTable(spec.plant_matrices())
         self.aoi = np.ones((num_envs, self.n_sensors), dtype=np.int64)
         self.levels = np.zeros((num_envs, self.n_sensors, self.n_channels), dtype=np.int64)
+        self._gains = self.channels.gains(self.levels)
         self.seed(None)
 
     def seed(self, seed) -> None:
@@ -104,11 +105,13 @@ class Simulator:
         shape = (self.n_sensors, self.n_channels)
         draws = np.stack([self._reset_rngs[i].random(shape) for i in rows])
         self.levels[rows] = self.channels.initial(draws)
+        self._gains = self.channels.gains(self.levels)
 
     @property
     def gains(self) -> np.ndarray:
-        """(num_envs, N, M) current channel power gains."""
-        return self.channels.gains(self.levels)
+        """(num_envs, N, M) current channel power gains (looked up once per change of levels:
+        the observation, the mapping and the decoder of a step all read them)."""
+        return self._gains
 
     def observation(self) -> np.ndarray:
         return np.concatenate(
@@ -128,6 +131,7 @@ class Simulator:
         self.aoi = np.where(delivered, 1, self.aoi + 1)
         draws = self._channel_draws.next().reshape(self.levels.shape)
         self.levels = self.channels.step(self.levels, draws)
+        self._gains = self.channels.gains(self.levels)
         return self.costs(self.aoi).sum(-1), delivered
 
 

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from core.packing import plan
+from core.packing import plan, power_matrix
 
 SCENARIOS = (1, 2, 3)
 MAPPINGS = ("proposed", "naive", "assign", "pack")
@@ -163,8 +163,7 @@ def single_channel(scenario: int, channel, power, n_channels: int) -> Allocation
     channel, power = np.asarray(channel), np.asarray(power, dtype=np.float64)
     if scenario in (1, 2):
         return Allocation(channel, np.where(channel >= 0, power, 0.0))
-    onehot = (channel[..., None] == np.arange(n_channels)) & (channel[..., None] >= 0)
-    return Allocation(None, np.where(onehot, power[..., None], 0.0))
+    return Allocation(None, power_matrix(channel, power, n_channels))
 
 
 def map_pack(action, scenario: int, n_sensors: int, n_channels: int, csi, radio) -> Allocation:

@@ -115,14 +115,21 @@ def assign(weight, csi, cap, radio, allowed=None):
     return channel
 
 
+def power_matrix(channel, power, n_channels: int) -> np.ndarray:
+    """One channel per sensor (``channel``, ``power`` (..., N)) as a (..., N, M) power matrix."""
+    channel = np.asarray(channel)
+    onehot = (channel[..., None] == np.arange(n_channels)) & (channel[..., None] >= 0)
+    return np.where(onehot, np.asarray(power, dtype=np.float64)[..., None], 0.0)
+
+
 def expected_delivery(scenario: int, weight, csi, channel, power, radio) -> np.ndarray:
     """(B,) ``sum_n w_n (1 - f_n)`` of a one-channel-per-sensor plan under scenario 2 or 3."""
     args = (radio.noise_w, radio.blocklength, radio.rate)
     if scenario == 2:
         failure = sic_decoding(csi, channel, power, *args).failure()
     else:
-        onehot = (channel[..., None] == np.arange(csi.shape[-1])) & (channel[..., None] >= 0)
-        failure = irc_sic_decoding(csi, np.where(onehot, power[..., None], 0.0), *args).failure()
+        failure = irc_sic_decoding(csi, power_matrix(channel, power, csi.shape[-1]),
+                                   *args).failure()
     return ((1.0 - failure) * weight).sum(-1)
 
 

@@ -98,7 +98,8 @@ class ModelSummary(BaseModel):
     available: bool = Field(description="False if the folder was skipped at load.")
     reason: str | None = Field(None, description="Why the folder was skipped (when unavailable).")
     scenario: int | None = Field(None, description="Multiple-access scenario (1, 2 or 3).")
-    mapping: str | None = Field(None, description="Action mapping (core.mapping.MAPPINGS): 'proposed', 'naive', 'assign' or 'pack'.")
+    mapping: str | None = Field(None, description="Action mapping (core.mapping.MAPPINGS): "
+                                "'proposed', 'naive', 'assign' or 'pack'.")
     policy: str | None = Field(None, description="The trained policy's name from the card.")
     n_sensors: int | None = Field(None, description="N, sensors (length of aoi).")
     n_channels: int | None = Field(None, description="M, channels (length of each csi row).")

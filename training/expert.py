@@ -19,9 +19,11 @@ from core.mapping import to_virtual
 from core.policies import make_policy
 
 
-def expert_targets(expert, scenario: int, mapping: str, spec, aoi, csi) -> np.ndarray:
-    """(B, D) virtual actions that map back to the expert's allocation of each state."""
-    allocation = expert(aoi, csi)
+def expert_targets(expert, scenario: int, mapping: str, spec, aoi, csi,
+                   allocation=None) -> np.ndarray:
+    """(B, D) virtual actions that map back to the expert's allocation of each state
+    (``allocation``, when the caller already has it)."""
+    allocation = expert(aoi, csi) if allocation is None else allocation
     return to_virtual(scenario, allocation, spec.n_sensors, spec.n_channels, spec.radio.p_max_w,
                       mapping, weight=expert.urgency(aoi), csi=csi, radio=spec.radio)
 
@@ -64,9 +66,11 @@ def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
             aoi, csi = split_observation(obs, n, m)
             states_aoi.append(aoi.astype(np.float32))
             states_csi.append(csi.astype(np.float32))
-            targets.append(expert_targets(expert, cfg.scenario, cfg.mapping, spec, aoi, csi))
+            allocation = expert(aoi, csi)
+            targets.append(expert_targets(expert, cfg.scenario, cfg.mapping, spec, aoi, csi,
+                                          allocation))
             if round_ == 0:
-                obs, *_ = env.step_allocation(expert(aoi, csi))
+                obs, *_ = env.step_allocation(allocation)
             else:
                 with torch.no_grad():
                     action = actor.mean(torch.from_numpy(states_aoi[-1]),
