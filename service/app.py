@@ -2,7 +2,8 @@
 
 Routes: ``GET /healthz``, ``GET /metrics``, ``GET /v1/models``, ``GET /v1/models/{id}``,
 ``POST /v1/models/{id}/allocate``, ``POST /v1/models/{id}/allocate/batch`` (both with
-``?policy=actor|round_robin|greedy|persistent``) and ``POST /v1/models/reload``. The OpenAPI
+``?policy=actor|round_robin|greedy|persistent``), ``POST /v1/models/reload`` and ``POST
+/v1/models`` (bake a generalist for a new system, ``core.bake``). The OpenAPI
 page at ``/docs`` documents every field with its units.
 
 Performance choices (measured, see benchmarks/service_latency.py): routes are ``async def`` and
@@ -19,6 +20,7 @@ import asyncio
 import contextlib
 import logging
 import secrets
+import shutil
 import time
 from enum import Enum
 from typing import Annotated
@@ -27,20 +29,23 @@ import numpy as np
 import orjson
 from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request
 from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.concurrency import run_in_threadpool
 from starlette.middleware import Middleware
 from starlette.responses import Response
 from threadpoolctl import threadpool_limits
 
+from core.bake import bake, baked_card, baked_id, write_model
+from core.spec import SystemSpec, error_summary
 from service.errors import ApiError
 from service.middleware import (BodyLimitMiddleware, BodyTooLarge, Metrics, MetricsMiddleware,
                                 too_large_body)
 from service.registry import POLICIES, LoadedModel, Registry, load_registry
-from service.schemas import (AllocateRequest, AllocateResponse, BatchAllocateRequest,
-                             BatchAllocateResponse, ErrorResponse, Health, ModelDetail,
-                             ModelList, ReloadResponse, REF, REQUEST_MODELS, body_schema,
-                             field_path, parse_body)
+from service.schemas import (AllocateRequest, AllocateResponse, BakeRequest, BakeResponse,
+                             BatchAllocateRequest, BatchAllocateResponse, ErrorResponse, Health,
+                             ModelDetail, ModelList, ReloadResponse, REF, REQUEST_MODELS,
+                             body_schema, field_path, parse_body)
 from service.settings import Settings, get_settings
 
 log = logging.getLogger("service")
@@ -135,7 +140,11 @@ async def reload_models(request: Request) -> Response:
     Loading runs in a worker thread: requests keep being served by the old registry until the
     new one replaces it in a single assignment.
     """
-    app = request.app
+    registry, seconds = await _reload(request.app)
+    return JSONBytes({**orjson.loads(registry.list_json), "seconds": seconds})
+
+
+async def _reload(app: FastAPI) -> tuple[Registry, float]:
     async with app.state.reload_lock:
         start = time.perf_counter()
         registry = await run_in_threadpool(load_registry, app.state.settings)
@@ -143,7 +152,56 @@ async def reload_models(request: Request) -> Response:
         seconds = time.perf_counter() - start
     log.info("reloaded %d models (%d unavailable) in %.2f s", len(registry.models),
              len(registry.unavailable), seconds)
-    return JSONBytes({**orjson.loads(registry.list_json), "seconds": seconds})
+    return registry, seconds
+
+
+BAKE_ERRORS = {**AUTH_ERRORS, **_error(404, "Unknown generalist."),
+               **_error(409, "A model of that id exists."), **_error(413, "Body too large."),
+               **_error(422, "Invalid request or system spec (the message names the field).")}
+
+
+@v1.post("/models", response_model=BakeResponse, status_code=201, responses=BAKE_ERRORS,
+         openapi_extra=body_schema(BakeRequest), tags=["models"])
+async def bake_model(request: Request, registry: RegistryDep) -> Response:
+    """Bake a generalist for a new system: a servable model in seconds, with no training.
+
+    Request body: ``BakeRequest`` (``generalist``, ``system``, optional ``id``). The system's
+    constants go into the generalist's graph (``core.bake``); the model folder is written
+    whole or not at all, then the registry reloads. The card is not evaluated here (``python
+    -m training.export --generalist ... --system ...`` evaluates it beside the baselines).
+    """
+    req = parse_body(BakeRequest, await request.body())
+    generalist = registry.generalist(req.generalist)
+    try:
+        spec = SystemSpec.model_validate(req.system)
+    except ValidationError as err:
+        path, _, message = error_summary(err).partition(": ")
+        raise ApiError(422, f"system.{path}" if message else "system", message or path) from None
+    model_id = req.id or baked_id(generalist.id, spec)
+    if registry.taken(model_id):
+        raise ApiError(409, "id", f"model {model_id!r} already exists")
+    start = time.perf_counter()
+    try:
+        await run_in_threadpool(_bake, registry.models_dir, generalist, spec, model_id)
+    except FileExistsError:
+        raise ApiError(409, "id", f"model {model_id!r} already exists") from None
+    bake_s = time.perf_counter() - start
+    registry, reload_s = await _reload(request.app)
+    if model_id not in registry.models:  # never expected of a fresh bake: say why, remove it
+        reason = registry.unavailable.get(model_id, "not loaded")
+        await run_in_threadpool(shutil.rmtree, registry.models_dir / model_id, True)
+        await _reload(request.app)
+        raise ApiError(422, "system", f"the baked model cannot be served: {reason}")
+    log.info("baked %s from %s in %.2f s", model_id, generalist.id, bake_s)
+    return JSONBytes({**registry.models[model_id].summary(), "bake_s": bake_s,
+                      "reload_s": reload_s}, status_code=201)
+
+
+def _bake(models_dir, generalist, spec: SystemSpec, model_id: str) -> None:
+    card = baked_card(generalist.card, spec, model_id)
+    graph = bake(generalist.graph, spec, generalist.scenario, generalist.mapping)
+    card["baked_from"]["source"] = "POST /v1/models"
+    write_model(models_dir, model_id, graph, orjson.dumps(card, option=orjson.OPT_INDENT_2))
 
 
 @v1.get("/models/{model_id}", response_model=ModelDetail, responses=MODEL_ERRORS,

@@ -30,6 +30,7 @@ import orjson
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from core.access import decode
+from core.bake import GENERALIST_INPUTS, KIND
 from core.mapping import MAPPINGS, Allocation, check_scenario, to_allocation, virtual_dim
 from core.plant import CostTable
 from core.policies import BASELINES, make_policy
@@ -68,6 +69,52 @@ class ModelCard(BaseModel):
     version: Any = None
 
 
+class GeneralistCard(BaseModel):
+    """The fields of a generalist's card.json the service relies on (``kind: "generalist"``)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    id: str
+    kind: Literal["generalist"]
+    scenario: Literal[1, 2, 3]
+    mapping: Literal["assign", "pack"]
+    version: Any = None
+
+
+@dataclass(frozen=True)
+class Generalist:
+    """A generalist artifact (``models/generalist-sS``): not served, baked by POST /v1/models."""
+
+    id: str
+    card: dict
+    scenario: int
+    mapping: str
+    graph: bytes  # the serialised generalist ONNX graph (core.bake's input)
+
+    @classmethod
+    def load(cls, folder: Path, card: dict, settings: Settings) -> Generalist:
+        try:
+            valid = GeneralistCard.model_validate(card)
+        except ValidationError as err:
+            first = errors_of(err)[0]
+            raise ModelLoadError(f"{CARD_FILE}: {first['field']}: {first['message']}") from None
+        if valid.id != folder.name:
+            raise ModelLoadError(f"{CARD_FILE}: id {short(valid.id)} does not match the folder "
+                                 f"name {folder.name!r}")
+        session = _open_session(folder / ACTOR_FILE, settings)
+        names = sorted(i.name for i in session.get_inputs())
+        if names != sorted(GENERALIST_INPUTS):
+            raise ModelLoadError(f"{ACTOR_FILE}: a generalist takes inputs "
+                                 f"{list(GENERALIST_INPUTS)}, got {names}")
+        return cls(folder.name, card, valid.scenario, valid.mapping,
+                   (folder / ACTOR_FILE).read_bytes())
+
+    def summary(self) -> dict:
+        return {"id": self.id, "scenario": self.scenario, "mapping": self.mapping,
+                "systems": self.card.get("training", {}).get("systems"),
+                "version": self.card.get("version")}
+
+
 @dataclass(frozen=True)
 class Decision:
     """Allocations of a batch of B states, with exact failure probabilities and costs."""
@@ -80,9 +127,10 @@ class Decision:
 class LoadedModel:
     """One servable model: its card, spec, onnxruntime session and precomputed tables."""
 
-    def __init__(self, folder: Path, settings: Settings):
+    def __init__(self, folder: Path, settings: Settings, card: dict | None = None):
         self.id = folder.name
-        self.card_dict, self.card = _read_card(folder)
+        self.card_dict = _read_card(folder) if card is None else card
+        self.card = _valid_card(self.card_dict)
         self.spec = _read_spec(self.card_dict["system"])
         self.scenario, self.mapping = self.card.scenario, self.card.mapping
         self.n_sensors, self.n_channels = self.spec.n_sensors, self.spec.n_channels
@@ -264,7 +312,7 @@ class LoadedModel:
                 "version": self.card.version}
 
 
-def _read_card(folder: Path) -> tuple[dict, ModelCard]:
+def _read_card(folder: Path) -> dict:
     path = folder / CARD_FILE
     try:
         raw = path.read_bytes()
@@ -276,8 +324,14 @@ def _read_card(folder: Path) -> tuple[dict, ModelCard]:
         card = orjson.loads(raw)
     except orjson.JSONDecodeError as exc:
         raise ModelLoadError(f"{CARD_FILE}: not valid JSON ({exc})") from None
+    if not isinstance(card, dict):
+        raise ModelLoadError(f"{CARD_FILE}: expected a JSON object")
+    return card
+
+
+def _valid_card(card: dict) -> ModelCard:
     try:
-        return card, ModelCard.model_validate(card)
+        return ModelCard.model_validate(card)
     except ValidationError as err:
         first = errors_of(err)[0]
         raise ModelLoadError(f"{CARD_FILE}: {first['field']}: {first['message']}") from None
@@ -328,22 +382,42 @@ class Registry:
     models: dict[str, LoadedModel]
     unavailable: dict[str, str]
     models_dir: Path
+    generalists: dict[str, Generalist] = field(default_factory=dict)
     list_json: bytes = field(repr=False, default=b"")  # GET /v1/models, prepared once
 
     @classmethod
     def build(cls, models: dict[str, LoadedModel], unavailable: dict[str, str],
-              models_dir: Path) -> Registry:
+              models_dir: Path, generalists: dict[str, Generalist] | None = None) -> Registry:
+        generalists = generalists or {}
         rows = [m.summary() for m in models.values()]
         rows += [{"id": k, "available": False, "reason": v, "baselines": []}
                  for k, v in unavailable.items()]
         rows.sort(key=lambda r: r["id"])
-        return cls(models, unavailable, models_dir, orjson.dumps({"models": rows}))
+        listing = {"models": rows, "generalists": [g.summary() for _, g in sorted(
+            generalists.items())]}
+        return cls(models, unavailable, models_dir, generalists, orjson.dumps(listing))
+
+    def taken(self, model_id: str) -> bool:
+        """Whether ``model_id`` names a folder of the registry (served, skipped or generalist)."""
+        return any(model_id in d for d in (self.models, self.unavailable, self.generalists))
+
+    def generalist(self, generalist_id: str) -> Generalist:
+        """The generalist ``generalist_id``, or a 404 naming the ``generalist`` field."""
+        found = self.generalists.get(generalist_id)
+        if found is None:
+            listed = ", ".join(sorted(self.generalists)) or "none"
+            raise ApiError(404, "generalist", f"unknown generalist {short(generalist_id)} "
+                                              f"(available: {listed})")
+        return found
 
     def get(self, model_id: str) -> LoadedModel:
         """The model ``model_id``, or a 404 naming the ``model_id`` field."""
         model = self.models.get(model_id)
         if model is not None:
             return model
+        if model_id in self.generalists:
+            raise ApiError(404, "model_id", f"{model_id!r} is a generalist, not served itself: "
+                                            "bake it for a system with POST /v1/models")
         if model_id in self.unavailable:
             raise ApiError(404, "model_id", f"model {model_id!r} is unavailable: "
                                             f"{self.unavailable[model_id]}")
@@ -356,7 +430,7 @@ class Registry:
 def load_registry(settings: Settings) -> Registry:
     """Load every model folder under ``settings.models_dir`` (skipping bad ones, logged)."""
     root = Path(settings.models_dir)
-    models, unavailable = {}, {}
+    models, unavailable, generalists = {}, {}, {}
     if not root.is_dir():
         log.warning("models folder %s does not exist: serving no models", root)
         folders = []
@@ -369,7 +443,12 @@ def load_registry(settings: Settings) -> Registry:
             if not _ID.match(folder.name):
                 raise ModelLoadError("folder name is not a valid model id "
                                      "(letters, digits, '.', '_', '-'; at most 128)")
-            model = LoadedModel(folder, settings)
+            card = _read_card(folder)
+            if card.get("kind") == KIND:
+                generalists[folder.name] = Generalist.load(folder, card, settings)
+                log.info("generalist %s loaded", folder.name)
+                continue
+            model = LoadedModel(folder, settings, card)
         except ModelLoadError as exc:
             unavailable[folder.name] = str(exc)
             log.warning("model %s skipped: %s", folder.name, exc)
@@ -382,4 +461,4 @@ def load_registry(settings: Settings) -> Registry:
         log.info("model %s loaded (scenario %d, N = %d, M = %d) in %.0f ms", model.id,
                  model.scenario, model.n_sensors, model.n_channels,
                  1e3 * (time.perf_counter() - start))
-    return Registry.build(models, unavailable, root)
+    return Registry.build(models, unavailable, root, generalists)

@@ -108,8 +108,39 @@ class ModelSummary(BaseModel):
     version: Any = Field(None, description="Project version that exported it (from the card).")
 
 
+class GeneralistSummary(BaseModel):
+    """A generalist checkpoint (``models/generalist-sS``): not served, baked for a system."""
+
+    id: str = Field(description="Generalist id (its folder name).")
+    scenario: int = Field(description="Multiple-access scenario (1, 2 or 3).")
+    mapping: str = Field(description="Action mapping: 'assign' (scenario 1) or 'pack'.")
+    systems: dict[str, Any] | None = Field(None, description="The systems it was trained on "
+                                           "(ranges of N, M, N/M; channel families).")
+    version: Any = Field(None, description="Project version that exported it.")
+
+
 class ModelList(BaseModel):
     models: list[ModelSummary] = Field(description="Every model folder, available or not.")
+    generalists: list[GeneralistSummary] = Field([], description="Generalists that POST "
+                                                 "/v1/models can bake for a new system.")
+
+
+class BakeRequest(_Request):
+    """Bake a generalist for a system: a new model, ready to serve, with no training."""
+
+    generalist: str = Field(description="Generalist id, as listed by GET /v1/models.",
+                            examples=["generalist-s3"])
+    system: dict[str, Any] = Field(description="The full system spec (DESIGN, 'The system "
+                                   "spec'): radio, channel (gain_levels, transitions), plants.")
+    id: str | None = Field(None, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$",
+                           description="Id of the new model (default: '<generalist>-n<N>-m<M>-"
+                           "<8 hex digits of the spec>'). Must not exist yet.")
+
+
+class BakeResponse(ModelSummary):
+    bake_s: float = Field(description="Time the bake and write took, seconds (reload "
+                          "excluded).")
+    reload_s: float = Field(description="Time the registry reload took, seconds.")
 
 
 class ReloadResponse(ModelList):
@@ -193,7 +224,7 @@ def parse_body(model: type[_Request], body: bytes) -> _Request:
 
 REF = "#/components/schemas/{model}"
 #: Parsed by the routes themselves; added to the OpenAPI components by service.app.
-REQUEST_MODELS = (AllocateRequest, BatchAllocateRequest)
+REQUEST_MODELS = (AllocateRequest, BatchAllocateRequest, BakeRequest)
 
 
 def body_schema(model: type[BaseModel]) -> dict:

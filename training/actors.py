@@ -2,8 +2,8 @@
 pairs, a pooled context over sensors, and features computed inside the graph.
 
 ``SystemFeatures`` turns the raw state (``aoi`` (B, N), ``csi`` (B, N, M) power gains) into
-what a per-pair rule needs and a flat MLP cannot easily compute, with the system's constants
-baked in as buffers (so they end up in the ONNX graph):
+what a per-pair rule needs and a flat MLP cannot easily compute, from the system's constants
+(``core.features``; buffers, so a per-system export bakes them into the ONNX graph):
 
 - the log cost increase ``log(J_n(tau_n + 1) - J_n(1))`` from the cost table, tau clipped to
   ``[1, TAU_CAP]``, relative to its mean over the sensors of the state (per sensor);
@@ -16,22 +16,22 @@ baked in as buffers (so they end up in the ONNX graph):
 ``PairNet`` embeds every pair with one shared MLP, pools the embeddings over sensors (per
 channel: mean and max) and over channels (per sensor: mean), and a second shared MLP reads each
 pair with its contexts. Its outputs per sensor and per pair are laid out in the virtual action
-of the mapping (``LAYOUTS``). Nothing in it depends on N or M except the baked constants.
+of the mapping (``layout``). No weight depends on N or M: only the constants do, so one
+``PairActor`` can be trained across systems and given any system (the generalist).
 """
 
 from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 from torch import nn
 
+from core.features import CONSTANTS, TAU_CAP, feature_constants
 from core.mapping import PRIORITY_SCALE, channel_bits
 from core.plant import CostTable
 from training.common import mlp
 
-TAU_CAP = 100  # AoI above this reads as TAU_CAP in the features
 LOG_OK_FLOOR = 1e-30  # success probabilities below this read as this in the log features
 PAIR_FEATURES, SENSOR_FEATURES = 5, 2
 PRIORITY_NOISE = 0.2  # pack: initial policy std of a priority, in nats of its weight
@@ -53,36 +53,37 @@ def layout(scenario: int, mapping: str, n_channels: int) -> tuple[int, int, bool
 
 
 class SystemFeatures(nn.Module):
-    """(aoi (B, N), csi (B, N, M)) -> pair features (B, N, M, 5), sensor features (B, N, 2)."""
+    """(aoi (B, N), csi (B, N, M)) -> pair features (B, N, M, 5), sensor features (B, N, 2).
+
+    The system's constants (``core.features``) are non-persistent buffers: a state dict holds
+    weights only, so one set of weights can be given any system (``load_system``), and
+    ``forward`` can take them as arguments instead (the generalist graph's inputs).
+    """
 
     def __init__(self, spec, costs: CostTable | None = None):
         super().__init__()
-        costs = CostTable(spec.plant_matrices()) if costs is None else costs
-        costs.extend(TAU_CAP + 1)
-        table = costs.table[:, : TAU_CAP + 2]
-        urgency = table[:, 2:] - table[:, 1:2]  # J(tau + 1) - J(1), tau = 1..TAU_CAP
-        with np.errstate(divide="ignore", invalid="ignore"):
-            log_urgency = np.clip(np.nan_to_num(np.log(urgency), nan=700.0), -700.0, 700.0)
-        log_urgency = np.concatenate([log_urgency[:, :1], log_urgency], 1)  # [n, tau]; 0 reads as 1
-        self.register_buffer("log_urgency", torch.tensor(log_urgency, dtype=torch.float32))
-        logs = np.log10(spec.gain_levels_array)
-        self.log_centre = float((logs.max() + logs.min()) / 2)
-        self.log_scale = float(max((logs.max() - logs.min()) / 2, 0.5))
-        r = spec.radio
-        self.snr_per_gain = float(r.p_max_w / r.noise_w)
-        self.blocklength, self.rate = float(r.blocklength), float(r.rate)
+        self.load_system(spec, costs)
 
-    def log_success(self, csi: torch.Tensor) -> torch.Tensor:
+    def load_system(self, spec, costs: CostTable | None = None) -> None:
+        """Make these the features of ``spec`` (any N, M)."""
+        for name, value in feature_constants(spec, costs).items():
+            self.register_buffer(name, torch.from_numpy(value), persistent=False)
+
+    def constants(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return tuple(getattr(self, name) for name in CONSTANTS)
+
+    @staticmethod
+    def log_success(csi: torch.Tensor, radio: torch.Tensor) -> torch.Tensor:
         """log(1 - eps(g p_max / noise)) = log Phi(x), elementwise (core.bler's approximation).
 
         Below x = -3, 1 + erf(x / sqrt 2) cancels in float32 (and differs between torch and
         onnxruntime); there the asymptotic series of log Phi is used instead.
         """
-        snr = csi * self.snr_per_gain
+        snr = csi * radio[0]
         log1p = torch.log1p(snr)
         capacity = log1p / math.log(2.0)
         dispersion = torch.clamp(-torch.expm1(-2.0 * log1p), min=1e-12) / math.log(2.0) ** 2
-        x = (capacity - self.rate) * math.sqrt(self.blocklength) / torch.sqrt(dispersion)
+        x = (capacity - radio[2]) * torch.sqrt(radio[1] / dispersion)
         phi = 0.5 * (1.0 + torch.erf(torch.clamp(x, min=-3.0) / math.sqrt(2.0)))
         near = torch.log(torch.clamp(phi, min=LOG_OK_FLOOR))
         t = torch.clamp(x, max=-3.0)
@@ -90,18 +91,20 @@ class SystemFeatures(nn.Module):
             -1.0 / (t * t) + 3.0 / t ** 4)
         return torch.clamp(torch.where(x < -3.0, tail, near), min=math.log(LOG_OK_FLOOR))
 
-    def rel_log_urgency(self, aoi: torch.Tensor) -> torch.Tensor:
+    @staticmethod
+    def rel_log_urgency(aoi: torch.Tensor, log_urgency: torch.Tensor) -> torch.Tensor:
         """(B, N) log(J_n(tau_n + 1) - J_n(1)) minus its mean over the state's sensors."""
         tau = torch.clamp(aoi, 0, TAU_CAP).long()[..., None]  # (B, N, 1)
-        table = self.log_urgency.expand(aoi.shape[0], -1, -1)  # (B, N, TAU_CAP + 1)
+        table = log_urgency.expand(aoi.shape[0], -1, -1)  # (B, N, TAU_CAP + 1)
         log_u = torch.gather(table, 2, tau)[..., 0]
         return log_u - log_u.mean(-1, keepdim=True)
 
-    def forward(self, aoi: torch.Tensor, csi: torch.Tensor):
-        rel_u = self.rel_log_urgency(aoi)
-        log_ok = self.log_success(csi)
+    def forward(self, aoi: torch.Tensor, csi: torch.Tensor, system=None):
+        log_urgency, gain_norm, radio = self.constants() if system is None else system
+        rel_u = self.rel_log_urgency(aoi, log_urgency)
+        log_ok = self.log_success(csi, radio)
         ok = torch.exp(log_ok)
-        log_g = (torch.log10(torch.clamp(csi, min=1e-30)) - self.log_centre) / self.log_scale
+        log_g = (torch.log10(torch.clamp(csi, min=1e-30)) - gain_norm[0]) / gain_norm[1]
         rel = rel_u[..., None].expand_as(csi)
         pair = torch.stack([rel / 10, log_g, ok, log_ok / 10, (rel + log_ok) / 10], -1)
         sensor = torch.stack([rel_u / 10, torch.clamp(aoi, max=TAU_CAP) / 10], -1)
@@ -172,8 +175,11 @@ class PairActor(nn.Module):
                 # priorities act as exp(PRIORITY_SCALE a): explore them in log-weight units
                 self.sensor_head.bias[2] = math.log(math.expm1(PRIORITY_NOISE / PRIORITY_SCALE))
 
-    def _raw(self, aoi, csi):
-        pair, sensor = self.features(aoi, csi)
+    def load_system(self, spec, costs: CostTable | None = None) -> None:
+        self.features.load_system(spec, costs)
+
+    def _raw(self, aoi, csi, system=None):
+        pair, sensor = self.features(aoi, csi, system)
         h, s = self.net(pair, sensor)
         b, n = aoi.shape[0], aoi.shape[1]
         parts = []
@@ -197,13 +203,13 @@ class PairActor(nn.Module):
         std = torch.cat([p[1] for p in parts], -1).reshape(b, -1)
         return mean, std
 
-    def forward(self, aoi, csi):
-        mean, std = self._raw(aoi, csi)
+    def forward(self, aoi, csi, system=None):
+        mean, std = self._raw(aoi, csi, system)
         return torch.tanh(mean), nn.functional.softplus(std) + 1e-5
 
-    def mean(self, aoi, csi):
-        """The deterministic deployment action."""
-        return torch.tanh(self._raw(aoi, csi)[0])
+    def mean(self, aoi, csi, system=None):
+        """The deterministic deployment action (``system``: constants, else the loaded ones)."""
+        return torch.tanh(self._raw(aoi, csi, system)[0])
 
 
 class PairCritic(nn.Module):
@@ -214,6 +220,9 @@ class PairCritic(nn.Module):
         self.features = SystemFeatures(spec, costs)
         self.net = PairNet(hidden)
         self.head = nn.Linear(hidden, 1)
+
+    def load_system(self, spec, costs: CostTable | None = None) -> None:
+        self.features.load_system(spec, costs)
 
     def forward(self, aoi, csi):
         _, s = self.net(*self.features(aoi, csi))

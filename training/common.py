@@ -53,6 +53,11 @@ def model_id(scenario: int, n_sensors: int, n_channels: int, mapping: str = "pro
     return f"{'hard-' if hard else ''}{tag}-n{n_sensors}-m{n_channels}"
 
 
+def generalist_id(scenario: int) -> str:
+    """DESIGN's id of a generalist checkpoint for baking: ``generalist-s{S}``."""
+    return f"generalist-s{scenario}"
+
+
 def recipe_of(cfg) -> str:
     """"paper" for the paper's flat MLP trained from scratch, else "ours"."""
     return "paper" if cfg.actor == "mlp" and cfg.expert == "none" else "ours"

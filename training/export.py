@@ -5,6 +5,8 @@
     python -m training.export --scenario 3                               # trains (10,5) first
     python -m training.export --scenario 1 --sensors 20 --channels 10 --recipe paper
     python -m training.export --checkpoint runs/s3-n10-m5/checkpoint.pt  # exports a run
+    python -m training.export --checkpoint runs/generalist-s3/checkpoint.pt  # a generalist
+    python -m training.export --generalist models/generalist-s3 --system plant.json --scenario 3
 
 The graph takes ``aoi`` float32 [batch, N] and ``csi`` float32 [batch, N, M] (raw power
 gains) and returns ``action`` float32 [batch, D], the mean of the virtual action; the
@@ -13,6 +15,11 @@ observation normalisation is inside it, the batch axis is dynamic, the weights a
 random states (max abs difference <= 1e-5) and ``onnx.checker`` (full check) must pass; the
 evaluation of the card is run on the ONNX session itself, i.e. on exactly what is shipped.
 Both files are written atomically (temp file + os.replace).
+
+A generalist checkpoint (``--generalist`` training) is exported to ``models/generalist-sS``: a
+graph that also takes ``core.features``' constants as inputs, with N and M symbolic. ``--generalist
+SOURCE --system FILE`` bakes it (``core.bake``; SOURCE: such a folder or a generalist checkpoint)
+into an ordinary artifact for that system, without training, and evaluates it like any card.
 """
 
 from __future__ import annotations
@@ -27,12 +34,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from pydantic import ValidationError
 from torch import nn
 
+from core.bake import KIND, bake, baked_card, baked_id, write_model
+from core.features import TAU_CAP
 from core.files import atomic_write_bytes
 from core.policies import virtual_action_policy
-from core.spec import SystemSpec
-from training.common import (FORMAT_VERSION, atomic_write_json, is_hard, model_id, recipe_of,
+from core.spec import SystemSpec, error_summary
+from training.common import (FORMAT_VERSION, atomic_write_json, generalist_id, is_hard,
+                             model_id, recipe_of,
                              set_torch_threads)
 
 TOLERANCE = 1e-5
@@ -50,6 +61,18 @@ class DeployedActor(nn.Module):
         return self.actor.mean(aoi, csi)
 
 
+class GeneralistGraph(nn.Module):
+    """(aoi, csi, log_urgency [N, TAU_CAP + 1], gain_norm [2], radio [3]) -> action [B, D]:
+    a "pairs" actor's mean on the system whose constants (``core.features``) are given."""
+
+    def __init__(self, actor: nn.Module):
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, aoi, csi, log_urgency, gain_norm, radio) -> torch.Tensor:
+        return self.actor.mean(aoi, csi, (log_urgency, gain_norm, radio))
+
+
 def random_states(spec: SystemSpec, batch: int, rng: np.random.Generator, aoi_max: int = 60):
     """Random (aoi, csi) float32 states: AoI in 0..aoi_max, gains drawn from the spec's levels
     and, for half of the entries, log-uniformly between them (any positive gain is valid)."""
@@ -65,24 +88,38 @@ def random_states(spec: SystemSpec, batch: int, rng: np.random.Generator, aoi_ma
 
 def to_onnx_bytes(actor: nn.Module, n_sensors: int, n_channels: int) -> bytes:
     """The ONNX model of ``DeployedActor(actor)`` as one self-contained protobuf."""
-    module = DeployedActor(actor).eval()
     example = (torch.ones(3, n_sensors), torch.full((3, n_sensors, n_channels), 1e-4))
     batch = torch.export.Dim("batch", min=1, max=1_000_000)
+    return _onnx_bytes(DeployedActor(actor).eval(), example,
+                       {"aoi": {0: batch}, "csi": {0: batch}})
+
+
+def generalist_onnx_bytes(actor: nn.Module) -> bytes:
+    """The ONNX model of ``GeneralistGraph(actor)``: batch, N and M symbolic."""
+    batch = torch.export.Dim("batch", min=1, max=1_000_000)
+    n, m = torch.export.Dim("n", min=1, max=100_000), torch.export.Dim("m", min=1, max=10_000)
+    _, gain_norm, radio = actor.features.constants()
+    example = (torch.ones(3, 7), torch.full((3, 7, 4), 1e-4), torch.zeros(7, TAU_CAP + 1),
+               gain_norm, radio)
+    return _onnx_bytes(GeneralistGraph(actor).eval(), example, {
+        "aoi": {0: batch, 1: n}, "csi": {0: batch, 1: n, 2: m}, "log_urgency": {0: n},
+        "gain_norm": None, "radio": None})
+
+
+def _onnx_bytes(module: nn.Module, example: tuple, dynamic_shapes: dict) -> bytes:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "actor.onnx"
-        torch.onnx.export(module, example, str(path), input_names=["aoi", "csi"],
+        torch.onnx.export(module, example, str(path), input_names=list(dynamic_shapes),
                           output_names=["action"], opset_version=OPSET, dynamo=True,
-                          dynamic_shapes={"aoi": {0: batch}, "csi": {0: batch}},
-                          external_data=False, verbose=False)
+                          dynamic_shapes=dynamic_shapes, external_data=False, verbose=False)
         extra = [p.name for p in Path(tmp).iterdir() if p.name != "actor.onnx"]
         if extra:
             raise RuntimeError(f"export wrote external files {extra}; expected one file")
         return path.read_bytes()
 
 
-def check_onnx(data: bytes, actor: nn.Module, spec: SystemSpec, *, batches=(1, 7, 256),
-               seed: int = 0) -> float:
-    """onnx.checker (full) + names/shapes per DESIGN + onnxruntime vs torch; returns max |diff|."""
+def check_contract(data: bytes, spec: SystemSpec):
+    """onnx.checker (full) + names/shapes per DESIGN; returns an onnxruntime session."""
     import onnx
     import onnxruntime as ort
     model = onnx.load_from_string(data)
@@ -98,7 +135,13 @@ def check_onnx(data: bytes, actor: nn.Module, spec: SystemSpec, *, batches=(1, 7
             raise ValueError(f"ONNX input {name}: expected [batch, {dims}], got {shape}")
         if ins[name].type.tensor_type.elem_type != onnx.TensorProto.FLOAT:
             raise ValueError(f"ONNX input {name}: expected float32")
-    sess = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(data, providers=["CPUExecutionProvider"])
+
+
+def check_onnx(data: bytes, actor: nn.Module, spec: SystemSpec, *, batches=(1, 7, 256),
+               seed: int = 0) -> float:
+    """:func:`check_contract` + onnxruntime vs torch on random states; returns max |diff|."""
+    sess = check_contract(data, spec)
     rng = np.random.default_rng(seed)
     worst = 0.0
     module = DeployedActor(actor).eval()
@@ -166,11 +209,16 @@ def verdict(evaluation: dict) -> str:
 def export(checkpoint, models_dir="models", *, slots: int | None = None, seed: int | None = None,
            num_envs: int | None = None, evaluate: bool = True, model_name: str | None = None,
            baseline_cache=None) -> Path:
-    """Export the PPO actor of ``checkpoint`` to ``models_dir/<id>/``; returns the folder."""
-    from training import evaluate as ev
+    """Export the PPO actor of ``checkpoint`` to ``models_dir/<id>/``; returns the folder.
+
+    A generalist checkpoint goes to ``models_dir/generalist-sS/`` (:func:`generalist_card`)."""
     from training.ppo import load_actor
     set_torch_threads(1)
     actor, cfg, spec = load_actor(checkpoint)
+    if cfg.generalist:
+        card = generalist_card(actor, cfg, checkpoint, model_name)
+        return write_model(models_dir, card["id"], generalist_onnx_bytes(actor),
+                           _card_bytes(card), replace=True)
     recipe = recipe_of(cfg)
     mid = model_name or model_id(cfg.scenario, cfg.n_sensors, cfg.n_channels, cfg.mapping,
                                  recipe, is_hard(spec))
@@ -178,9 +226,7 @@ def export(checkpoint, models_dir="models", *, slots: int | None = None, seed: i
     max_diff = check_onnx(data, actor, spec)
     card = {
         "id": mid, "scenario": cfg.scenario, "mapping": cfg.mapping, "policy": "ppo",
-        "recipe": recipe,
-        "actor": {"structure": cfg.actor, "expert_start": cfg.expert,
-                  "parameters": sum(p.numel() for p in actor.parameters())},
+        "recipe": recipe, "actor": _actor_summary(actor, cfg),
         "n_sensors": cfg.n_sensors, "n_channels": cfg.n_channels,
         "virtual_dim": cfg.action_dim,
         "inputs": {"aoi": ["batch", cfg.n_sensors], "csi": ["batch", cfg.n_sensors, cfg.n_channels]},
@@ -193,22 +239,8 @@ def export(checkpoint, models_dir="models", *, slots: int | None = None, seed: i
         "version": _version(), "format": FORMAT_VERSION,
     }
     if evaluate:
-        with tempfile.TemporaryDirectory() as tmp:
-            onnx_path = Path(tmp) / "actor.onnx"
-            onnx_path.write_bytes(data)
-            policy = virtual_action_policy(ev.onnx_mean_fn(onnx_path), spec, cfg.scenario, cfg.mapping)
-            t0 = time.perf_counter()
-            report = ev.evaluate_all(
-                spec, cfg.scenario, {"ppo": policy}, mapping=cfg.mapping,
-                slots=slots or ev.DEFAULT_SLOTS, seed=ev.DEFAULT_SEED if seed is None else seed,
-                num_envs=num_envs or ev.DEFAULT_NUM_ENVS, cache=baseline_cache)
-        card["evaluation"] = {
-            "slots": report["slots"], "seed": report["seed"], "num_envs": report["num_envs"],
-            "results": {k: {"mean": v["mean"], "ci95": v["ci95"]}
-                        for k, v in report["results"].items()},
-            "lower_bounds": report["lower_bounds"], "best_baseline": report["best_baseline"],
-            "comparison": report["comparison"]["ppo"], "verdict": verdict(report),
-            "wall_s": round(time.perf_counter() - t0, 1)}
+        card["evaluation"] = evaluation(data, spec, cfg.scenario, cfg.mapping, slots=slots,
+                                        seed=seed, num_envs=num_envs, cache=baseline_cache)
     folder = Path(models_dir) / mid
     folder.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(folder / "actor.onnx", data)
@@ -216,10 +248,117 @@ def export(checkpoint, models_dir="models", *, slots: int | None = None, seed: i
     return folder
 
 
+def _actor_summary(actor: nn.Module, cfg) -> dict:
+    return {"structure": cfg.actor, "expert_start": cfg.expert,
+            "parameters": sum(p.numel() for p in actor.parameters())}
+
+
+def _card_bytes(card: dict) -> bytes:
+    return (json.dumps(card, indent=2) + "\n").encode()
+
+
+def evaluation(data: bytes, spec: SystemSpec, scenario: int, mapping: str, *,
+               slots: int | None = None, seed: int | None = None, num_envs: int | None = None,
+               cache=None) -> dict:
+    """The card's ``evaluation``: the ONNX actor ``data`` beside every baseline and the bound
+    on the same random numbers (``training.evaluate.evaluate_all``), with a verdict."""
+    from training import evaluate as ev
+    with tempfile.TemporaryDirectory() as tmp:
+        onnx_path = Path(tmp) / "actor.onnx"
+        onnx_path.write_bytes(data)
+        policy = virtual_action_policy(ev.onnx_mean_fn(onnx_path), spec, scenario, mapping)
+        t0 = time.perf_counter()
+        report = ev.evaluate_all(
+            spec, scenario, {"ppo": policy}, mapping=mapping,
+            slots=slots or ev.DEFAULT_SLOTS, seed=ev.DEFAULT_SEED if seed is None else seed,
+            num_envs=num_envs or ev.DEFAULT_NUM_ENVS, cache=cache)
+    return {"slots": report["slots"], "seed": report["seed"], "num_envs": report["num_envs"],
+            "results": {k: {"mean": v["mean"], "ci95": v["ci95"]}
+                        for k, v in report["results"].items()},
+            "lower_bounds": report["lower_bounds"], "best_baseline": report["best_baseline"],
+            "comparison": report["comparison"]["ppo"], "verdict": verdict(report),
+            "wall_s": round(time.perf_counter() - t0, 1)}
+
+
+# ------------------------------------------------------------------------- generalists
+
+
+def generalist_card(actor: nn.Module, cfg, checkpoint, model_name: str | None = None) -> dict:
+    """The card of a generalist checkpoint's artifact (``kind: "generalist"``, no system)."""
+    return {
+        "id": model_name or generalist_id(cfg.scenario), "kind": KIND,
+        "scenario": cfg.scenario, "mapping": cfg.mapping, "policy": "ppo", "recipe": "ours",
+        "actor": _actor_summary(actor, cfg),
+        "inputs": {"aoi": ["batch", "N"], "csi": ["batch", "N", "M"],
+                   "log_urgency": ["N", TAU_CAP + 1], "gain_norm": [2], "radio": [3]},
+        "outputs": {"action": ["batch", "D"]},
+        "training": {**_training_summary(cfg, Path(checkpoint).parent),
+                     "selected": getattr(actor, "selected", None),
+                     "checkpoint": str(checkpoint),
+                     "systems": {"sensors": list(cfg.sensors_range),
+                                 "channels": list(cfg.channels_range),
+                                 "scr": list(cfg.scr_range), "families": list(cfg.families),
+                                 "seed": cfg.seed, "generator": "core.spec.generate"}},
+        "onnx": {"opset": OPSET, "tolerance": TOLERANCE, "torch": torch.__version__},
+        "version": _version(), "format": FORMAT_VERSION,
+    }
+
+
+def read_generalist(source) -> tuple[bytes, dict, nn.Module | None]:
+    """(generalist graph bytes, its card, the torch actor or None) of a ``models/generalist-sS``
+    folder or of a generalist training checkpoint."""
+    path = Path(source)
+    if path.is_dir():
+        try:
+            card = json.loads((path / "card.json").read_text())
+            data = (path / "actor.onnx").read_bytes()
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"--generalist: {source} is not a model folder ({exc})") from None
+        if card.get("kind") != KIND:
+            raise ValueError(f"--generalist: {source} holds a {card.get('kind', 'per-system')} "
+                             "model, not a generalist")
+        return data, card, None
+    from training.ppo import load_actor
+    actor, cfg, _ = load_actor(path)
+    if not cfg.generalist:
+        raise ValueError(f"--generalist: {source} is not a generalist checkpoint")
+    return generalist_onnx_bytes(actor), generalist_card(actor, cfg, path), actor
+
+
+def bake_model(source, system, models_dir="models", *, scenario: int | None = None,
+               model_name: str | None = None, evaluate: bool = True, slots: int | None = None,
+               seed: int | None = None, baseline_cache=None) -> Path:
+    """Bake the generalist ``source`` for the spec file ``system`` into ``models_dir/<id>/``."""
+    set_torch_threads(1)
+    t0 = time.perf_counter()
+    data, gcard, actor = read_generalist(source)
+    if scenario is not None and scenario != gcard["scenario"]:
+        raise ValueError(f"--scenario {scenario}: {source} is a scenario-{gcard['scenario']} "
+                         "generalist")
+    spec = SystemSpec.load(system)
+    baked = bake(data, spec, gcard["scenario"], gcard["mapping"])
+    mid = model_name or baked_id(gcard["id"], spec)
+    card = baked_card(gcard, spec, mid)
+    card["baked_from"]["source"] = str(source)
+    card["baked_from"]["bake_s"] = round(time.perf_counter() - t0, 3)
+    if actor is not None:
+        actor.load_system(spec)
+        card["onnx"] = {**card["onnx"], "max_abs_diff_vs_torch": check_onnx(baked, actor, spec)}
+    else:
+        check_contract(baked, spec)
+    if evaluate:
+        card["evaluation"] = evaluation(baked, spec, gcard["scenario"], gcard["mapping"],
+                                        slots=slots, seed=seed, cache=baseline_cache)
+    return write_model(models_dir, mid, baked, _card_bytes(card), replace=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m training.export", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", help="PPO checkpoint to export (else: train first)")
+    p.add_argument("--generalist", metavar="SOURCE", help="bake this generalist (a models/"
+                   "generalist-sS folder or a generalist checkpoint) for --system, no training")
+    p.add_argument("--system", help="with --generalist: the system spec JSON to bake for")
     p.add_argument("--models", default="models", help="models folder")
     p.add_argument("--id", dest="model_name", help="model id (default: DESIGN's id)")
     p.add_argument("--slots", type=int, default=None, help="evaluation slots (10,000)")
@@ -235,6 +374,8 @@ def main(argv=None) -> Path:
     """Export ``--checkpoint``, or train first with ``python -m training.train``'s options
     (any option not listed here goes to it, e.g. ``--scenario 3 --time-budget 10``)."""
     args, train_argv = build_parser().parse_known_args(argv)
+    if args.generalist:
+        return _bake_main(args, train_argv)
     checkpoint = args.checkpoint
     if checkpoint is None:
         from training import train as tr
@@ -251,6 +392,28 @@ def main(argv=None) -> Path:
                     model_name=args.model_name)
     card = json.loads((folder / "card.json").read_text())
     print(f"wrote {folder}/actor.onnx and card.json")
+    if "evaluation" in card:
+        print(card["evaluation"]["verdict"])
+    return folder
+
+
+def _bake_main(args, rest) -> Path:
+    if not args.system:
+        raise SystemExit("error: --generalist needs --system FILE (the spec to bake for)")
+    extra = argparse.ArgumentParser(prog="python -m training.export --generalist")
+    extra.add_argument("--scenario", type=int, choices=(1, 2, 3))
+    scenario = extra.parse_args(rest).scenario
+    try:
+        folder = bake_model(args.generalist, args.system, args.models, scenario=scenario,
+                            model_name=args.model_name, evaluate=not args.no_eval,
+                            slots=args.slots, seed=args.eval_seed,
+                            baseline_cache=args.baseline_cache or None)
+    except ValidationError as exc:
+        raise SystemExit(f"error: {args.system}: {error_summary(exc)}") from None
+    except (OSError, ValueError) as exc:
+        raise SystemExit(f"error: {exc}") from None
+    card = json.loads((folder / "card.json").read_text())
+    print(f"baked {folder} from {args.generalist} in {card['baked_from']['bake_s']:.2f} s")
     if "evaluation" in card:
         print(card["evaluation"]["verdict"])
     return folder

@@ -165,6 +165,23 @@ class PPOConfig(ConfigDict):
     reward_clip: float = 1e4
     """Rewards are clipped at -reward_clip (in floor units): a diverging rollout's costs
     (up to inf) keep the losses finite. Every clipped rollout is counted and reported."""
+    generalist: bool = False
+    """Train one "pairs" actor across systems (training.generalist): every update draws a
+    fresh generated system from the ranges below; n_sensors, n_channels are then those of
+    the run's reference system (the first validation system)."""
+    sensors_range: tuple[int, int] = (6, 50)
+    """Generalist: N is drawn uniformly from this closed range."""
+    channels_range: tuple[int, int] = (2, 25)
+    """Generalist: M = round(N / SCR), clipped to this closed range."""
+    scr_range: tuple[float, float] = (1.5, 3.0)
+    """Generalist: the sensor-to-channel ratio N / M is drawn uniformly from this range."""
+    families: tuple[str, ...] = ("paper", "transition")
+    """Generalist: channel families (core.spec.GAIN_LEVEL_PRESETS), drawn uniformly."""
+    bc_systems: int = 12
+    """Generalist: systems cloned in turn at the expert start (bc_rounds rounds each)."""
+    val_systems: int = 4
+    """Generalist: held-out drawn systems of the periodic evaluation, which is then the mean
+    ratio of the actor's average sum MSE to the greedy's on them (same seeds)."""
 
     # derived (filled by finalize) ------------------------------------------------------
     action_dim: int = field(default=0, metadata={"derived": True})
@@ -185,6 +202,11 @@ class PPOConfig(ConfigDict):
         if self.expert not in ("none", *BASELINES):
             raise ValueError(f"expert: must be 'none' or one of {BASELINES}, got {self.expert!r}")
         check_scenario(self.scenario, self.mapping)
+        if self.generalist and (self.actor != "pairs" or self.mapping not in ("assign", "pack")):
+            raise ValueError("generalist: needs actor 'pairs' and mapping 'assign' or 'pack' (no "
+                             "weight of theirs depends on N or M)")
+        for name in ("sensors_range", "channels_range", "scr_range", "families"):
+            setattr(self, name, tuple(getattr(self, name)))
         if self.episodes <= 0:
             self.episodes = paper_episodes(self.n_sensors, self.n_channels)
         self.hidden_multipliers = tuple(self.hidden_multipliers)
@@ -312,18 +334,14 @@ class PPO:
             self.gen.set_state(ckpt["generator"])
             self.best = ckpt.get("best") or self.best
             self.start = ckpt.get("start")
-        self.floor = CostTable(spec.plant_matrices()).floor()
-        self.envs = RemoteEstimationVectorEnv(spec, cfg.scenario, num_envs=cfg.num_envs,
-                                              mapping=cfg.mapping,
-                                              episode_length=cfg.episode_length)
         self.use_expert = cfg.expert != "none" and cfg.expert_coef > 0
-        self.expert = make_policy(cfg.expert, spec, cfg.scenario) if self.use_expert else None
+        self._use_system(spec)
         self.window = deque(maxlen=20)
         if ckpt is None and cfg.init_from:
             self._warm_start(cfg.init_from)
         if ckpt is None and cfg.expert != "none":
             # Expert start, then the start is the best so far: selection never ships worse.
-            clone(self.actor, spec, cfg, cfg.seed, run.deadline, run.log.write, progress)
+            self._expert_start(run, progress)
             mse = self.deterministic_eval()
             self.best = {"mse": mse, "update": 0, "actor": self._actor_copy()}
             self.start = self._actor_copy()
@@ -332,6 +350,21 @@ class PPO:
                            "expert_start": cfg.expert})
             run.checkpoint(self, 0, False)
 
+    def _use_system(self, spec: SystemSpec) -> None:
+        """Roll out, reward and evaluate on ``spec`` from now on."""
+        cfg = self.cfg
+        self.spec, self.n, self.m = spec, spec.n_sensors, spec.n_channels
+        self.dim = virtual_dim(cfg.scenario, self.n, self.m, cfg.mapping)
+        self.floor = CostTable(spec.plant_matrices()).floor()
+        self.envs = RemoteEstimationVectorEnv(spec, cfg.scenario, num_envs=cfg.num_envs,
+                                              mapping=cfg.mapping,
+                                              episode_length=cfg.episode_length)
+        self.expert = make_policy(cfg.expert, spec, cfg.scenario) if self.use_expert else None
+
+    def _expert_start(self, run: Run, progress: bool) -> None:
+        clone(self.actor, self.spec, self.cfg, self.cfg.seed, run.deadline, run.log.write,
+              progress)
+
     def _warm_start(self, path) -> None:
         source, source_cfg, _ = load_actor(path)
         if (source_cfg.actor, source_cfg.scenario, source_cfg.mapping) != (
@@ -339,11 +372,7 @@ class PPO:
             raise ValueError(f"init_from: {path} holds a {source_cfg.actor} actor for scenario "
                              f"{source_cfg.scenario} ({source_cfg.mapping}); a 'pairs' actor of "
                              f"this scenario and mapping is needed")
-        weights = {k: v for k, v in source.state_dict().items() if not k.startswith("features.")}
-        missing = [k for k in self.actor.load_state_dict(weights, strict=False).missing_keys
-                   if not k.startswith("features.")]
-        if missing:
-            raise ValueError(f"init_from: {path} lacks {missing}")
+        self.actor.load_state_dict(source.state_dict())  # weights only: no system constant
 
     def _actor_copy(self) -> dict:
         return {k: v.clone() for k, v in self.actor.state_dict().items()}
@@ -360,19 +389,27 @@ class PPO:
     def deterministic_eval(self, weights: dict | None = None, slots: int | None = None,
                            seed: int = EVAL_SEED) -> float:
         """Average sum MSE of the actor's mean (or of ``weights``) on a fixed seed (CRN)."""
+        mse = self._mse(self._actor_for(weights), self.spec, slots or self.cfg.eval_slots, seed)
+        return mse if math.isfinite(mse) else math.inf
+
+    def _actor_for(self, weights: dict | None) -> nn.Module:
+        """The actor, or a fresh one holding ``weights``."""
+        if weights is None:
+            return self.actor
+        actor = make_actor(self.cfg, self.spec)
+        actor.load_state_dict(weights)
+        return actor
+
+    def _mse(self, actor: nn.Module, spec: SystemSpec, slots: int, seed: int) -> float:
+        """Average sum MSE of ``actor``'s mean on ``spec`` (``core.evaluate``, eval_envs runs)."""
         cfg = self.cfg
-        actor = self.actor
-        if weights is not None:
-            actor = make_actor(cfg, self.spec)
-            actor.load_state_dict(weights)
 
         def mean_fn(aoi, csi):
             with torch.no_grad():
                 return actor.mean(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
-        r = evaluate_policy(self.spec, cfg.scenario,
-                            virtual_action_policy(mean_fn, self.spec, cfg.scenario, cfg.mapping),
-                            slots=slots or cfg.eval_slots, seed=seed, num_envs=cfg.eval_envs)
-        return float(r.mean) if math.isfinite(r.mean) else math.inf
+        policy = virtual_action_policy(mean_fn, spec, cfg.scenario, cfg.mapping)
+        return float(evaluate_policy(spec, cfg.scenario, policy, slots=slots, seed=seed,
+                                     num_envs=cfg.eval_envs).mean)
 
     def finish(self) -> dict | None:
         """Keep the expert start unless the selected actor also beats it on a fresh seed."""
@@ -390,8 +427,8 @@ class PPO:
     def rollout(self, update: int) -> dict:
         """One episode of T slots in each env, sampled from the current policy."""
         cfg, actor = self.cfg, self.actor
-        n, m = cfg.n_sensors, cfg.n_channels
-        T, E, D = cfg.episode_length, cfg.num_envs, cfg.action_dim
+        n, m = self.n, self.m
+        T, E, D = cfg.episode_length, cfg.num_envs, self.dim
         obs_dim = n + n * m
         buf = {"obs": torch.zeros((T, E, obs_dim)),
                "boot": torch.zeros((T, E, obs_dim)),  # s_{t+1} of the same episode
@@ -423,8 +460,8 @@ class PPO:
 
     def update(self, update: int) -> dict:
         cfg, actor, critic = self.cfg, self.actor, self.critic
-        n, m = cfg.n_sensors, cfg.n_channels
-        T, E, D = cfg.episode_length, cfg.num_envs, cfg.action_dim
+        n, m = self.n, self.m
+        T, E, D = cfg.episode_length, cfg.num_envs, self.dim
         tu = time.perf_counter()
         buf = self.rollout(update)
         cost = buf["cost"]
@@ -517,7 +554,7 @@ class PPO:
 
 def train(cfg: PPOConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
           stop_after: int | None = None, progress: bool = True,
-          time_budget_s: float | None = None) -> dict:
+          time_budget_s: float | None = None, algorithm: type | None = None) -> dict:
     """Train PPO; write ``config.json``, ``system.json``, ``metrics.jsonl``, ``checkpoint.pt``.
 
     Parameters
@@ -530,6 +567,7 @@ def train(cfg: PPOConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
     progress : show a tqdm bar with the running average sum MSE.
     time_budget_s : stop cleanly (checkpoint, best actor kept) after the first update that
         ends past this many seconds of this call (expert start included).
+    algorithm : the Algorithm class (default :class:`PPO`; ``training.generalist.Generalist``).
 
     Returns
     -------
@@ -537,9 +575,10 @@ def train(cfg: PPOConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
     (:meth:`training.runner.Run.learn`).
     """
     run = Run(out_dir, "ppo", cfg, spec, resume, time_budget_s)
-    algo = PPO(run.cfg, run.spec, run, progress)
+    algo = (algorithm or PPO)(run.cfg, run.spec, run, progress)
     cfg = run.cfg
-    desc = f"ppo s{cfg.scenario} {cfg.mapping} ({cfg.n_sensors},{cfg.n_channels})"
+    desc = f"ppo s{cfg.scenario} {cfg.mapping} " + (
+        "generalist" if cfg.generalist else f"({cfg.n_sensors},{cfg.n_channels})")
     return run.learn(algo, checkpoint_every=cfg.checkpoint_every, stop_after=stop_after,
                      progress=progress, desc=desc)
 

@@ -9,6 +9,13 @@ Examples::
     python -m training.train --scenario 2 --mapping naive --sensors 10 --channels 5
     python -m training.train --scenario 1 --algo dqn --sensors 6 --channels 3
     python -m training.train ... --out runs/x --resume      # continue a killed run exactly
+    python -m training.train --scenario 3 --generalist --sensors 6:50 --channels 2:25
+
+``--generalist`` trains one actor across systems (training.generalist): every update draws a
+fresh generated system, N and M from the ``LO:HI`` ranges of ``--sensors`` / ``--channels``,
+the sensor-to-channel ratio from ``--scr``, the channel family from ``--families``; the run
+folder is ``runs/generalist-sS`` and ``python -m training.export --checkpoint`` ships it as
+``models/generalist-sS`` for baking.
 
 Recipes: ``ours`` (default) is the structured actor (``actor=pairs``), an expert start cloned
 from the greedy (``expert=greedy``), then PPO fine-tuning, with the ``assign`` mapping in
@@ -31,9 +38,11 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from functools import partial
+
 from core.mapping import MAPPINGS
-from core.spec import SystemSpec, error_summary
-from training.common import is_hard, load_or_generate, model_id, recipe_of
+from core.spec import GAIN_LEVEL_PRESETS, SystemSpec, error_summary
+from training.common import generalist_id, is_hard, load_or_generate, model_id, recipe_of
 
 RECIPES = ("ours", "paper")
 DEFAULT_SENSORS, DEFAULT_CHANNELS = 10, 5
@@ -66,9 +75,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m training.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenario", type=int, required=True, choices=(1, 2, 3))
-    p.add_argument("--sensors", type=int, default=None, help=f"N (default {DEFAULT_SENSORS}, "
-                   "or the --system's)")
-    p.add_argument("--channels", type=int, default=None, help=f"M (default {DEFAULT_CHANNELS})")
+    p.add_argument("--sensors", default=None, help=f"N (default {DEFAULT_SENSORS}, or the "
+                   "--system's); with --generalist a range LO:HI (default 6:50)")
+    p.add_argument("--channels", default=None, help=f"M (default {DEFAULT_CHANNELS}); with "
+                   "--generalist a range LO:HI (default 2:25)")
+    p.add_argument("--generalist", action="store_true",
+                   help="train one actor across drawn systems (recipe ours only)")
+    p.add_argument("--scr", default="1.5:3", help="--generalist: range of N / M (LO:HI)")
+    p.add_argument("--families", default="paper,transition",
+                   help="--generalist: channel families, comma-separated")
     p.add_argument("--recipe", default="ours", choices=RECIPES,
                    help="ours: structured actor + expert start + PPO; paper: flat MLP, pure PPO")
     p.add_argument("--system", help="system spec JSON (default: core.spec.generate)")
@@ -93,8 +108,39 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _number(text: str, kind, flag: str):
+    try:
+        return kind(text)
+    except ValueError:
+        raise ValueError(f"{flag}: expected a number, got {text!r}") from None
+
+
+def _range(text: str, kind, flag: str) -> tuple:
+    lo, sep, hi = text.partition(":")
+    lo, hi = _number(lo, kind, flag), _number(hi if sep else lo, kind, flag)
+    if not 0 < lo <= hi:
+        raise ValueError(f"{flag}: expected LO:HI with 0 < LO <= HI, got {text!r}")
+    return lo, hi
+
+
+def generalist_fields(args) -> dict:
+    """PPOConfig fields of ``--generalist`` from its range options."""
+    families = tuple(f.strip() for f in args.families.split(",") if f.strip())
+    unknown = [f for f in families if f not in GAIN_LEVEL_PRESETS]
+    if unknown or not families:
+        raise ValueError(f"--families: expected names of {sorted(GAIN_LEVEL_PRESETS)}, got "
+                         f"{args.families!r}")
+    return {"generalist": True, "families": families,
+            "sensors_range": _range(args.sensors or "6:50", int, "--sensors"),
+            "channels_range": _range(args.channels or "2:25", int, "--channels"),
+            "scr_range": _range(args.scr, float, "--scr")}
+
+
 def resolve_size(args) -> None:
     """Fill ``--sensors`` / ``--channels`` from ``--system`` or the defaults."""
+    for flag in ("sensors", "channels"):
+        if getattr(args, flag) is not None:
+            setattr(args, flag, _number(getattr(args, flag), int, f"--{flag}"))
     if args.system and (args.sensors is None or args.channels is None):
         spec = SystemSpec.load(args.system)
         args.sensors = spec.n_sensors if args.sensors is None else args.sensors
@@ -118,6 +164,8 @@ def run(args) -> dict:
 
 
 def _run(args) -> dict:
+    if args.generalist:
+        return _run_generalist(args)
     resolve_size(args)
     if args.algo == "dqn":
         from training.dqn import DQNConfig as Config, train
@@ -131,19 +179,44 @@ def _run(args) -> dict:
             fields["mapping"] = args.mapping
         if args.episodes is not None:
             fields["episodes"] = args.episodes
-    for item in args.set:
-        key, _, value = item.partition("=")
-        fields[key] = _coerce(Config, key, value)
-    if args.num_envs is not None:
-        fields["num_envs"] = args.num_envs
     cfg = Config(scenario=args.scenario, n_sensors=args.sensors, n_channels=args.channels,
-                 seed=args.seed, **fields)
+                 seed=args.seed, **_overrides(Config, fields, args))
     spec = load_or_generate(args.system, args.sensors, args.channels, args.system_seed)
     if args.algo == "dqn":
         tag = model_id(1, args.sensors, args.channels, recipe="paper", hard=is_hard(spec)) + "-dqn"
     else:
         tag = model_id(args.scenario, args.sensors, args.channels, cfg.mapping,
                        recipe_of(cfg), is_hard(spec))
+    return _train(train, cfg, spec, args, tag)
+
+
+def _overrides(config_cls, fields: dict, args) -> dict:
+    for item in args.set:
+        key, _, value = item.partition("=")
+        fields[key] = _coerce(config_cls, key, value)
+    if args.num_envs is not None:
+        fields["num_envs"] = args.num_envs
+    return fields
+
+
+def _run_generalist(args) -> dict:
+    from training.generalist import Generalist, reference_system
+    from training.ppo import PPOConfig, train
+    if args.algo != "ppo" or args.recipe != "ours" or args.system:
+        raise ValueError("--generalist: trains recipe 'ours' with PPO on drawn systems (no "
+                         "--algo dqn, --recipe paper or --system)")
+    fields = recipe_fields("ours", args.scenario)
+    if args.episodes is not None:
+        fields["episodes"] = args.episodes
+    fields.update(generalist_fields(args))
+    cfg = PPOConfig(scenario=args.scenario, seed=args.seed, **_overrides(PPOConfig, fields, args))
+    spec = reference_system(cfg.finalize())
+    cfg.n_sensors, cfg.n_channels = spec.n_sensors, spec.n_channels
+    return _train(partial(train, algorithm=Generalist), cfg, spec, args,
+                  generalist_id(args.scenario))
+
+
+def _train(train, cfg, spec, args, tag: str) -> dict:
     out = Path(args.out or f"runs/{tag}")
     budget = None if args.time_budget is None else 60.0 * args.time_budget
     result = train(cfg, spec, out, resume=args.resume, stop_after=args.stop_after,

@@ -1,0 +1,130 @@
+"""Baking: a generalist actor graph plus one system's constants -> that system's actor.
+
+A generalist ``actor.onnx`` (``models/generalist-sS``) takes, besides ``aoi`` [batch, N] and
+``csi`` [batch, N, M], the system constants of :mod:`core.features` as inputs, with N and M
+symbolic. Baking makes those inputs initializers holding the system's values and fixes N and M,
+which gives an ordinary artifact (DESIGN, "The artifacts in models/"): no training, no torch,
+and the same bytes whether the CLI (``python -m training.export --generalist``) or the service
+(``POST /v1/models``) bakes.
+
+onnx is imported where it is used: core's own dependencies are numpy and scipy, and baking
+runs only where the training or service extras (which bring onnx) are installed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from core.features import CONSTANTS, feature_constants
+from core.files import atomic_write_bytes
+from core.mapping import virtual_dim
+
+GENERALIST_INPUTS = ("aoi", "csi", *CONSTANTS)
+KIND = "generalist"
+
+
+def bake(generalist: bytes, spec, scenario: int, mapping: str, costs=None) -> bytes:
+    """The ONNX bytes of ``generalist`` (a generalist graph) baked for ``spec``.
+
+    Parameters
+    ----------
+    generalist : a serialised generalist graph (inputs :data:`GENERALIST_INPUTS`).
+    spec : core.spec.SystemSpec of the target system (N sensors, M channels).
+    scenario, mapping : the generalist's, fixing the output width D.
+    costs : optional core.plant.CostTable of ``spec``.
+
+    Returns the serialised model: inputs ``aoi`` [batch, N], ``csi`` [batch, N, M], output
+    ``action`` [batch, D]; raises ValueError if ``generalist`` is not a generalist graph.
+    """
+    import onnx
+    from onnx import numpy_helper
+    model = onnx.load_from_string(generalist)
+    graph = model.graph
+    names = tuple(i.name for i in graph.input)
+    if sorted(names) != sorted(GENERALIST_INPUTS):
+        raise ValueError(f"generalist: graph inputs are {list(names)}, expected "
+                         f"{list(GENERALIST_INPUTS)}")
+    n, m = spec.n_sensors, spec.n_channels
+    values = feature_constants(spec, costs)
+    keep = [i for i in graph.input if i.name in ("aoi", "csi")]
+    del graph.input[:]
+    graph.input.extend(keep)
+    for value in graph.input:  # the copies that extend() made
+        _fix_dims(value, [n] if value.name == "aoi" else [n, m])
+    for out in graph.output:
+        _fix_dims(out, [virtual_dim(scenario, n, m, mapping)])
+    graph.initializer.extend(numpy_helper.from_array(values[name], name) for name in CONSTANTS)
+    del graph.value_info[:]  # symbolic shapes of the generalist; onnxruntime infers them anew
+    return model.SerializeToString()
+
+
+def _fix_dims(value, dims: list[int]) -> None:
+    """Set every dim after the batch axis of an ONNX ValueInfo to ``dims``."""
+    shape = value.type.tensor_type.shape.dim
+    if len(shape) != len(dims) + 1:
+        raise ValueError(f"generalist: {value.name} has rank {len(shape)}, expected "
+                         f"{len(dims) + 1}")
+    for axis, size in enumerate(dims, start=1):
+        shape[axis].Clear()
+        shape[axis].dim_value = size
+
+
+def baked_id(generalist_id: str, spec) -> str:
+    """Default id of a baked model: ``<generalist>-n{N}-m{M}-<8 hex of the spec>``."""
+    digest = hashlib.sha256(spec.to_json().encode()).hexdigest()[:8]
+    return f"{generalist_id}-n{spec.n_sensors}-m{spec.n_channels}-{digest}"
+
+
+def baked_card(generalist_card: dict, spec, model_id: str) -> dict:
+    """The card of ``generalist_card``'s actor baked for ``spec`` (no evaluation yet)."""
+    n, m = spec.n_sensors, spec.n_channels
+    scenario, mapping = generalist_card["scenario"], generalist_card["mapping"]
+    d = virtual_dim(scenario, n, m, mapping)
+    return {
+        "id": model_id, "scenario": scenario, "mapping": mapping, "policy": "ppo",
+        "recipe": "generalist", "actor": generalist_card.get("actor"),
+        "baked_from": {"generalist": generalist_card["id"],
+                       "training": generalist_card.get("training", {}).get("systems"),
+                       "version": generalist_card.get("version")},
+        "n_sensors": n, "n_channels": m, "virtual_dim": d,
+        "inputs": {"aoi": ["batch", n], "csi": ["batch", n, m]},
+        "outputs": {"action": ["batch", d]},
+        "system": spec.model_dump(mode="json"),
+        "onnx": generalist_card.get("onnx"), "version": generalist_card.get("version"),
+        "format": generalist_card.get("format"),
+    }
+
+
+def write_model(models_dir: str | os.PathLike, model_id: str, actor: bytes, card_json: bytes,
+                replace: bool = False) -> Path:
+    """Write ``models_dir/<model_id>/`` whole or not at all; returns the folder.
+
+    Both files go into a hidden temporary folder (the registry skips names starting with '.'),
+    which is then renamed into place; ``FileExistsError`` if the model exists and not
+    ``replace``.
+    """
+    root = Path(models_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    folder = root / model_id
+    if folder.exists() and not replace:
+        raise FileExistsError(f"model {model_id!r} already exists")
+    tmp = Path(tempfile.mkdtemp(dir=root, prefix=f".{model_id}."))
+    try:
+        atomic_write_bytes(tmp / "actor.onnx", actor)
+        atomic_write_bytes(tmp / "card.json", card_json)
+        os.chmod(tmp, 0o755)
+        if folder.exists():
+            old = Path(tempfile.mkdtemp(dir=root, prefix=f".{model_id}.old."))
+            os.replace(folder, old / model_id)
+            os.replace(tmp, folder)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.rename(tmp, folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return folder

@@ -1,0 +1,50 @@
+"""The per-system constants that the project's structured actors read their features from.
+
+A structured actor (``training.actors``) is the same network for every system; what makes it
+one system's actor is three small arrays, computed here from the system spec:
+
+- ``log_urgency`` (N, TAU_CAP + 1) float32: ``log(J_n(tau + 1) - J_n(1))`` for tau = 0..TAU_CAP
+  (tau = 0 reads as tau = 1; tau above TAU_CAP reads as TAU_CAP), from the cost table;
+- ``gain_norm`` (2,) float32: the centre and half-width of the spec's log10 gain levels, which
+  standardise ``log10 g``;
+- ``radio`` (3,) float32: ``[p_max / noise (1/W-gain), blocklength, rate (bits/use)]``, from
+  which the decoding success at full power follows (``core.bler``'s approximation).
+
+A per-system export bakes them into the ONNX graph; a generalist graph takes them as inputs of
+these names, and ``core.bake`` turns those inputs into the graph's constants for one system.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from core.plant import CostTable
+
+TAU_CAP = 100  # AoI above this reads as TAU_CAP in the features
+LOG_URGENCY_CLIP = 700.0  # |log urgency| beyond this (0 or inf urgency) reads as this
+CONSTANTS = ("log_urgency", "gain_norm", "radio")
+
+
+def feature_constants(spec, costs: CostTable | None = None) -> dict[str, np.ndarray]:
+    """The arrays of the module docstring, by name (:data:`CONSTANTS`), for ``spec``.
+
+    Parameters
+    ----------
+    spec : core.spec.SystemSpec
+    costs : CostTable of ``spec``'s plants, when the caller has one (it is extended here).
+    """
+    costs = CostTable(spec.plant_matrices()) if costs is None else costs
+    costs.extend(TAU_CAP + 1)
+    table = costs.table[:, : TAU_CAP + 2]
+    urgency = table[:, 2:] - table[:, 1:2]  # J(tau + 1) - J(1), tau = 1..TAU_CAP
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_urgency = np.clip(np.nan_to_num(np.log(urgency), nan=LOG_URGENCY_CLIP),
+                              -LOG_URGENCY_CLIP, LOG_URGENCY_CLIP)
+    log_urgency = np.concatenate([log_urgency[:, :1], log_urgency], 1)
+    logs = np.log10(spec.gain_levels_array)
+    centre = (logs.max() + logs.min()) / 2
+    scale = max((logs.max() - logs.min()) / 2, 0.5)
+    r = spec.radio
+    return {"log_urgency": log_urgency.astype(np.float32),
+            "gain_norm": np.array([centre, scale], dtype=np.float32),
+            "radio": np.array([r.p_max_w / r.noise_w, r.blocklength, r.rate], dtype=np.float32)}
