@@ -45,6 +45,7 @@ import numpy as np
 from clients.api import (BASELINES, EXIT_ERROR, EXIT_INTERRUPTED, EXIT_REJECTED, ClientError,
                          RemotePolicy, ServiceClient, check_card)
 from clients.world import World
+from core.policies import lower_bounds
 
 ACTOR = "actor"  # --policy / --compare name of the model's own (trained) policy
 DEFAULT_URL = "http://127.0.0.1:8000"
@@ -328,22 +329,34 @@ def _choose_model(client: ServiceClient, model: str | None) -> str:
     return str(usable[0]["id"])
 
 
-def _about(model_id: str, scenario: int, names: list[str], seed: int, bound: float) -> str:
+def _about(model_id: str, scenario: int, names: list[str], seed: int, anchor: float,
+           floor: float, bound: float) -> str:
+    from clients.recording import NEAR, POWER_SPAN_DB
+
     return (
         f"# Remote estimation: model `{model_id}`, scenario {scenario}\n\n"
         f"Policies (same seed {seed}, common random numbers): {', '.join(names)}.\n\n"
         "- **sum MSE**: sum over sensors of Tr(f^tau(P_bar)), the expected squared error of the "
         "remote estimate at the start of the slot (what the policy decides on); "
         "**actual**: |x_hat - x|^2 of the simulated estimate. Their running averages agree up "
-        "to noise.\n"
-        "- **AoI**: slots since the sensor's last delivered packet (1 = delivered last slot).\n"
-        "- **/csi**: log10 of the channel power gains (rows: sensors, columns: channels); "
-        "**/allocation**: transmit power in watts per sensor and channel.\n"
-        "- **States**: the plants are open-loop unstable, so the true state is drawn in a frame "
-        f"re-anchored to 0 whenever |x| exceeds {bound:g}; the estimate shown is "
+        "to noise (the *Check* tab).\n"
+        f"- **excess**: sum MSE minus the floor sum_n J_n(1) = {floor:.6g}, the cost when every "
+        f"packet gets through; the **bound** ({bound:.6g}) is the best known lower bound on "
+        "the long-run average (the floor itself outside scenario 1). Leaders (within "
+        f"{NEAR:.0%} of the best average) are compared on a linear scale; the log10 view "
+        "holds every policy (rerun has no log axis). Legend names carry each running "
+        "average.\n"
+        "- **AoI**: slots since the sensor's last delivered packet (1 = delivered last slot). "
+        "Colours: one per sensor, the same in every view (row n of *Decoded* is sensor n).\n"
+        "- **Heatmaps** (rows: sensors, columns: channels): channel power gain in dB; transmit "
+        f"power in dBm, black = off (or {POWER_SPAN_DB:g} dB or more below p_max). The ramp "
+        "under each is its colour scale.\n"
+        "- **States**: the plants are open-loop unstable, so the true state (lines) is drawn in "
+        f"a frame re-anchored to 0 whenever |x| exceeds {anchor:g}; the estimate (crosses) is "
         "x + (x_hat - x) in the same frame (the error is exact).\n"
-        "- **Decoded sensors / Decoding**: one point or line per decoded packet; failures with "
-        "their exact failure probability.\n")
+        "- **Decoded / lost**: a dot or a red cross at row n per decoded or lost packet; a "
+        "column of crosses is a slot in which every scheduled packet was lost, logged at "
+        "ERROR level in the decoding log.\n")
 
 
 def run(argv=None, *, console=None) -> int:
@@ -388,11 +401,13 @@ def _run(args: argparse.Namespace, console=None) -> int:
                 else:
                     sink = "save"
                     target = args.save or _default_path(model_id, args.seed)
-                bp = recording.blueprint([recording.label(x) for x in labels], n)
-                rec = recording.open_recording(sink, target, bp)
+                floor = world.costs.floor()
+                bound = max(lower_bounds(spec, scenario, world.costs).values())
                 recorder = recording.Recorder(
-                    rec, labels, n, m, world.state_dims, spec.gain_levels_array, p_max,
-                    about=_about(model_id, scenario, labels, args.seed, world.anchor_bound),
+                    recording.open_recording(sink, target), labels, n, m, world.state_dims,
+                    spec.gain_levels_array, p_max, floor, bound,
+                    about=_about(model_id, scenario, labels, args.seed, world.anchor_bound,
+                                 floor, bound),
                     flush_every=args.flush_every)
                 target = target or "spawned viewer"
             res = Results.empty(policies, n, args.slots)

@@ -163,9 +163,11 @@ def rows_per_entity(path) -> tuple[dict, set]:
 
 
 def expected_entities(labels, n_sensors) -> set:
-    per_policy = ["avg_sum_mse", "avg_sum_sq_error", "sum_mse", "aoi", "mse", "sq_error",
-                  "failure_probability", "delivered", "events", "allocation"]
-    out = {f"/{e}/{p}" for e in per_policy for p in labels} | {"/csi"}
+    per_policy = ["aoi", "mse", "sq_error", "failure_probability", "delivered", "lost", "events",
+                  "allocation"]
+    out = {f"/{e}/{p}" for e in per_policy for p in labels}
+    out |= {"/csi", "/excess", "/excess_log10", "/slot_excess", "/avg_sum_mse",
+            "/avg_sum_sq_error"}
     out |= {f"/state/s{n}/{p}" for n in range(n_sensors) for p in ["true", *labels]}
     return out
 
@@ -177,10 +179,10 @@ def test_recording_holds_every_entity_one_row_per_slot(spec, tmp_path):
         pols = [LocalPolicy(x, make_policy(x, spec, 3)) for x in names]
         world = World.from_spec(spec, 3, n_policies=2, seed=2)
         path = tmp_path / "trace.rrd"
-        rec = recording.open_recording("save", str(path), recording.blueprint(names, 4))
-        recorder = recording.Recorder(rec, names, 4, 2, world.state_dims,
-                                      spec.gain_levels_array, spec.radio.p_max_w, about="# test",
-                                      flush_every=64)
+        recorder = recording.Recorder(recording.open_recording("save", str(path)), names, 4, 2,
+                                      world.state_dims, spec.gain_levels_array,
+                                      spec.radio.p_max_w, world.costs.floor(), world.costs.floor(),
+                                      about="# test", flush_every=64)
         res = simulate(world, pols, 130, recorder)  # 64 + 64 + 2: the last flush is partial
         recorder.close()
     finally:
@@ -203,7 +205,7 @@ def test_recording_holds_every_entity_one_row_per_slot(spec, tmp_path):
                 assert tensor["shape"] == [4, 2] and tensor["names"] == ["sensor", "channel"]
                 values = np.array(tensor["buffer"][1] if isinstance(tensor["buffer"], tuple)
                                   else tensor["buffer"], dtype=np.float32)
-                np.testing.assert_allclose(values, np.log10(first).ravel(), rtol=1e-6)
+                np.testing.assert_allclose(values, 10 * np.log10(first).ravel(), rtol=1e-6)
     summary = summarize(res, model="local")
     assert [p["name"] for p in summary["policies"]] == names
     assert summary["slots"] == 130 and summary["policies"][0]["latency_ms"] is None
