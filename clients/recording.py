@@ -215,24 +215,26 @@ def blueprint(labels: list[str], n_sensors: int, floor: float, bound: float,
     k = len(labels)
     near = [True] * k if near is None else list(near)
     ts, hidden = rrb.TimeSeriesView, rrb.PlotLegend(visible=False)
+    # Running averages settle, so the first slots matter least: the legends sit over them.
+    corner = rrb.PlotLegend("LeftTop")
     log_columns = rrb.TextLogColumns(  # the body starts with the slot
         timeline_columns=[rrb.encodings.TimelineColumn("slot", visible=False)],
         text_log_columns=[
         rrb.encodings.TextLogColumn("EntityPath", visible=False),
         rrb.encodings.TextLogColumn("LogLevel"), rrb.encodings.TextLogColumn("Body")])
 
-    def only(entity, visible, **kw):
-        return {entity: rr.SeriesLines.from_fields(visible_series=visible, **kw)}
+    def only(entity, visible):
+        return {entity: rr.SeriesLines.from_fields(visible_series=visible)}
 
     left = rrb.Vertical(
         ts(origin="/excess", name=f"Leaders vs bound: avg sum MSE − floor {floor:.4g} "
                                   "(linear); x: slot",
-           overrides=only("/excess", near + [True]), plot_legend=rrb.PlotLegend("RightTop")),
+           overrides=only("/excess", near + [True]), plot_legend=corner),
         ts(origin="/excess_log10", name="log10(avg sum MSE − floor), every policy; x: slot",
-           overrides=only("/excess_log10", [True] * k + [bound > floor]),
-           plot_legend=rrb.PlotLegend("LeftBottom")),
-        ts(origin="/slot_excess", name="Sum MSE − floor in each slot, leaders; x: slot",
-           overrides=only("/slot_excess", near), plot_legend=rrb.PlotLegend("LeftTop")),
+           overrides=only("/excess_log10", [True] * k + [bound > floor]), plot_legend=corner),
+        ts(origin="/slot_excess",
+           name="Sum MSE − floor in each slot, leaders (colours as above); x: slot",
+           overrides=only("/slot_excess", near), plot_legend=hidden),
         row_shares=[3, 3, 2],
     )
 
@@ -409,7 +411,7 @@ class Recorder:
                                                    marker_sizes=[2.0] * n), static=True)
             log(f"/lost/{p}", rr.SeriesPoints(
                 names=[f"lost {s}" for s in sensors], colors=[_LOST_COLOR] * n,
-                markers=["cross"] * n, marker_sizes=[4.0] * n), static=True)
+                markers=["cross"] * n, marker_sizes=[5.0] * n), static=True)
         self._comparison_styles(np.full(len(self.labels), np.nan))
         for s, l in enumerate(self.dims):
             shades = component_shades(colors[s], l)
