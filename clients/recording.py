@@ -195,7 +195,7 @@ def blueprint(labels: list[str], n_sensors: int, floor: float, bound: float,
     """The default layout; each view answers one question.
 
     Left, the comparison (x: slot; ``near``: the policies within ``NEAR`` of the best, default
-    all; the others stay listed, greyed, in the legends):
+    all; the others stay listed, greyed, in the first view's legend):
 
     - *Which leader wins, and how far from the bound?* ``/excess`` of the near policies and the
       bound, linear: running average sum MSE minus the floor sum_n J_n(1).
@@ -217,11 +217,11 @@ def blueprint(labels: list[str], n_sensors: int, floor: float, bound: float,
     ts, hidden = rrb.TimeSeriesView, rrb.PlotLegend(visible=False)
     # Running averages settle, so the first slots matter least: the legends sit over them.
     corner = rrb.PlotLegend("LeftTop")
+    column = rrb.encodings.TextLogColumn
     log_columns = rrb.TextLogColumns(  # the body starts with the slot
         timeline_columns=[rrb.encodings.TimelineColumn("slot", visible=False)],
-        text_log_columns=[
-        rrb.encodings.TextLogColumn("EntityPath", visible=False),
-        rrb.encodings.TextLogColumn("LogLevel"), rrb.encodings.TextLogColumn("Body")])
+        text_log_columns=[column("EntityPath", visible=False), column("LogLevel"),
+                          column("Body")])
 
     def only(entity, visible):
         return {entity: rr.SeriesLines.from_fields(visible_series=visible)}
