@@ -139,6 +139,7 @@ def test_export_writes_a_generalist_artifact(shipped):
     card = json.loads((folder / "card.json").read_text())
     assert folder.name == "generalist-s3" and card["kind"] == "generalist"
     assert card["training"]["systems"]["sensors"] == [3, 5]
+    assert len(card["validation"]["systems"]) == 2 and card["validation"]["ratio_to_greedy"] > 0
     assert "system" not in card and "evaluation" not in card
 
 

@@ -59,13 +59,44 @@ def test_pack_actor_starts_at_the_greedy_order(spec):
     np.testing.assert_allclose(pri, (log_u - log_u.mean()) / PRIORITY_SCALE, atol=1e-6)
 
 
-def test_cloning_reaches_the_greedy_assignment():
-    """A few seconds of DAgger make the pair actor's assign allocation as good as the greedy's
-    (expected cost reduction in the slot) on states it never saw: the expert start of our
-    recipe, Scenario 1. Equal-value assignments differ in channels, so values are compared."""
+def _assignment_value_ratio(actor, spec) -> float:
+    """Expected cost reduction of ``actor``'s assign allocations over the greedy's, summed over
+    20 slots of 16 envs driven by the greedy (equal-value assignments differ in channels, so
+    values are compared)."""
+    from core.access import decode
     from core.env import RemoteEstimationVectorEnv, split_observation
     from core.mapping import to_allocation
     from core.policies import make_policy
+    n, m = spec.n_sensors, spec.n_channels
+    env = RemoteEstimationVectorEnv(spec, 1, num_envs=16, mapping="assign")
+    obs, _ = env.reset(seed=99)
+    greedy, got_value, want_value = make_policy("greedy", spec, 1), [], []
+    for _ in range(20):
+        aoi, csi = split_observation(obs, n, m)
+        with torch.no_grad():
+            a = actor.mean(torch.tensor(aoi, dtype=torch.float32),
+                           torch.tensor(csi, dtype=torch.float32)).numpy()
+        want = greedy(aoi, csi)
+        got = to_allocation(1, a, n, m, spec.radio.p_max_w, "assign")
+        for alloc, out in ((got, got_value), (want, want_value)):
+            ok = 1 - decode(1, csi, alloc, spec.radio).failure()
+            out.append((ok * greedy.urgency(aoi)).sum(-1))
+        obs, *_ = env.step_allocation(want)
+    return float(np.sum(got_value) / np.sum(want_value))
+
+
+@pytest.mark.parametrize("family", ["paper", "transition"])
+def test_assign_actor_starts_at_the_greedy_assignment(family):
+    """Untrained, the assign actor's scores are the greedy's relative values: its assignment
+    delivers exactly what the greedy's does, on any system (no cloning)."""
+    spec = generate(7, 3, seed=2, gain_levels=family)
+    ratio = _assignment_value_ratio(PairActor(spec, 1, "assign", hidden=8), spec)
+    assert abs(ratio - 1) <= 1e-6
+
+
+def test_cloning_keeps_the_greedy_assignment():
+    """DAgger towards the greedy's +-1 pair targets (a few seconds) keeps the assign actor's
+    allocation as good as the greedy's on states it never saw."""
     from training.expert import clone
     from training.ppo import PPOConfig, make_actor
     spec = generate(5, 2, seed=1)
@@ -76,20 +107,4 @@ def test_cloning_reaches_the_greedy_assignment():
     actor = make_actor(cfg, spec)
     stats = clone(actor, spec, cfg, seed=0)
     assert stats["rounds"] == 2 and stats["states"] == 2 * 8 * 32
-    env = RemoteEstimationVectorEnv(spec, 1, num_envs=16, mapping="assign")
-    obs, _ = env.reset(seed=99)
-    from core.access import decode
-    greedy, got_value, want_value = make_policy("greedy", spec, 1), [], []
-    for _ in range(20):
-        aoi, csi = split_observation(obs, 5, 2)
-        with torch.no_grad():
-            a = actor.mean(torch.tensor(aoi, dtype=torch.float32),
-                           torch.tensor(csi, dtype=torch.float32)).numpy()
-        want = greedy(aoi, csi)
-        got = to_allocation(1, a, 5, 2, spec.radio.p_max_w, "assign")
-        for alloc, out in ((got, got_value), (want, want_value)):
-            ok = 1 - decode(1, csi, alloc, spec.radio).failure()
-            out.append((ok * greedy.urgency(aoi)).sum(-1))
-        obs, *_ = env.step_allocation(want)
-    ratio = np.sum(got_value) / np.sum(want_value)
-    assert 0.98 <= ratio <= 1 + 1e-9  # the greedy is the best assignment: never beaten
+    assert 0.98 <= _assignment_value_ratio(actor, spec) <= 1 + 1e-9  # never beats the best

@@ -35,6 +35,7 @@ from training.common import mlp
 LOG_OK_FLOOR = 1e-30  # success probabilities below this read as this in the log features
 PAIR_FEATURES, SENSOR_FEATURES = 5, 2
 PRIORITY_NOISE = 0.2  # pack: initial policy std of a priority, in nats of its weight
+SCORE_PRIOR_SCALE = 0.5  # assign: the greedy's relative values enter as atanh(this x value)
 
 
 def layout(scenario: int, mapping: str, n_channels: int) -> tuple[int, int, bool]:
@@ -167,6 +168,11 @@ class PairActor(nn.Module):
                 k = head.out_features // 2
                 nn.init.constant_(head.bias[k:], math.log(math.expm1(init_std)))
         self.priority_prior = mapping == "pack"
+        self.score_prior = mapping == "assign"
+        if self.score_prior:  # the prior alone at init: the greedy's assignment
+            with torch.no_grad():
+                self.pair_head.weight[0] = 0.0
+                self.pair_head.bias[0] = 0.0
         if self.priority_prior:  # start at full power, every channel allowed
             with torch.no_grad():
                 self.sensor_head.weight[0] = 0.0  # the prior alone at init
@@ -191,6 +197,11 @@ class PairActor(nn.Module):
             out = self.sensor_head(s)  # (B, N, 2 k)
             k = self.per_sensor
             parts.append((out[..., :k], out[..., k:]))
+        if self.score_prior:  # assign: start from the greedy's values w_n (1 - eps_nm) / max
+            log_value = pair[..., 4] * 10  # SystemFeatures' fifth pair feature is that log / 10
+            top = log_value.amax((1, 2), keepdim=True)
+            prior = torch.atanh(SCORE_PRIOR_SCALE * torch.exp(log_value - top)).reshape(b, n, -1)
+            parts[0] = (parts[0][0] + prior, parts[0][1])
         if not self.pair_first:
             parts = parts[::-1]
         if self.priority_prior:  # pack: start from the exact greedy order (log urgency)

@@ -284,7 +284,13 @@ def evaluation(data: bytes, spec: SystemSpec, scenario: int, mapping: str, *,
 
 
 def generalist_card(actor: nn.Module, cfg, checkpoint, model_name: str | None = None) -> dict:
-    """The card of a generalist checkpoint's artifact (``kind: "generalist"``, no system)."""
+    """The card of a generalist checkpoint's artifact (``kind: "generalist"``, no system).
+
+    ``validation``: the held-out drawn systems of the training's periodic evaluation and the
+    selected actor's mean ratio to the greedy on them (``training.generalist``)."""
+    from training.generalist import VAL_DRAWS, draw_system
+    val = [draw_system(cfg, VAL_DRAWS + k) for k in range(cfg.val_systems)]
+    selected = getattr(actor, "selected", None) or {}
     return {
         "id": model_name or generalist_id(cfg.scenario), "kind": KIND,
         "scenario": cfg.scenario, "mapping": cfg.mapping, "policy": "ppo", "recipe": "ours",
@@ -299,6 +305,11 @@ def generalist_card(actor: nn.Module, cfg, checkpoint, model_name: str | None = 
                                  "channels": list(cfg.channels_range),
                                  "scr": list(cfg.scr_range), "families": list(cfg.families),
                                  "seed": cfg.seed, "generator": "core.spec.generate"}},
+        "validation": {
+            "systems": [{"n_sensors": v.n_sensors, "n_channels": v.n_channels,
+                         "channels": "transition" if is_hard(v) else "paper"} for v in val],
+            "ratio_to_greedy": selected.get("eval_det_mse"), "slots": cfg.eval_slots,
+            "num_envs": cfg.eval_envs},
         "onnx": {"opset": OPSET, "tolerance": TOLERANCE, "torch": torch.__version__},
         "version": _version(), "format": FORMAT_VERSION,
     }

@@ -53,10 +53,11 @@ def recipe_fields(recipe: str, scenario: int) -> dict:
     """PPOConfig fields of a recipe (before ``--mapping`` / ``--set`` overrides)."""
     if recipe == "paper":
         return {"actor": "mlp", "expert": "none", "mapping": "proposed"}
-    # pack starts exactly at the greedy (training.actors), so one cloning round checks it
+    # Both mappings start exactly at the greedy (training.actors' priors): one cloning round
+    # checks pack's; assign's clone targets (+-1 per pair) would only pull it off the prior.
     return {"actor": "pairs", "expert": "greedy", "mapping": "assign" if scenario == 1 else "pack",
             "episodes": OURS_EPISODES, "init_std": 0.02, "actor_lr": 3e-5, "critic_warmup": 20,
-            "bc_rounds": 4 if scenario == 1 else 1, "eval_every": 10, "eval_slots": 1000}
+            "bc_rounds": 0 if scenario == 1 else 1, "eval_every": 10, "eval_slots": 1000}
 
 
 def _coerce(cls, key: str, value: str):
