@@ -7,6 +7,8 @@ remote estimator last heard from it ``tau`` slots ago, its error covariance is
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
@@ -40,12 +42,17 @@ class CostTable:
 
     Costs overflow to ``inf`` for very large AoI of unstable plants (rho**(2 tau) > 1e308):
     the honest value of a diverging estimator.
+
+    Thread-safe: growth runs under a lock and replaces ``table`` in one assignment, so a
+    concurrent lookup reads either the old table or the grown one (the service shares one
+    table between its worker threads).
     """
 
     def __init__(self, plants, tau_max: int = 256):
         self._A = [np.asarray(p[0], dtype=np.float64) for p in plants]
         self._W = [np.asarray(p[2], dtype=np.float64) for p in plants]
         self._last = [steady_state_covariance(*p) for p in plants]  # f^0 = P_bar
+        self._lock = threading.Lock()
         self.p_bar = [x.copy() for x in self._last]
         self.table = np.array([[np.trace(x)] for x in self._last])  # (N, 1)
         self.extend(tau_max)
@@ -54,11 +61,24 @@ class CostTable:
     def n_sensors(self) -> int:
         return self.table.shape[0]
 
+    def covers(self, tau_max: int) -> bool:
+        """Whether the table already holds tau = 0..tau_max (a lookup up to it never grows it)."""
+        return tau_max < self.table.shape[1]
+
     def extend(self, tau_max: int) -> None:
         """Grow the table so that it holds tau = 0..tau_max."""
-        have = self.table.shape[1] - 1
-        if tau_max <= have:
-            return
+        with self._lock:
+            have = self.table.shape[1] - 1
+            if tau_max > have:
+                self._grow(have, tau_max)
+
+    def reserve(self, tau_max: int) -> None:
+        """Make the table hold tau = 0..tau_max, at least doubling it when it must grow (so a
+        slowly rising AoI costs a logarithmic number of growths)."""
+        if not self.covers(tau_max):
+            self.extend(max(tau_max, 2 * (self.table.shape[1] - 1)))
+
+    def _grow(self, have: int, tau_max: int) -> None:
         new = np.empty((self.n_sensors, tau_max - have))
         # Plants of one state dimension are iterated together, one batched step per tau.
         dims = np.array([a.shape[0] for a in self._A])
@@ -77,12 +97,39 @@ class CostTable:
         self.table = np.concatenate([self.table, np.nan_to_num(new, nan=np.inf)], axis=1)
 
     def __call__(self, aoi) -> np.ndarray:
-        """Per-sensor cost for AoI ``aoi`` of shape (..., N), ints >= 0; returns (..., N)."""
+        """Per-sensor cost ``J_n(aoi_n)`` for ``aoi`` of shape (..., N), ints >= 0; (..., N).
+
+        Raises ValueError naming ``aoi`` for a negative entry (numpy would silently read it
+        from the end of the table).
+        """
         aoi = np.asarray(aoi)
-        top = int(aoi.max(initial=0))
-        if top >= self.table.shape[1]:
-            self.extend(max(top, 2 * (self.table.shape[1] - 1)))
+        if aoi.size and aoi.min() < 0:
+            raise ValueError(f"aoi: must be >= 0, got {aoi.min()}")
+        self.reserve(int(aoi.max(initial=0)))
         return self.table[np.arange(self.n_sensors), aoi]
+
+    def expected_next(self, aoi, failure) -> np.ndarray:
+        """Expected sum cost of the next slot, ``sum_n (1 - q_n) J_n(1) + q_n J_n(tau_n + 1)``.
+
+        Parameters
+        ----------
+        aoi : (..., N) ints >= 0, the AoI of the slot being allocated.
+        failure : (..., N) failure probability ``q_n`` of each sensor's packet (1 if silent).
+
+        Returns
+        -------
+        (...,) float; ``inf`` where a sensor that may fail has an overflowed cost.
+        """
+        failure = np.asarray(failure, dtype=np.float64)
+        j_fail = self(np.asarray(aoi) + 1)
+        # q J(tau + 1) with q = 0 is 0 even where the cost overflowed to inf.
+        with np.errstate(over="ignore", invalid="ignore"):
+            return ((1.0 - failure) * self.table[:, 1]
+                    + np.where(failure > 0, failure * j_fail, 0.0)).sum(-1)
+
+    def urgency(self, aoi) -> np.ndarray:
+        """(..., N) cost a delivery now avoids: ``J_n(tau_n + 1) - J_n(1)``."""
+        return self(np.asarray(aoi) + 1) - self.table[:, 1]
 
     def floor(self) -> float:
         """Lower bound on the average sum cost of any policy: sum_n J_n(1) (AoI is >= 1)."""

@@ -46,7 +46,7 @@ class _Baseline:
 
     def urgency(self, aoi: np.ndarray) -> np.ndarray:
         """(B, N) cost avoided by a delivery now: J_n(tau_n + 1) - J_n(1)."""
-        return self.costs(aoi + 1) - self.costs.table[:, 1]
+        return self.costs.urgency(aoi)
 
     def __call__(self, aoi, csi, slot=0) -> Allocation:
         aoi = np.asarray(aoi, dtype=np.int64)

@@ -248,8 +248,8 @@ async def _serve(request: Request, model: LoadedModel, policy: str, parse, respo
         return await run_in_threadpool(lambda: respond(app, model, policy, parse(app, model, body)))
     state = parse(app, model, body)
     tau_max = int(state[1].max()) + 1
-    if not model.costs_cover(tau_max):
-        await run_in_threadpool(model.ensure_costs, tau_max)
+    if not model.costs.covers(tau_max):
+        await run_in_threadpool(model.costs.reserve, tau_max)
     return respond(app, model, policy, state)
 
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import logging
 import re
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -140,10 +139,9 @@ class LoadedModel:
         self.p_max_w = self.radio.p_max_w
         self.session = _open_session(folder / ACTOR_FILE, settings)
         self._check_actor()
-        # J[n, tau]; extended under a lock, before any lookup that needs it (never during one).
+        # J[n, tau]; CostTable grows itself thread-safely, and the routes have it grown in a
+        # worker thread before an inline lookup would need it (see service.app._serve).
         self.costs = CostTable(self.spec.plant_matrices())
-        self._costs_lock = threading.Lock()
-        self._rows = np.arange(self.n_sensors)
         self.baselines, self.baseline_errors = {}, {}
         for name in BASELINES:
             try:
@@ -266,26 +264,8 @@ class LoadedModel:
         feed = {"aoi": aoi.astype(np.float32), "csi": csi.astype(np.float32)}
         return self.session.run(self._outputs, feed)[0]
 
-    def costs_cover(self, tau_max: int) -> bool:
-        """Whether the cost table already holds tau = 0..tau_max."""
-        return tau_max < self.costs.table.shape[1]
-
-    def ensure_costs(self, tau_max: int) -> None:
-        """Make the cost table hold tau = 0..tau_max (so lookups never extend it).
-
-        Extending costs one batched step per AoI (about half a second at N = 50 up to the
-        largest AoI a request may carry); the routes call this in a worker thread.
-        """
-        have = self.costs.table.shape[1] - 1
-        if tau_max > have:
-            with self._costs_lock:
-                have = self.costs.table.shape[1] - 1
-                if tau_max > have:
-                    self.costs.extend(max(tau_max, 2 * have))
-
     def decide(self, aoi: np.ndarray, csi: np.ndarray, slot, policy: str) -> Decision:
         """Allocate B slots: aoi (B, N) int64, csi (B, N, M) float64, slot int or (B,) ints."""
-        self.ensure_costs(int(aoi.max()) + 1)
         if policy == ACTOR:
             action = self.actor_action(aoi, csi)
             if not np.isfinite(action).all():  # the model's fault, not the client's: a 500
@@ -296,12 +276,7 @@ class LoadedModel:
         else:
             allocation = self.policy(policy)(aoi, csi, slot)
         failure = decode(self.scenario, csi, allocation, self.radio).failure()
-        table = self.costs.table
-        j_fail = table[self._rows, aoi + 1]
-        # f J(tau + 1) with f = 0 is 0 even where the cost overflowed to inf.
-        with np.errstate(over="ignore", invalid="ignore"):
-            expected = ((1.0 - failure) * table[:, 1]
-                        + np.where(failure > 0, failure * j_fail, 0.0)).sum(-1)
+        expected = self.costs.expected_next(aoi, failure)
         return Decision(allocation, failure, expected)
 
     def summary(self) -> dict:
