@@ -45,12 +45,11 @@ import numpy as np
 from clients.api import (BASELINES, EXIT_ERROR, EXIT_INTERRUPTED, EXIT_REJECTED, ClientError,
                          RemotePolicy, ServiceClient, check_card)
 from clients.world import World
+from core.evaluate import CI_BATCHES, batch_means_half_width
 from core.policies import lower_bounds
 
 ACTOR = "actor"  # --policy / --compare name of the model's own (trained) policy
 DEFAULT_URL = "http://127.0.0.1:8000"
-CI_BATCHES = 20
-T975 = 2.0930240544083087  # scipy.stats.t.ppf(0.975, CI_BATCHES - 1), without importing scipy.stats
 
 
 # ------------------------------------------------------------------------------ the loop
@@ -154,15 +153,12 @@ def _progress(total: int, enabled: bool):
 
 # ------------------------------------------------------------------------------ summary
 def _mean_ci(x: np.ndarray):
-    """Mean and 95 % Student-t interval over CI_BATCHES batch means (absorbs slot-to-slot
-    correlation), as core.evaluate reports it."""
+    """Mean and 95 % interval over CI_BATCHES batch means (core.evaluate's); no interval for
+    runs shorter than two slots per batch, or where it is not finite."""
     mean = float(x.mean()) if x.size else float("nan")
     if x.size < 2 * CI_BATCHES:
         return mean, None
-    usable = x.size - x.size % CI_BATCHES
-    with np.errstate(invalid="ignore", over="ignore"):
-        block = x[:usable].reshape(CI_BATCHES, -1).mean(1)
-        half = float(T975 * block.std(ddof=1) / np.sqrt(CI_BATCHES))
+    half = batch_means_half_width(x, CI_BATCHES)
     if not math.isfinite(half):
         return mean, None
     return mean, [mean - half, mean + half]

@@ -9,9 +9,38 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy import stats
+from scipy.special import stdtrit  # Student-t quantile, without scipy.stats' import time
 
 from core.env import RemoteEstimationVectorEnv, split_observation
+
+#: Consecutive blocks of a run whose means the confidence interval is taken over.
+CI_BATCHES = 20
+
+
+def batch_means_half_width(x, batches: int = CI_BATCHES) -> float:
+    """Half width of a 95 % Student-t interval for the mean of ``x``, over batch means.
+
+    Parameters
+    ----------
+    x : (T, ...) array
+        Per-slot values; axis 0 is time, any further axes are independent runs.
+    batches : int
+        Axis 0 is cut into this many consecutive blocks (at most T // 2, at least 2; the last
+        T % batches slots are left out), and the block means of every run are the samples:
+        blocks long against the correlation time make them nearly independent.
+
+    Returns
+    -------
+    float, ``inf`` where the interval is not finite (a diverging run, or too few samples).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    slots = x.shape[0]
+    batches = max(2, min(batches, slots // 2))
+    usable = slots - slots % batches
+    with np.errstate(invalid="ignore", over="ignore"):
+        means = x[:usable].reshape(batches, -1, *x.shape[1:]).mean(1).ravel()
+        half = float(stdtrit(means.size - 1, 0.975) * means.std(ddof=1) / np.sqrt(means.size))
+    return half if np.isfinite(half) else float("inf")
 
 
 @dataclass(frozen=True)
@@ -34,7 +63,8 @@ class EvalResult:
 
 
 def evaluate_policy(spec, scenario: int, policy, slots: int = 10_000, seed: int = 0,
-                    num_envs: int = 1, mapping: str = "proposed", batches: int = 20) -> EvalResult:
+                    num_envs: int = 1, mapping: str = "proposed",
+                    batches: int = CI_BATCHES) -> EvalResult:
     """Run ``policy(aoi, csi, slot) -> Allocation`` for ``slots`` slots; average the sum cost.
 
     The cost of step t is the sum MSE of slot t + 1, the first slot the decision changes.
@@ -47,12 +77,7 @@ def evaluate_policy(spec, scenario: int, policy, slots: int = 10_000, seed: int 
         aoi, csi = split_observation(obs, n, m)
         obs, _, _, _, info = env.step_allocation(policy(aoi, csi, t))
         cost[t] = info["cost"]
-    batches = max(2, min(batches, slots // 2))
-    usable = slots - slots % batches
-    block_means = cost[:usable].reshape(batches, -1, num_envs).mean(1).ravel()
     mean = float(cost.mean())
-    half = float(stats.t.ppf(0.975, block_means.size - 1) * stats.sem(block_means))
-    if not np.isfinite(half):
-        half = float("inf")
+    half = batch_means_half_width(cost, batches)
     return EvalResult(mean, (mean - half, mean + half), slots, num_envs, seed,
                       tuple(float(x) for x in cost.mean(0)))
