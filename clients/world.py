@@ -29,11 +29,11 @@ For display only, the true state is carried in a frame re-anchored per sensor: `
 shift of the origin along the free response ``A^k c``, which every recursion above is invariant
 to); the estimates shown are ``x' + e``.
 
-Common random numbers: independent generators per stream (start, channel steps, decoding,
-process noise, measurement noise, initial errors), each drawing the same amount every slot
-whatever the policies do. The first three are the children :class:`core.env.Simulator` uses
-for the same seed, so a policy run here sees the same channel path and decoding luck as in
-``core.env`` and ``core.evaluate`` (a test holds the two to it).
+Common random numbers: the streams of :func:`core.streams.stream_seeds` (start, channel steps,
+decoding, process noise, measurement noise, initial errors), each drawing the same amount every
+slot whatever the policies do. :class:`core.env.Simulator` takes its start, channel and
+decoding streams from the same function, so a policy run here sees the same channel path and
+decoding luck as in ``core.env`` and ``core.evaluate`` (a test holds the two to it).
 """
 
 from __future__ import annotations
@@ -46,12 +46,8 @@ import numpy as np
 from core.access import UNSCHEDULED, decode, sample_delivery
 from core.channel import MarkovChannels
 from core.mapping import Allocation
-from core.plant import CostTable, steady_state_covariance
-
-#: Child index of each random stream in ``SeedSequence(seed).spawn(6)``. The first three are
-#: the streams of core.env.Simulator for the same seed (start, channel steps, decoding).
-(STREAM_START, STREAM_CHANNEL, STREAM_DECODING, STREAM_PROCESS, STREAM_MEASUREMENT,
- STREAM_INITIAL) = range(6)
+from core.plant import CostTable, steady_state_filter
+from core.streams import BlockDraws, stream_seeds
 
 _BLOCK = 256  # slots of random numbers drawn per generator call (same numbers as one by one)
 
@@ -99,24 +95,6 @@ class SlotRecord:
     estimate: np.ndarray
 
 
-class _Stream:
-    """A generator handing out one slot's draws of a fixed shape at a time, drawn in blocks."""
-
-    def __init__(self, rng: np.random.Generator, shape: tuple[int, ...], normal: bool):
-        self._rng = rng
-        self._shape, self._normal = shape, normal
-        self._buf = np.empty((0, *shape))
-        self._i = 0
-
-    def next(self) -> np.ndarray:
-        if self._i == len(self._buf):
-            size = (_BLOCK, *self._shape)
-            self._buf = self._rng.standard_normal(size) if self._normal else self._rng.random(size)
-            self._i = 0
-        self._i += 1
-        return self._buf[self._i - 1]
-
-
 class World:
     """Plants, sensors, channels and remote estimators of one system, K policies in lockstep.
 
@@ -150,17 +128,16 @@ class World:
         self.costs = CostTable(plants)
         self.state_dims = [np.atleast_2d(p[0]).shape[0] for p in plants]
         self._build_plants(plants)
-        root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
-        children = root.spawn(6)
+        streams = stream_seeds(seed)
         l, r = self.l_max, self.r_max
-        rngs = [np.random.default_rng(c) for c in children]
-        self.levels = self.channels.initial(rngs[STREAM_START].random((n, m)))
-        self._channel = _Stream(rngs[STREAM_CHANNEL], (n, m), normal=False)
-        self._decoding = _Stream(rngs[STREAM_DECODING], (n,), normal=False)
-        self._process = _Stream(rngs[STREAM_PROCESS], (n, l), normal=True)
-        self._measurement = _Stream(rngs[STREAM_MEASUREMENT], (n, r), normal=True)
+        self.levels = self.channels.initial(np.random.default_rng(streams["start"]).random((n, m)))
+        self._channel = BlockDraws([streams["channel"]], (n, m), block=_BLOCK)
+        self._decoding = BlockDraws([streams["decoding"]], (n,), block=_BLOCK)
+        self._process = BlockDraws([streams["process"]], (n, l), normal=True, block=_BLOCK)
+        self._measurement = BlockDraws([streams["measurement"]], (n, r), normal=True,
+                                       block=_BLOCK)
         # Stationary start: e_s(-1) ~ N(0, P_bar), e(0) = A e_s(-1) - w(-1), tau(0) = 1.
-        init = rngs[STREAM_INITIAL]
+        init = np.random.default_rng(streams["initial"])
         es_prev = _mv(self._pbar_half, init.standard_normal((n, l)))
         w_prev = _mv(self._w_half, init.standard_normal((n, l)))
         v0 = _mv(self._v_half, init.standard_normal((n, r)))
@@ -190,9 +167,7 @@ class World:
         ikc = np.broadcast_to(np.eye(l), (n, l, l)).copy()
         for i, (A, C, W, V) in enumerate(mats):
             li, ri = A.shape[0], C.shape[0]
-            p_bar = steady_state_covariance(A, C, W, V)
-            prior = A @ p_bar @ A.T + W  # the steady-state prior is f(P_bar)
-            k = prior @ C.T @ np.linalg.inv(C @ prior @ C.T + V)
+            p_bar, k = steady_state_filter(A, C, W, V)
             a[i, :li, :li], gain[i, :li, :ri] = A, k
             w_half[i, :li, :li], v_half[i, :ri, :ri] = _psd_sqrt(W), _psd_sqrt(V)
             pbar_half[i, :li, :li] = _psd_sqrt(p_bar)
@@ -233,7 +208,7 @@ class World:
         decoding = decode(self.scenario, np.broadcast_to(csi, (k, n, m)), batch, self.radio)
         failure = decoding.failure()
         scheduled = decoding.order != UNSCHEDULED
-        u = self._decoding.next()  # one uniform per sensor, drawn whatever the allocation
+        u = self._decoding.next()[0]  # one uniform per sensor, drawn whatever the allocation
         delivered = sample_delivery(decoding, np.broadcast_to(u, (k, n)))
         # An estimator that never hears from an unstable plant overflows to inf (and its cost
         # too): the honest value of a diverging estimate, without a warning per slot.
@@ -250,8 +225,8 @@ class World:
 
     def _advance(self, delivered: np.ndarray) -> None:
         """Remote estimator, AoI, plant, sensor and channels from slot t to t + 1."""
-        w = _mv(self._w_half, self._process.next())
-        v = _mv(self._v_half, self._measurement.next())
+        w = _mv(self._w_half, self._process.next()[0])
+        v = _mv(self._v_half, self._measurement.next()[0])
         e_plus = np.where(delivered[..., None], self.sensor_error[None], self.error)
         self.error = _mv(self._a, e_plus) - w[None]
         self.aoi = np.where(delivered, 1, self.aoi + 1)
@@ -260,7 +235,7 @@ class World:
         self.state = _mv(self._a, self.state) + w
         far = np.abs(self.state).max(-1) > self.anchor_bound
         self.state[far] = 0.0
-        self.levels = self.channels.step(self.levels, self._channel.next())
+        self.levels = self.channels.step(self.levels, self._channel.next()[0])
         self.slot += 1
 
 

@@ -8,10 +8,10 @@ Reward of step t: ``-sum_n Tr(f_n^{tau_n(t+1)}(P_bar_n))``, the cost of the firs
 decision can change. Episodes are truncated (never terminated) after ``episode_length`` steps:
 remote estimation is an infinite-horizon task, so learners must bootstrap at the cut.
 
-Common random numbers: every env row owns three generators, for its starts, its channel paths
-(one uniform per chain per slot) and its decoding draws (one uniform per sensor per slot), and
-draws the same amount from each whatever the policy does. With the same seed, two policies see the same channel realisation
-and the same decoding luck.
+Common random numbers (:mod:`core.streams`): every env row draws its starts, its channel paths
+(one uniform per chain per slot) and its decoding draws (one uniform per sensor per slot) from
+the streams of its seed, the same amount whatever the policy does. With the same seed, two
+policies see the same channel realisation and the same decoding luck.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from core.access import decode, sample_delivery
 from core.channel import MarkovChannels
 from core.mapping import Allocation, to_allocation, virtual_dim
 from core.plant import CostTable
+from core.streams import BlockDraws, stream_seeds
 
 ENV_ID = "RemoteEstimation-v0"
 
@@ -35,30 +36,6 @@ def split_observation(obs, n_sensors: int, n_channels: int):
     aoi = np.rint(obs[..., :n_sensors]).astype(np.int64)
     csi = obs[..., n_sensors:].astype(np.float64).reshape(*obs.shape[:-1], n_sensors, n_channels)
     return aoi, csi
-
-
-class _Uniforms:
-    """Per-row uniform streams, ``width`` draws per row per step, generated in blocks.
-
-    A generator's ``random((k, width))`` yields the same numbers as k calls of
-    ``random(width)``, so blocking changes nothing but the per-step Python overhead.
-    """
-
-    BLOCK = 32
-
-    def __init__(self, seeds, width: int):
-        self._rngs = [np.random.default_rng(s) for s in seeds]
-        self._block = np.empty((len(self._rngs), self.BLOCK, width))
-        self._next = self.BLOCK
-
-    def next(self) -> np.ndarray:
-        """(rows, width) uniforms in [0, 1) for one step."""
-        if self._next == self.BLOCK:
-            for rng, out in zip(self._rngs, self._block):
-                rng.random(out=out)  # in place, contiguous per row
-            self._next = 0
-        self._next += 1
-        return np.ascontiguousarray(self._block[:, self._next - 1])
 
 
 class Simulator:
@@ -90,11 +67,11 @@ class Simulator:
     def seed(self, seed) -> None:
         """Row i gets streams from ``seed + i`` (so row i equals a single env seeded so)."""
         roots = [None] * self.num_envs if seed is None else [seed + i for i in range(self.num_envs)]
-        streams = [np.random.SeedSequence(r).spawn(3) for r in roots]
-        self._reset_rngs = [np.random.default_rng(s[0]) for s in streams]
+        streams = [stream_seeds(r) for r in roots]
+        self._reset_rngs = [np.random.default_rng(s["start"]) for s in streams]
         n, m = self.n_sensors, self.n_channels
-        self._channel_draws = _Uniforms([s[1] for s in streams], n * m)
-        self._decode_draws = _Uniforms([s[2] for s in streams], n)
+        self._channel_draws = BlockDraws([s["channel"] for s in streams], (n * m,))
+        self._decode_draws = BlockDraws([s["decoding"] for s in streams], (n,))
 
     def reset_rows(self, rows) -> None:
         """Fresh start for ``rows``: AoI 1, channel levels uniformly at random."""

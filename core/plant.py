@@ -13,12 +13,13 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 
-def steady_state_covariance(A, C, W, V) -> np.ndarray:
-    """Posterior error covariance ``P_bar`` (l, l) of the steady-state Kalman filter.
+def steady_state_filter(A, C, W, V) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior error covariance ``P_bar`` (l, l) and gain ``K`` (l, r) of the steady-state
+    Kalman filter.
 
     The prior ``P`` solves the filtering DARE
-    ``P = A P A^T - A P C^T (C P C^T + V)^-1 C P A^T + W``; the posterior is
-    ``P_bar = P - P C^T (C P C^T + V)^-1 C P``.
+    ``P = A P A^T - A P C^T (C P C^T + V)^-1 C P A^T + W``; then ``K = P C^T (C P C^T + V)^-1``
+    and the posterior is ``P_bar = P - K C P`` (symmetrised).
 
     Parameters
     ----------
@@ -28,7 +29,13 @@ def steady_state_covariance(A, C, W, V) -> np.ndarray:
     prior = solve_discrete_are(A.T, C.T, W, V)
     gain = prior @ C.T @ np.linalg.inv(C @ prior @ C.T + V)
     posterior = prior - gain @ C @ prior
-    return (posterior + posterior.T) / 2
+    return (posterior + posterior.T) / 2, gain
+
+
+def steady_state_covariance(A, C, W, V) -> np.ndarray:
+    """Posterior error covariance ``P_bar`` (l, l) of the steady-state Kalman filter
+    (:func:`steady_state_filter`)."""
+    return steady_state_filter(A, C, W, V)[0]
 
 
 class CostTable:

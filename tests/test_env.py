@@ -5,10 +5,12 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from core.env import ENV_ID, RemoteEstimationEnv, RemoteEstimationVectorEnv, split_observation
+from core.env import (ENV_ID, RemoteEstimationEnv, RemoteEstimationVectorEnv, Simulator,
+                      split_observation)
 from core.mapping import virtual_dim
 from core.policies import make_policy
 from core.spec import generate
+from core.streams import STREAMS, BlockDraws, stream_seeds
 
 
 @pytest.fixture(scope="module")
@@ -101,3 +103,34 @@ def test_gymnasium_checker_and_registration(spec):
     venv = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="vector_entry_point",
                         spec=spec, scenario=3)
     assert venv.reset(seed=0)[0].shape == (2, 24)
+
+
+def test_streams_are_named_children_of_the_seed_and_blocking_changes_no_number():
+    """The CRN contract of core.streams: a stream is the same child of the seed for every
+    simulator that names it, and drawing in blocks yields the numbers of one-by-one draws."""
+    seeds = stream_seeds(5)
+    assert tuple(seeds) == STREAMS
+    children = np.random.SeedSequence(5).spawn(len(STREAMS))
+    for name, child in zip(STREAMS, children):
+        assert seeds[name].spawn_key == child.spawn_key and seeds[name].entropy == 5
+    for normal in (False, True):
+        draws = BlockDraws([seeds["channel"], seeds["decoding"]], (3, 2), normal, block=4)
+        got = np.stack([draws.next() for _ in range(10)], 1)  # (rows, steps, 3, 2)
+        for row, name in enumerate(("channel", "decoding")):
+            rng = np.random.default_rng(seeds[name])
+            one = rng.standard_normal if normal else rng.random
+            np.testing.assert_array_equal(got[row], np.stack([one((3, 2)) for _ in range(10)]))
+
+
+def test_env_and_client_world_read_the_same_streams(spec):
+    """Row i of core.env with seed s and clients.world with seed s + i draw the same channel
+    and decoding numbers (the client's test follows whole runs through both)."""
+    from clients.world import World
+
+    sim = Simulator(spec, 2, num_envs=2)
+    sim.seed(8)
+    world = World.from_spec(spec, 2, seed=9)
+    for _ in range(40):
+        np.testing.assert_array_equal(sim._channel_draws.next()[1],
+                                      world._channel.next()[0].ravel())
+        np.testing.assert_array_equal(sim._decode_draws.next()[1], world._decoding.next()[0])

@@ -5,7 +5,7 @@ import threading
 import numpy as np
 import pytest
 
-from core.plant import CostTable, steady_state_covariance
+from core.plant import CostTable, steady_state_covariance, steady_state_filter
 from core.spec import generate
 
 
@@ -103,3 +103,15 @@ def test_growth_is_thread_safe_and_doubles():
     assert not errors
     assert 3000 <= shared.table.shape[1] <= reference.shape[1]
     np.testing.assert_array_equal(shared.table, reference[:, : shared.table.shape[1]])
+
+
+@pytest.mark.parametrize("i", range(5))
+def test_steady_state_gain_keeps_the_posterior_at_p_bar(i):
+    """With the steady-state K, one predict-update step maps P_bar to itself:
+    (I - K C) f(P_bar) (I - K C)^T + K V K^T = P_bar (Joseph form, any gain-consistent K)."""
+    A, C, W, V = (np.atleast_2d(np.asarray(x, dtype=float)) for x in _plants()[i])
+    p_bar, k = steady_state_filter(A, C, W, V)
+    prior = A @ p_bar @ A.T + W
+    ikc = np.eye(len(A)) - k @ C
+    np.testing.assert_allclose(ikc @ prior @ ikc.T + k @ V @ k.T, p_bar, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(k, prior @ C.T @ np.linalg.inv(C @ prior @ C.T + V), rtol=1e-9)
