@@ -15,7 +15,8 @@ from urllib.parse import quote, urlencode, urlsplit
 
 import numpy as np
 
-from core.mapping import Allocation
+from core.mapping import Allocation, check_scenario
+from core.plant import MAX_AOI
 
 # Exit statuses of the CLI (2 is argparse's usage error).
 EXIT_ERROR = 1  # anything else: bad input file, invalid allocation, ...
@@ -25,10 +26,6 @@ EXIT_SPEC = 5  # the model's card and its system spec disagree, or the spec is i
 EXIT_VIEWER = 6  # rerun viewer not reachable / cannot be spawned
 EXIT_INTERRUPTED = 130
 
-BASELINES = ("round_robin", "greedy", "persistent")
-#: Largest AoI the service accepts (service.schemas.MAX_AOI); larger ones are sent as this. The
-#: cost of an unstable plant is inf long before, so the policy's view of the state is the same.
-MAX_AOI = 10_000
 _RETRY_STATUS = {502, 503, 504}  # a proxy or a (re)starting service: worth another try
 
 
@@ -329,9 +326,10 @@ def check_card(card: dict, model_id: str):
     from core.spec import SystemSpec, error_summary
 
     scenario = card.get("scenario")
-    if scenario not in (1, 2, 3):
-        raise ClientError(f"model {model_id!r}: card has scenario {scenario!r}, expected 1, 2 "
-                          "or 3", EXIT_SPEC)
+    try:
+        check_scenario(scenario)
+    except ValueError as exc:
+        raise ClientError(f"model {model_id!r}: card: {exc}", EXIT_SPEC) from None
     system = card.get("system")
     if not isinstance(system, dict):
         raise ClientError(f"model {model_id!r}: its card carries no system spec "

@@ -25,10 +25,13 @@ import tempfile
 import time
 from pathlib import Path
 
+from core.policies import BASELINES
+
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MODELS = REPO / "models"
 HEALTH_TIMEOUT_S = 60.0
-BASELINES = "greedy,round_robin,persistent"
+#: The baselines the actor is compared with, the model-based reference (greedy) first.
+COMPARE = ",".join(sorted(BASELINES, key=lambda name: name != "greedy"))
 
 
 def free_port() -> int:
@@ -120,7 +123,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="model id to run (default: a PPO model, else the first)")
     p.add_argument("--slots", type=int, default=2000, help="slots to simulate (default 2000)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--compare", default=BASELINES, help=f"baselines (default {BASELINES})")
+    p.add_argument("--compare", default=COMPARE, help=f"baselines (default {COMPARE})")
     p.add_argument("--out", default="demo.rrd", help="rerun recording (default demo.rrd)")
     p.add_argument("--json", action="store_true", help="summary as JSON")
     return p

@@ -42,13 +42,12 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.api import (BASELINES, EXIT_ERROR, EXIT_INTERRUPTED, EXIT_REJECTED, ClientError,
-                         RemotePolicy, ServiceClient, check_card)
+from clients.api import (EXIT_ERROR, EXIT_INTERRUPTED, EXIT_REJECTED, ClientError, RemotePolicy,
+                         ServiceClient, check_card)
 from clients.world import World
 from core.evaluate import CI_BATCHES, batch_means_half_width
-from core.policies import lower_bounds
+from core.policies import ACTOR, BASELINES, lower_bounds
 
-ACTOR = "actor"  # --policy / --compare name of the model's own (trained) policy
 DEFAULT_URL = "http://127.0.0.1:8000"
 
 

@@ -45,7 +45,7 @@ import numpy as np
 
 from core.access import UNSCHEDULED, decode, sample_delivery
 from core.channel import MarkovChannels
-from core.mapping import Allocation
+from core.mapping import Allocation, check_scenario
 from core.plant import CostTable, steady_state_filter
 from core.streams import BlockDraws, stream_seeds
 
@@ -114,8 +114,7 @@ class World:
 
     def __init__(self, plants, transitions, gain_levels, radio, scenario: int,
                  n_policies: int = 1, seed=0, anchor_bound: float = 20.0):
-        if scenario not in (1, 2, 3):
-            raise ValueError(f"scenario: must be 1, 2 or 3, got {scenario!r}")
+        check_scenario(scenario)
         if n_policies < 1:
             raise ValueError(f"n_policies: must be >= 1, got {n_policies}")
         self.scenario, self.radio, self.anchor_bound = scenario, radio, float(anchor_bound)

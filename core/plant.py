@@ -12,6 +12,11 @@ import threading
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
+#: Largest AoI an allocation request may carry (slots): the service rejects more, the client
+#: sends more as this. The cost of an unstable plant overflows to inf long before, so the
+#: policy's view of the state is the same.
+MAX_AOI = 10_000
+
 
 def steady_state_filter(A, C, W, V) -> tuple[np.ndarray, np.ndarray]:
     """Posterior error covariance ``P_bar`` (l, l) and gain ``K`` (l, r) of the steady-state

@@ -30,6 +30,10 @@ from core.packing import assign, plan
 from core.plant import CostTable
 
 BASELINES = ("round_robin", "greedy", "persistent")
+#: The policy name of a model's own exported actor, beside the baselines (the service's
+#: ``?policy=`` and the client's ``--policy``).
+ACTOR = "actor"
+POLICIES = (ACTOR, *BASELINES)
 
 
 class Policy(Protocol):

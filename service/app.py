@@ -36,12 +36,14 @@ from starlette.middleware import Middleware
 from starlette.responses import Response
 from threadpoolctl import threadpool_limits
 
+from core import __version__
 from core.bake import bake, baked_card, baked_id, write_model
+from core.policies import POLICIES
 from core.spec import SystemSpec, error_summary
 from service.errors import ApiError
 from service.middleware import (BodyLimitMiddleware, BodyTooLarge, Metrics, MetricsMiddleware,
                                 too_large_body)
-from service.registry import POLICIES, LoadedModel, Registry, load_registry
+from service.registry import LoadedModel, Registry, load_registry
 from service.schemas import (AllocateRequest, AllocateResponse, BakeRequest, BakeResponse,
                              BatchAllocateRequest, BatchAllocateResponse, ErrorResponse, Health,
                              ModelDetail, ModelList, ReloadResponse, REF, REQUEST_MODELS,
@@ -353,7 +355,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     metrics_ = Metrics()
     app = FastAPI(
         title="Remote-estimation radio resource allocator",
-        version="0.1.0",
+        version=__version__,
         description="Per-slot channel and power allocation for wireless remote state estimation "
                     "by exported DRL actors (ONNX), with the exact decoding failure "
                     "probabilities and the expected next-slot estimation cost. Stateless: every "

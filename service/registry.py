@@ -32,7 +32,7 @@ from core.access import decode
 from core.bake import GENERALIST_INPUTS, KIND
 from core.mapping import MAPPINGS, Allocation, check_scenario, to_allocation, virtual_dim
 from core.plant import CostTable
-from core.policies import BASELINES, make_policy
+from core.policies import ACTOR, BASELINES, make_policy
 from core.spec import SystemSpec, error_summary
 from core.stability import stability_report
 from service.errors import ApiError, short
@@ -42,9 +42,6 @@ from service.settings import Settings
 log = logging.getLogger("service.registry")
 
 CARD_FILE, ACTOR_FILE = "card.json", "actor.onnx"
-#: The policy name of the model's own exported actor (the others are core.policies.BASELINES).
-ACTOR = "actor"
-POLICIES = (ACTOR, *BASELINES)
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
 

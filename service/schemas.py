@@ -11,11 +11,10 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from core.plant import MAX_AOI
 from core.stability import StabilityReport
 from service.errors import ApiError, short
 
-#: Largest AoI a request may carry (slots). Costs of unstable plants overflow long before this.
-MAX_AOI = 10_000
 #: Accepted range of a channel power gain: the actor sees float32, whose normal range this is
 #: well inside (a gain of 1e-40 would reach the network as 0).
 MIN_GAIN, MAX_GAIN = 1e-30, 1e30

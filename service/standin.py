@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core import __version__
 from core.mapping import virtual_dim
 from core.spec import generate
 
@@ -84,7 +85,7 @@ def card(model_id: str, scenario: int, spec, mapping: str = "proposed", **extra)
     return {"id": model_id, "scenario": scenario, "mapping": mapping, "policy": "untrained",
             "n_sensors": n, "n_channels": m, "virtual_dim": virtual_dim(scenario, n, m, mapping),
             "system": json.loads(spec.to_json()), "training": {"note": "stand-in, untrained"},
-            "evaluation": {}, "version": "0.1.0", **extra}
+            "evaluation": {}, "version": __version__, **extra}
 
 
 def write_model(root, model_id: str, scenario: int, n_sensors: int, n_channels: int, *,

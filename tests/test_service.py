@@ -19,7 +19,8 @@ from core.spec import SystemSpec
 from core.stability import stability_report
 from service.app import create_app, get_registry
 from service.registry import Registry
-from service.schemas import MAX_AOI, AllocateResponse, BatchAllocateResponse, ModelDetail, ModelList
+from core.plant import MAX_AOI
+from service.schemas import AllocateResponse, BatchAllocateResponse, ModelDetail, ModelList
 from service.settings import Settings
 
 POLICIES = ("actor", *BASELINES)
@@ -540,3 +541,14 @@ def test_the_shipped_models_all_load_and_answer():
             r = c.post(f"/v1/models/{row['id']}/allocate", json=body)
             assert r.status_code == 200, (row["id"], r.text)
             assert AllocateResponse.model_validate(r.json()).scenario == row["scenario"]
+
+
+def test_one_version_from_the_package_metadata(client):
+    import tomllib
+    from pathlib import Path
+
+    import core
+
+    pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
+    assert core.__version__ == pyproject["project"]["version"]
+    assert client.get("/openapi.json").json()["info"]["version"] == core.__version__

@@ -29,7 +29,6 @@ import json
 import sys
 import tempfile
 import time
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +36,7 @@ import torch
 from pydantic import ValidationError
 from torch import nn
 
+from core import __version__
 from core.bake import KIND, bake, baked_card, baked_id, write_model
 from core.features import TAU_CAP
 from core.files import atomic_write_bytes
@@ -158,13 +158,6 @@ def check_onnx(data: bytes, actor: nn.Module, spec: SystemSpec, *, batches=(1, 7
     return worst
 
 
-def _version() -> str:
-    try:
-        return metadata.version("remote-estimation-allocator")
-    except metadata.PackageNotFoundError:
-        return "0.1.0"
-
-
 def _training_summary(cfg, run_dir: Path | None) -> dict:
     summary = {"algo": "ppo", "config": cfg.to_dict()}
     log = None if run_dir is None else run_dir / "metrics.jsonl"
@@ -236,7 +229,7 @@ def export(checkpoint, models_dir="models", *, slots: int | None = None, seed: i
                      "selected": getattr(actor, "selected", None)},
         "onnx": {"opset": OPSET, "max_abs_diff_vs_torch": max_diff, "tolerance": TOLERANCE,
                  "normalisation": cfg.obs_norm, "torch": torch.__version__},
-        "version": _version(), "format": FORMAT_VERSION,
+        "version": __version__, "format": FORMAT_VERSION,
     }
     if evaluate:
         card["evaluation"] = evaluation(data, spec, cfg.scenario, cfg.mapping, slots=slots,
@@ -311,7 +304,7 @@ def generalist_card(actor: nn.Module, cfg, checkpoint, model_name: str | None = 
             "ratio_to_greedy": selected.get("eval_det_mse"), "slots": cfg.eval_slots,
             "num_envs": cfg.eval_envs},
         "onnx": {"opset": OPSET, "tolerance": TOLERANCE, "torch": torch.__version__},
-        "version": _version(), "format": FORMAT_VERSION,
+        "version": __version__, "format": FORMAT_VERSION,
     }
 
 
