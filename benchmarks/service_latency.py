@@ -21,7 +21,7 @@ which alone adds ~1 ms a request).
 Models: the shipped ones in models/ (or ``--models DIR``), and for each size of ``--sizes``
 (default (10, 5) and (50, 25)) that no shipped model has, untrained stand-ins of the paper's
 actor size (hidden ceil(70K), ceil(50K), ceil(30K)) for scenarios 1-3, built with onnx.helper
-(service.standin).
+(tests/standin.py; the widths of training.common.hidden_sizes).
 
     .venv/bin/python benchmarks/service_latency.py            # ~2 minutes
     .venv/bin/python benchmarks/service_latency.py --seconds 2 --sizes 10x5
@@ -57,12 +57,13 @@ STATES = 64
 
 # -- models ----------------------------------------------------------------------------------
 def build_standins(root: Path, sizes, scenarios) -> None:
-    from service.standin import paper_hidden, write_model
+    from tests.standin import write_model
+    from training.common import hidden_sizes
 
     for n, m in sizes:
         for s in scenarios:
             write_model(root, f"s{s}-n{n}-m{m}-standin", s, n, m, seed=s,
-                        hidden=paper_hidden(n, m))
+                        hidden=hidden_sizes(n, m))
 
 
 def random_states(model, rng, count):

@@ -8,9 +8,8 @@ saves ``demo.rrd``, prints the summary and how to open the recording, and stops 
 
     python -m clients.demo [--models DIR] [--model ID] [--slots 2000] [--seed 0] [--out demo.rrd]
 
-When ``models/`` holds no model yet (before the training package has shipped one), the demo
-says so and serves an untrained stand-in actor (``service.standin``) from a temporary folder, so
-that every part still runs; pass ``--models DIR`` to serve another folder.
+It serves the shipped models in ``models/``; pass ``--models DIR`` to serve another folder.
+Exit statuses are those of ``clients/simulate.py`` (:mod:`clients.api`).
 """
 
 from __future__ import annotations
@@ -25,6 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from clients.api import EXIT_ERROR, EXIT_INTERRUPTED, EXIT_REJECTED, EXIT_UNREACHABLE
 from core.policies import BASELINES
 
 REPO = Path(__file__).resolve().parents[1]
@@ -145,14 +145,6 @@ def _pick_model(url: str) -> str | None:
     return str(sorted(ppo or usable, key=lambda m: m["id"])[0]["id"])
 
 
-def _standin(folder: Path) -> Path:
-    """Write an untrained stand-in model (N=10, M=5, scenario 2) under ``folder``."""
-    from service.standin import write_model
-
-    write_model(folder, "standin-s2-n10-m5", 2, 10, 5, seed=0)
-    return folder
-
-
 def _sigterm(signum, frame):  # make `kill` behave like Ctrl-C: finally blocks run
     raise KeyboardInterrupt
 
@@ -162,18 +154,12 @@ def main(argv=None) -> int:
     from clients import simulate
 
     previous = signal.signal(signal.SIGTERM, _sigterm)
-    tmp = None
     try:
         models = args.models
         if not model_folders(models):
-            if args.models != DEFAULT_MODELS:
-                print(f"error: no model folders (with a card.json) in {models}", file=sys.stderr)
-                return 1
-            tmp = tempfile.TemporaryDirectory(prefix="allocator-demo-")
-            models = _standin(Path(tmp.name))
-            print(f"note: {DEFAULT_MODELS} holds no shipped model yet; serving an UNTRAINED "
-                  f"stand-in actor from {models} so that the demo runs end to end.",
+            print(f"error: --models: no model folders (with a card.json) in {models}",
                   file=sys.stderr)
+            return EXIT_ERROR
         print(f"starting the allocation service on {models} ...", file=sys.stderr)
         with Service(models) as service:
             service.wait_healthy()
@@ -181,7 +167,7 @@ def main(argv=None) -> int:
             if model is None:
                 print(f"error: the service loaded no usable model from {models}",
                       file=sys.stderr)
-                return 4
+                return EXIT_REJECTED
             print(f"service up at {service.url}; simulating model {model} for {args.slots} "
                   f"slots against {args.compare} ...", file=sys.stderr)
             argv = ["--url", service.url, "--model", model, "--slots", str(args.slots),
@@ -193,14 +179,12 @@ def main(argv=None) -> int:
         return code
     except KeyboardInterrupt:
         print("interrupted; service stopped.", file=sys.stderr)
-        return 130
-    except RuntimeError as exc:
+        return EXIT_INTERRUPTED
+    except RuntimeError as exc:  # the service did not start or answer
         print(f"error: {exc}", file=sys.stderr)
-        return 3
+        return EXIT_UNREACHABLE
     finally:
         signal.signal(signal.SIGTERM, previous)
-        if tmp is not None:
-            tmp.cleanup()
 
 
 if __name__ == "__main__":

@@ -1,7 +1,16 @@
 """Fixtures shared by several test files."""
 
+import warnings
+from pathlib import Path
+
 import pytest
 from threadpoolctl import threadpool_limits
+
+from standin import build_models
+
+with warnings.catch_warnings():  # imported once here, quietly: starlette's TestClient prefers
+    warnings.filterwarnings("ignore", message=".*httpx2.*")  # httpx2, httpx still works
+    import fastapi.testclient  # noqa: F401
 
 
 @pytest.fixture(scope="module")
@@ -11,3 +20,9 @@ def one_blas_thread():
     threads on 2 busy cores)."""
     with threadpool_limits(1, user_api="blas"):
         yield
+
+
+@pytest.fixture(scope="session")
+def models_dir(tmp_path_factory) -> Path:
+    """The good and broken stand-in folders of :func:`standin.build_models`, built once."""
+    return build_models(tmp_path_factory.mktemp("models"))

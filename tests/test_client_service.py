@@ -12,11 +12,12 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import pytest
+from standin import write_model
+from traces import expected_entities, rows_per_entity
 
 from clients import demo
 from clients.simulate import run
 from core.spec import generate
-from tests.test_client_world import expected_entities, rows_per_entity
 
 REPO = Path(__file__).resolve().parents[1]
 KEY = "client-test-key"
@@ -27,9 +28,8 @@ pytestmark = pytest.mark.usefixtures("one_blas_thread")
 
 
 @pytest.fixture(scope="module")
-def models_dir(tmp_path_factory) -> Path:
-    from service.standin import write_model
-
+def client_models(tmp_path_factory) -> Path:
+    """Two stand-ins the client drives (the service tests' folder holds broken ones too)."""
     root = tmp_path_factory.mktemp("client-models")
     write_model(root, MODEL, 2, 4, 2, seed=0)
     write_model(root, "s3-n4-m2", 3, 4, 2, seed=1)
@@ -37,9 +37,9 @@ def models_dir(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def service(models_dir):
+def service(client_models):
     """The real service, ``uvicorn service.app:app`` on a free 127.0.0.1 port, with an API key."""
-    with demo.Service(models_dir, extra_env={"ALLOCATOR_API_KEY": KEY}) as svc:
+    with demo.Service(client_models, extra_env={"ALLOCATOR_API_KEY": KEY}) as svc:
         svc.wait_healthy()
         yield svc.url
 
@@ -58,7 +58,7 @@ def one_error_line(err: str) -> str:
     return lines[0]
 
 
-def test_live_run_compares_policies_and_logs_every_slot(service, models_dir, capsys, tmp_path):
+def test_live_run_compares_policies_and_logs_every_slot(service, client_models, capsys, tmp_path):
     path = tmp_path / "trace.rrd"
     code, out, err = cli(capsys, "--url", service, "--model", MODEL, "--slots", 200,
                          "--compare", "greedy,round_robin", "--save", path, "--json",
@@ -67,7 +67,7 @@ def test_live_run_compares_policies_and_logs_every_slot(service, models_dir, cap
     summary = json.loads(out)
     assert summary["slots"] == 200 and summary["scenario"] == 2 and summary["model"] == MODEL
     names = [p["name"] for p in summary["policies"]]
-    actor = json.loads((models_dir / MODEL / "card.json").read_text())["policy"]
+    actor = json.loads((client_models / MODEL / "card.json").read_text())["policy"]
     assert names == [actor, "greedy", "round_robin"]  # the actor is named by its card
     for p in summary["policies"]:
         assert p["avg_sum_mse"] >= summary["floor"] - 1e-9
@@ -232,9 +232,9 @@ def test_script_entry_point_exits_with_one_line():
     assert "1 attempt)" in proc.stderr
 
 
-def test_demo_end_to_end(models_dir, tmp_path, capsys):
+def test_demo_end_to_end(client_models, tmp_path, capsys):
     out = tmp_path / "demo.rrd"
-    code = demo.main(["--models", str(models_dir), "--model", MODEL, "--slots", "40",
+    code = demo.main(["--models", str(client_models), "--model", MODEL, "--slots", "40",
                       "--out", str(out)])
     stdout, stderr = capsys.readouterr()
     assert code == 0, stderr

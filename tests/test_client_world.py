@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import collections
-
 import numpy as np
 import pytest
 import rerun as rr
+from traces import expected_entities, rows_per_entity
 
 from clients import recording
 from clients.simulate import simulate, summarize
@@ -148,28 +147,6 @@ def test_plants_of_different_sizes_and_a_diverging_estimate():
     assert world.state_dims == [2, 1] and rec.estimate.shape == (1, 2, 2)
     assert np.isfinite(rec.sq_error[0, 0]) and not np.isfinite(rec.sq_error[0, 1])
     assert rec.aoi[0, 1] == 700
-
-
-def rows_per_entity(path) -> tuple[dict, set]:
-    from rerun.chunk import RrdReader
-
-    rows, static = collections.Counter(), set()
-    for chunk in RrdReader(str(path)).store().stream():
-        if chunk.is_static:
-            static.add(chunk.entity_path)
-        else:
-            rows[chunk.entity_path] += chunk.num_rows
-    return rows, static
-
-
-def expected_entities(labels, n_sensors) -> set:
-    per_policy = ["aoi", "mse", "sq_error", "failure_probability", "delivered", "lost", "events",
-                  "allocation"]
-    out = {f"/{e}/{p}" for e in per_policy for p in labels}
-    out |= {"/csi", "/excess", "/excess_log10", "/slot_excess", "/avg_sum_mse",
-            "/avg_sum_sq_error"}
-    out |= {f"/state/s{n}/{p}" for n in range(n_sensors) for p in ["true", *labels]}
-    return out
 
 
 def test_recording_holds_every_entity_one_row_per_slot(spec, tmp_path):

@@ -8,7 +8,7 @@ from core.access import (decode, irc_sic_decoding, irc_sic_failure, oma_failure,
                          sic_failure)
 from core.bler import block_error_rate
 from core.mapping import Allocation
-from tests.oracles import irc_sic_failure_loop, sic_failure_loop
+from oracles import irc_sic_failure_loop, sic_failure_loop
 
 LEVELS = 10.0 ** np.arange(-8, 0)
 P_MAX, NOISE = 10 ** ((23 - 30) / 10), 1e-9

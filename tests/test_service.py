@@ -9,21 +9,21 @@ import threading
 import numpy as np
 import onnxruntime as ort
 import pytest
-from service_fixtures import BAD, GOOD, TestClient, models_dir, state  # noqa: F401
+from fastapi.testclient import TestClient
+from standin import BAD, GOOD, state
 
 from core.access import decode
 from core.mapping import Allocation, to_allocation
-from core.plant import CostTable
+from core.plant import MAX_AOI, CostTable
 from core.policies import BASELINES, make_policy
 from core.spec import SystemSpec
 from core.stability import stability_report
 from service.app import create_app, get_registry
 from service.registry import Registry
-from core.plant import MAX_AOI
 from service.schemas import AllocateResponse, BatchAllocateResponse, ModelDetail, ModelList
 from service.settings import Settings
 
-POLICIES = ("actor", *BASELINES)
+POLICIES = ("actor", *BASELINES)  # spelled out: core.policies.POLICIES is under test
 
 
 @pytest.fixture(scope="module")
@@ -499,7 +499,7 @@ def test_a_model_failure_is_a_json_500_and_the_service_goes_on(tmp_path):
     from onnx import TensorProto, helper, numpy_helper
 
     from core.spec import generate
-    from service.standin import card
+    from standin import card
 
     graph = helper.make_graph(
         [helper.make_node("Sub", ["c", "aoi"], ["x"]), helper.make_node("Sqrt", ["x"], ["action"]),

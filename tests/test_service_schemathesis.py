@@ -18,7 +18,7 @@ from schemathesis.checks import not_a_server_error
 from schemathesis.specs.openapi.checks import (content_type_conformance,
                                                response_schema_conformance,
                                                status_code_conformance)
-from service_fixtures import build_models
+from standin import build_models
 
 from service.app import create_app
 from service.settings import Settings

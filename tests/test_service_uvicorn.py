@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from service_fixtures import models_dir, state  # noqa: F401
+from standin import state
 
 REPO = Path(__file__).resolve().parents[1]
 KEY = "load-test-key"
@@ -38,7 +38,7 @@ def _request(conn, method, path, body=None, key=KEY):
 
 
 @pytest.fixture(scope="module")
-def server(models_dir):  # noqa: F811
+def server(models_dir):
     port = _free_port()
     env = {**os.environ, "ALLOCATOR_MODELS_DIR": str(models_dir), "ALLOCATOR_API_KEY": KEY}
     proc = subprocess.Popen(

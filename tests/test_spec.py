@@ -340,15 +340,19 @@ def test_cli_in_process_paths(tmp_path, capsys, spec):
     assert "Stability (Proposition 1)" in capsys.readouterr().out
     assert cli.main(["--check", str(path), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["sufficient"] is True
-    assert cli.main(["--check", str(tmp_path / "missing.json")]) == 1
-    assert capsys.readouterr().err.startswith("error: cannot read")
+    missing = tmp_path / "missing.json"
+    with pytest.raises(SystemExit) as info:
+        cli.main(["--check", str(missing)])
+    assert info.value.code == f"error: {missing}: No such file or directory"
     (tmp_path / "broken.json").write_text('{"radio": ')
-    assert cli.main(["--check", str(tmp_path / "broken.json")]) == 1
-    err = capsys.readouterr().err
-    assert err.startswith("error: ") and "Invalid JSON" in err and len(err.splitlines()) == 1
-    assert cli.main(["--sensors", "10", "--channels", "1", "--rho-min", "50", "--rho-max", "60",
-                     "--max-tries", "3", "-o", str(tmp_path / "x.json")]) == 1
-    assert "error: no system" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:
+        cli.main(["--check", str(tmp_path / "broken.json")])
+    err = info.value.code
+    assert err.startswith(f"error: {tmp_path / 'broken.json'}: ") and "Invalid JSON" in err
+    assert len(err.splitlines()) == 1
+    with pytest.raises(SystemExit, match="^error: no system"):
+        cli.main(["--sensors", "10", "--channels", "1", "--rho-min", "50", "--rho-max", "60",
+                  "--max-tries", "3", "-o", str(tmp_path / "x.json")])
     assert not (tmp_path / "x.json").exists()
     with pytest.raises(SystemExit) as info:
         cli.main(["--sensors", "3"])

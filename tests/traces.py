@@ -1,0 +1,27 @@
+"""What a rerun recording of the client holds, for the tests that read one back."""
+
+from __future__ import annotations
+
+import collections
+
+
+def rows_per_entity(path) -> tuple[dict, set]:
+    from rerun.chunk import RrdReader
+
+    rows, static = collections.Counter(), set()
+    for chunk in RrdReader(str(path)).store().stream():
+        if chunk.is_static:
+            static.add(chunk.entity_path)
+        else:
+            rows[chunk.entity_path] += chunk.num_rows
+    return rows, static
+
+
+def expected_entities(labels, n_sensors) -> set:
+    per_policy = ["aoi", "mse", "sq_error", "failure_probability", "delivered", "lost", "events",
+                  "allocation"]
+    out = {f"/{e}/{p}" for e in per_policy for p in labels}
+    out |= {"/csi", "/excess", "/excess_log10", "/slot_excess", "/avg_sum_mse",
+            "/avg_sum_sq_error"}
+    out |= {f"/state/s{n}/{p}" for n in range(n_sensors) for p in ["true", *labels]}
+    return out
