@@ -17,9 +17,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from pydantic import ValidationError
-
-from core.spec import GAIN_LEVEL_PRESETS, Radio, SystemSpec, error_summary, generate
+from core.cli import user_errors
+from core.spec import GAIN_LEVEL_PRESETS, Radio, SystemSpec, generate
 from core.stability import DEFAULT_TOLERANCE, format_report, stability_report
 
 
@@ -52,43 +51,23 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _fail(msg: str) -> int:
-    print(f"error: {msg}", file=sys.stderr)
-    return 1
-
-
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; returns the exit status."""
+    """Run the CLI; returns 0, or exits with one ``error:`` line (:func:`core.cli.user_errors`)."""
     parser = _parser()
     args = parser.parse_args(argv)
-    if args.check is not None:
-        try:
+    if args.check is None and (args.channels is None or args.output is None):
+        parser.error("--sensors needs --channels and -o/--output")
+    with user_errors(args.check):
+        if args.check is not None:
             spec = SystemSpec.load(args.check)
-        except OSError as exc:
-            return _fail(f"cannot read {args.check}: {exc.strerror or exc}")
-        except ValidationError as exc:
-            return _fail(f"{args.check}: {error_summary(exc)}")
-    else:
-        if args.channels is None or args.output is None:
-            parser.error("--sensors needs --channels and -o/--output")
-        try:
-            radio = Radio(p_max_dbm=args.p_max_dbm)
+        else:
             spec = generate(args.sensors, args.channels, args.seed,
-                            gain_levels=args.channels_preset, radio=radio,
+                            gain_levels=args.channels_preset,
+                            radio=Radio(p_max_dbm=args.p_max_dbm),
                             rho_range=(args.rho_min, args.rho_max), state_dim=args.state_dim,
                             max_tries=args.max_tries)
-        except ValidationError as exc:
-            return _fail(error_summary(exc))
-        except ValueError as exc:
-            return _fail(str(exc))
-        try:
             spec.save(args.output)
-        except OSError as exc:
-            return _fail(f"cannot write {args.output}: {exc.strerror or exc}")
-    try:
         report = stability_report(spec, tol=args.tol)
-    except ValueError as exc:
-        return _fail(str(exc))
     if args.json:
         print(report.model_dump_json(indent=2))
     else:

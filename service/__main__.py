@@ -11,6 +11,9 @@ import argparse
 
 import uvicorn
 
+from core.cli import user_errors
+from service.settings import Settings
+
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m service", description=__doc__.split("\n")[0])
@@ -19,6 +22,8 @@ def main(argv=None) -> None:
     parser.add_argument("--workers", type=int, default=1, help="worker processes")
     parser.add_argument("--log-level", default="info")
     args = parser.parse_args(argv)
+    with user_errors("settings (ALLOCATOR_* variables)"):
+        Settings()  # checked here: a bad variable would otherwise fail in each worker
     uvicorn.run("service.app:app", host=args.host, port=args.port, workers=args.workers,
                 log_level=args.log_level, access_log=False)
 

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from core.cli import user_errors
 from core.evaluate import evaluate_policy
 from core.policies import BASELINES, lower_bounds, make_policy, virtual_action_policy
 from core.spec import SystemSpec
@@ -168,6 +169,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> dict:
     args = build_parser().parse_args(argv)
+    with user_errors(args.system):
+        return _main(args)
+
+
+def _main(args) -> dict:
     set_torch_threads(1)
     learned, spec, scenario, mapping = {}, None, args.scenario, "proposed"
 

@@ -33,15 +33,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from pydantic import ValidationError
 from torch import nn
 
 from core import __version__
+from core.cli import user_errors
 from core.bake import KIND, bake, baked_card, baked_id, write_model
 from core.features import TAU_CAP
 from core.files import atomic_write_bytes
 from core.policies import virtual_action_policy
-from core.spec import SystemSpec, error_summary
+from core.spec import SystemSpec
 from training.common import (FORMAT_VERSION, atomic_write_json, generalist_id, is_hard,
                              model_id, recipe_of,
                              set_torch_threads)
@@ -378,8 +378,13 @@ def main(argv=None) -> Path:
     """Export ``--checkpoint``, or train first with ``python -m training.train``'s options
     (any option not listed here goes to it, e.g. ``--scenario 3 --time-budget 10``)."""
     args, train_argv = build_parser().parse_known_args(argv)
-    if args.generalist:
-        return _bake_main(args, train_argv)
+    with user_errors(args.system):
+        if args.generalist:
+            return _bake_main(args, train_argv)
+        return _export_main(args, train_argv)
+
+
+def _export_main(args, train_argv) -> Path:
     checkpoint = args.checkpoint
     if checkpoint is None:
         from training import train as tr
@@ -407,15 +412,10 @@ def _bake_main(args, rest) -> Path:
     extra = argparse.ArgumentParser(prog="python -m training.export --generalist")
     extra.add_argument("--scenario", type=int, choices=(1, 2, 3))
     scenario = extra.parse_args(rest).scenario
-    try:
-        folder = bake_model(args.generalist, args.system, args.models, scenario=scenario,
-                            model_name=args.model_name, evaluate=not args.no_eval,
-                            slots=args.slots, seed=args.eval_seed,
-                            baseline_cache=args.baseline_cache or None)
-    except ValidationError as exc:
-        raise SystemExit(f"error: {args.system}: {error_summary(exc)}") from None
-    except (OSError, ValueError) as exc:
-        raise SystemExit(f"error: {exc}") from None
+    folder = bake_model(args.generalist, args.system, args.models, scenario=scenario,
+                        model_name=args.model_name, evaluate=not args.no_eval,
+                        slots=args.slots, seed=args.eval_seed,
+                        baseline_cache=args.baseline_cache or None)
     card = json.loads((folder / "card.json").read_text())
     print(f"baked {folder} from {args.generalist} in {card['baked_from']['bake_s']:.2f} s")
     if "evaluation" in card:

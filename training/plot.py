@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.cli import user_errors
 from training.common import read_jsonl
 
 
@@ -111,9 +112,10 @@ def main(argv=None) -> Path:
     p.add_argument("--baseline", action="append", default=[], metavar="NAME=VALUE",
                    help="horizontal reference line (repeatable)")
     args = p.parse_args(argv)
-    baselines = {k: float(v) for k, _, v in (b.rpartition("=") for b in args.baseline)}
-    out = plot(args.runs, args.out, smooth=args.smooth, log=args.log, title=args.title,
-               baselines=baselines)
+    with user_errors():
+        baselines = {k: float(v) for k, _, v in (b.rpartition("=") for b in args.baseline)}
+        out = plot(args.runs, args.out, smooth=args.smooth, log=args.log, title=args.title,
+                   baselines=baselines)
     print(f"wrote {out}")
     return out
 

@@ -12,6 +12,8 @@ import json
 import sys
 from pathlib import Path
 
+from core.cli import user_errors
+
 
 def rows(models_dir="models") -> list[dict]:
     out = []
@@ -62,7 +64,10 @@ def main(argv=None) -> str:
     p = argparse.ArgumentParser(prog="python -m training.report", description=__doc__)
     p.add_argument("--models", default="models")
     args = p.parse_args(argv)
-    text = markdown(args.models)
+    with user_errors():
+        if not Path(args.models).is_dir():
+            raise ValueError(f"--models: {args.models} is not a folder")
+        text = markdown(args.models)
     print(text)
     return text
 

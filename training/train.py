@@ -36,12 +36,11 @@ import json
 import sys
 from pathlib import Path
 
-from pydantic import ValidationError
-
 from functools import partial
 
+from core.cli import user_errors
 from core.mapping import MAPPINGS
-from core.spec import GAIN_LEVEL_PRESETS, SystemSpec, error_summary
+from core.spec import GAIN_LEVEL_PRESETS, SystemSpec
 from training.common import generalist_id, is_hard, load_or_generate, model_id, recipe_of
 
 RECIPES = ("ours", "paper")
@@ -156,12 +155,8 @@ def main(argv=None) -> dict:
 
 def run(args) -> dict:
     """Train from parsed arguments; bad systems and settings exit with one ``error:`` line."""
-    try:
+    with user_errors(args.system):
         return _run(args)
-    except ValidationError as exc:
-        raise SystemExit(f"error: {args.system}: {error_summary(exc)}") from None
-    except (OSError, ValueError) as exc:
-        raise SystemExit(f"error: {exc}") from None
 
 
 def _run(args) -> dict:
