@@ -16,6 +16,8 @@ policies see the same channel realisation and the same decoding luck.
 
 from __future__ import annotations
 
+import os
+
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
@@ -25,6 +27,7 @@ from core.access import decode, sample_delivery
 from core.channel import MarkovChannels
 from core.mapping import Allocation, to_allocation, virtual_dim
 from core.plant import CostTable
+from core.spec import SystemSpec, generate
 from core.streams import BlockDraws, stream_seeds
 
 ENV_ID = "RemoteEstimation-v0"
@@ -36,6 +39,19 @@ def split_observation(obs, n_sensors: int, n_channels: int):
     aoi = np.rint(obs[..., :n_sensors]).astype(np.int64)
     csi = obs[..., n_sensors:].astype(np.float64).reshape(*obs.shape[:-1], n_sensors, n_channels)
     return aoi, csi
+
+
+def env_system(spec=None, sensors: int | None = None, channels: int | None = None,
+               system_seed: int = 0, channels_preset: str = "paper") -> SystemSpec:
+    """The system an env simulates: ``spec`` (a :class:`core.spec.SystemSpec`, or the path of a
+    spec JSON), else ``generate(sensors, channels, system_seed, gain_levels=channels_preset)``
+    with the default (10, 5) system."""
+    if spec is None:
+        return generate(10 if sensors is None else sensors, 5 if channels is None else channels,
+                        system_seed, gain_levels=channels_preset)
+    if sensors is not None or channels is not None:
+        raise ValueError("sensors: give either spec or sensors/channels, not both")
+    return SystemSpec.load(spec) if isinstance(spec, (str, os.PathLike)) else spec
 
 
 class Simulator:
@@ -126,13 +142,19 @@ class RemoteEstimationVectorEnv(VectorEnv):
     On truncation the returned observation is already the reset one; the last observation of
     the finished episode is in ``info["final_obs"]`` (rows flagged by ``info["_final_obs"]``).
     ``info["cost"]`` is the (positive) sum cost and ``info["delivered"]`` who got through.
-    ``episode_length=None`` never truncates (long evaluations).
+    ``episode_length=None`` never truncates (long evaluations). ``seed`` seeds the first reset
+    (row i from ``seed + i``); the system comes from :func:`env_system`'s arguments (by default
+    the (10, 5) system of ``generate(10, 5, seed=0)``, Scenario 3).
     """
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
 
-    def __init__(self, spec, scenario: int, num_envs: int = 8, mapping: str = "proposed",
-                 episode_length: int | None = 128, seed: int | None = None):
+    def __init__(self, spec=None, scenario: int = 3, num_envs: int = 8,
+                 mapping: str = "proposed", episode_length: int | None = 128,
+                 seed: int | None = None, *, sensors: int | None = None,
+                 channels: int | None = None, system_seed: int = 0,
+                 channels_preset: str = "paper"):
+        spec = env_system(spec, sensors, channels, system_seed, channels_preset)
         self.sim = Simulator(spec, scenario, num_envs, mapping)
         self.num_envs = num_envs
         self.episode_length = episode_length
@@ -176,12 +198,21 @@ class RemoteEstimationVectorEnv(VectorEnv):
 
 
 class RemoteEstimationEnv(gym.Env):
-    """The single-system Gymnasium env (for libraries such as Stable-Baselines3)."""
+    """The single-system Gymnasium env (for libraries such as Stable-Baselines3).
+
+    ``gym.make("RemoteEstimation-v0")`` is Scenario 3 on the (10, 5) system of
+    ``generate(10, 5, seed=0)``; the system comes from :func:`env_system`'s arguments
+    (``spec=`` a SystemSpec or a spec JSON path, or ``sensors=``, ``channels=``,
+    ``system_seed=``, ``channels_preset=``). Seed the randomness with ``reset(seed=...)``.
+    """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, spec, scenario: int, mapping: str = "proposed",
-                 episode_length: int | None = 128):
+    def __init__(self, spec=None, scenario: int = 3, mapping: str = "proposed",
+                 episode_length: int | None = 128, *, sensors: int | None = None,
+                 channels: int | None = None, system_seed: int = 0,
+                 channels_preset: str = "paper"):
+        spec = env_system(spec, sensors, channels, system_seed, channels_preset)
         self.sim = Simulator(spec, scenario, 1, mapping)
         self.episode_length = episode_length
         self.observation_space, self.action_space = _spaces(self.sim)

@@ -134,3 +134,35 @@ def test_env_and_client_world_read_the_same_streams(spec):
         np.testing.assert_array_equal(sim._channel_draws.next()[1],
                                       world._channel.next()[0].ravel())
         np.testing.assert_array_equal(sim._decode_draws.next()[1], world._decoding.next()[0])
+
+
+def test_registered_env_works_bare_and_with_the_system_as_keywords(spec, tmp_path):
+    env = gym.make(ENV_ID)
+    assert env.unwrapped.sim.scenario == 3 and env.observation_space.shape == (60,)
+    assert env.unwrapped.sim.spec == generate(10, 5, seed=0)
+    check_env(env.unwrapped, skip_render_check=True)
+    env = gym.make(ENV_ID, scenario=1, sensors=6, channels=3, system_seed=0,
+                   channels_preset="transition")
+    assert env.unwrapped.sim.spec == generate(6, 3, seed=0, gain_levels="transition")
+    spec.save(tmp_path / "s.json")
+    for path in (tmp_path / "s.json", str(tmp_path / "s.json")):
+        assert gym.make(ENV_ID, spec=path).unwrapped.sim.spec.to_json() == spec.to_json()
+    venv = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="vector_entry_point")
+    assert venv.reset(seed=0)[0].shape == (2, 60)
+    with pytest.raises(ValueError, match="^sensors: give either spec"):
+        gym.make(ENV_ID, spec=spec, sensors=6)
+
+
+def test_the_readme_stable_baselines3_example_runs():
+    """The first python block of the README's Gymnasium section, as a user would run it."""
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    section = readme[readme.index("### As a Gymnasium environment"):]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    assert "PPO(" in code and "learn(" in code
+    namespace: dict = {}
+    exec(compile(code, "README.md", "exec"), namespace)
+    assert namespace["model"].num_timesteps >= 256
+    assert namespace["reward"] == pytest.approx(-namespace["info"]["cost"])
