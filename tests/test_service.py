@@ -387,8 +387,9 @@ def test_body_too_large_is_413(one_model_dir):
 
 
 def test_the_service_keeps_serving_after_bad_requests(client):
-    for mutate in [m for _, m in BAD_BODIES]:
-        client.post("/v1/models/s2-n4-m2/allocate", json=mutate(_good()))
+    for field, mutate in BAD_BODIES:
+        r = client.post("/v1/models/s2-n4-m2/allocate", json=mutate(_good()))
+        assert r.status_code == 422 and r.json()["field"] == field, r.text
     assert client.post("/v1/models/s2-n4-m2/allocate", json=_good()).status_code == 200
 
 

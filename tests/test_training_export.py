@@ -65,17 +65,29 @@ def test_onnxruntime_matches_torch(exported, batch):
 
 
 def test_normalisation_is_inside_the_graph(exported):
-    # The graph takes raw gains: feeding raw vs pre-normalised inputs must differ, and the
-    # graph on raw gains must equal the torch actor, whose first layer is the normaliser.
+    """The graph takes raw gains and normalises them itself: on raw inputs it equals the torch
+    network applied to the normalised features, and fed pre-normalised inputs it differs."""
     spec, cfg, actor, data = exported
     model = onnx.load_from_string(data)
-    ops = {node.op_type for node in model.graph.node}
-    assert "Log" in ops or any("log" in op.lower() for op in ops)
+    # weights embedded: no initializer points at external data
+    assert all(t.data_location != onnx.TensorProto.EXTERNAL for t in model.graph.initializer)
+    sess = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
+    aoi, csi = random_states(spec, 64, np.random.default_rng(3))
+    raw = sess.run(["action"], {"aoi": aoi, "csi": csi})[0]
+    n, m = cfg.n_sensors, cfg.n_channels
     if cfg.actor == "mlp":
-        assert type(actor.norm).__name__ == "ObsNorm" and cfg.obs_norm == "log"
-    else:  # the system's features: error rate (Erf) and the cost table (a gather) in-graph
-        assert type(actor.features).__name__ == "SystemFeatures"
-        assert "Erf" in ops and "GatherElements" in ops
+        assert cfg.obs_norm == "log"
+        with torch.no_grad():
+            feats = actor.norm(torch.from_numpy(aoi), torch.from_numpy(csi))
+            net = torch.tanh(actor.mean_head(actor.body(feats))).numpy()
+        np.testing.assert_allclose(raw, net, atol=1e-5, rtol=0)
+        pre_aoi = feats[:, :n].numpy()
+        pre_csi = np.abs(feats[:, n:].numpy()).reshape(-1, n, m) + 1e-3  # valid positive gains
+    else:  # the pairs actor reads log10 of the gains in the graph
+        pre_aoi, pre_csi = aoi, -np.log10(csi) / 10
+    pre = sess.run(["action"], {"aoi": pre_aoi.astype(np.float32),
+                                "csi": pre_csi.astype(np.float32)})[0]
+    assert np.all(np.isfinite(pre)) and np.abs(pre - raw).max() > 1e-3
 
 
 def test_check_onnx_accepts_and_reports_difference(exported):
