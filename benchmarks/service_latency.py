@@ -18,6 +18,12 @@ model (gains drawn from the spec's levels, AoI 1..10). HTTP is measured with wrk
 package ``wrk``) when it is installed, else with a lean keep-alive socket client (not httpx,
 which alone adds ~1 ms a request).
 
+Two measurements behind the service's and the client's settings (loaded 2-core machine): a
+multi-threaded OpenBLAS makes tiny solves slow (a 4x4 triangular solve 29 ms instead of
+0.14 ms; a 2x2 solve inside scipy's DARE 49 ms), hence one BLAS thread in ``service`` and
+``clients``; httpx costs 1-3 ms a request (GET /healthz 3.4 ms vs 0.5 ms with ``http.client``),
+hence the client's stdlib connection.
+
 Models: the shipped ones in models/ (or ``--models DIR``), and for each size of ``--sizes``
 (default (10, 5) and (50, 25)) that no shipped model has, untrained stand-ins of the paper's
 actor size (hidden ceil(70K), ceil(50K), ceil(30K)) for scenarios 1-3, built with onnx.helper

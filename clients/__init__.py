@@ -16,8 +16,7 @@ Nothing here imports torch or the training package.
 import os as _os
 
 # The matrices of one slot are tiny (2x2 plants, N x M gains): a multi-threaded BLAS only
-# contends. Measured here on the loaded 2-core machine: a 2x2 triangular solve inside scipy's
-# DARE took 49 ms with OpenBLAS's default threads. Effective when clients is imported before
+# contends (benchmarks/service_latency.py has the measurement). Effective when clients is imported before
 # numpy (the CLI, python -m clients.demo); clients.simulate.run also limits the pools at run
 # time when threadpoolctl is installed.
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):

@@ -68,9 +68,9 @@ def _one_line(exc: BaseException) -> str:
 class _Connection:
     """One keep-alive HTTP/1.1 connection (``http.client``), reopened when it breaks.
 
-    httpx costs 1-3 ms a request here (3.4 ms vs 0.5 ms for GET /healthz on this loaded
-    2-core machine); the standard library's connection costs a fraction of that, and the
-    latency this client reports is then mostly the service's.
+    The standard library's connection, not httpx: its per-request overhead is a fraction of
+    httpx's (benchmarks/service_latency.py), so the latency this client reports is mostly the
+    service's.
     """
 
     def __init__(self, url: str, timeout: float, headers: dict[str, str]):

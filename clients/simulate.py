@@ -374,62 +374,27 @@ def _run(args: argparse.Namespace, console=None) -> int:
             model_id = _choose_model(client, args.model)
             card = client.card(model_id)
             scenario, spec = check_card(card, model_id)
-            actor_label = str(card.get("policy") or ACTOR)
-            if actor_label in BASELINES:  # a card naming its policy like a baseline
-                actor_label += "_actor"
-            n, m, p_max = spec.n_sensors, spec.n_channels, spec.radio.p_max_w
-            policies = []
-            for name in names:
-                baseline = None if name == ACTOR else name
-                policies.append(RemotePolicy(actor_label if name == ACTOR else name, client,
-                                             model_id, scenario, n, m, p_max, baseline=baseline))
-            labels = [p.name for p in policies]
+            policies = _remote_policies(names, card, client, model_id, scenario, spec)
             world = World.from_spec(spec, scenario, n_policies=len(policies), seed=args.seed)
-            target = None
-            if not args.no_rerun:
-                from clients import recording
-
-                if args.connect:
-                    sink, target = "connect", args.connect
-                elif args.spawn:
-                    sink = "spawn"
-                else:
-                    sink = "save"
-                    target = args.save or _default_path(model_id, args.seed)
-                floor = world.costs.floor()
-                bound = max(lower_bounds(spec, scenario, world.costs).values())
-                recorder = recording.Recorder(
-                    recording.open_recording(sink, target), labels, n, m, world.state_dims,
-                    spec.gain_levels_array, p_max, floor, bound,
-                    about=_about(model_id, scenario, labels, args.seed, world.anchor_bound,
-                                 floor, bound),
-                    flush_every=args.flush_every)
-                target = target or "spawned viewer"
-            res = Results.empty(policies, n, args.slots)
+            recorder, target = (None, None) if args.no_rerun else _recorder(
+                args, model_id, scenario, spec, world, [p.name for p in policies])
+            res = Results.empty(policies, spec.n_sensors, args.slots)
             try:
                 simulate(world, policies, args.slots, recorder,
                          progress=not (args.no_progress or args.json) and sys.stderr.isatty(),
                          results=res)
             except ClientError as exc:
                 saved = f"; the slots played are in {target}" if recorder and args.save else ""
-                exc.args = (f"{exc.args[0]} (after {res.slots} slot"
-                            f"{'s' * (res.slots != 1)}{saved})",)
-                raise
+                raise ClientError(f"{exc} (after {res.slots} slot{'s' * (res.slots != 1)}"
+                                  f"{saved})", exc.code, status=exc.status,
+                                  detail=exc.detail) from None
         if recorder is not None:
             recorder.close()
             recorder = None
-        summary = summarize(res, model=model_id, scenario=scenario, n_sensors=n, n_channels=m,
-                            seed=args.seed, url=args.url, floor=float(world.costs.floor()),
-                            recording=target)
-        if args.json:
-            print(json.dumps(summary, allow_nan=False), file=sys.stdout, flush=True)
-        else:
-            print_summary(summary, out)
-            if args.connect:
-                out.print(f"streamed to the rerun viewer at {target}", highlight=False)
-            elif target and not args.spawn:
-                out.print(f"rerun recording: {target}\nopen it with:    rerun {target}",
-                          highlight=False)
+        summary = summarize(res, model=model_id, scenario=scenario, n_sensors=spec.n_sensors,
+                            n_channels=spec.n_channels, seed=args.seed, url=args.url,
+                            floor=float(world.costs.floor()), recording=target)
+        _report(args, summary, target, out)
         if res.interrupted:
             print(f"interrupted after {res.slots} slots", file=sys.stderr, flush=True)
             return EXIT_INTERRUPTED
@@ -452,6 +417,51 @@ def _run(args: argparse.Namespace, console=None) -> int:
                 recorder.close()
             except Exception:  # never hide the real error behind a logging one
                 pass
+
+
+def _remote_policies(names, card: dict, client: ServiceClient, model_id: str, scenario: int,
+                     spec) -> list[RemotePolicy]:
+    """One RemotePolicy per name; the model's actor is labelled with its card's policy."""
+    actor_label = str(card.get("policy") or ACTOR)
+    if actor_label in BASELINES:  # a card naming its policy like a baseline
+        actor_label += "_actor"
+    shape = (scenario, spec.n_sensors, spec.n_channels, spec.radio.p_max_w)
+    return [RemotePolicy(actor_label, client, model_id, *shape) if name == ACTOR
+            else RemotePolicy(name, client, model_id, *shape, baseline=name) for name in names]
+
+
+def _recorder(args, model_id: str, scenario: int, spec, world: World, labels: list[str]):
+    """The rerun recorder of the run's sink and the target to name: a file, a URL or the
+    spawned viewer."""
+    from clients import recording
+
+    if args.connect:
+        sink, target = "connect", args.connect
+    elif args.spawn:
+        sink, target = "spawn", None
+    else:
+        sink, target = "save", args.save or _default_path(model_id, args.seed)
+    floor = world.costs.floor()
+    bound = max(lower_bounds(spec, scenario, world.costs).values())
+    recorder = recording.Recorder(
+        recording.open_recording(sink, target), labels, spec.n_sensors, spec.n_channels,
+        world.state_dims, spec.gain_levels_array, spec.radio.p_max_w, floor, bound,
+        about=_about(model_id, scenario, labels, args.seed, world.anchor_bound, floor, bound),
+        flush_every=args.flush_every)
+    return recorder, target or "spawned viewer"
+
+
+def _report(args, summary: dict, target: str | None, out) -> None:
+    """The summary as JSON on stdout, or the table and where the recording went."""
+    if args.json:
+        print(json.dumps(summary, allow_nan=False), file=sys.stdout, flush=True)
+        return
+    print_summary(summary, out)
+    if args.connect:
+        out.print(f"streamed to the rerun viewer at {target}", highlight=False)
+    elif target and not args.spawn:
+        out.print(f"rerun recording: {target}\nopen it with:    rerun {target}",
+                  highlight=False)
 
 
 def _single_threaded_blas():

@@ -184,8 +184,8 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
       order within the block is by decreasing SINR.
     - After an uncertain step (moderate SINR) the decoded signal leaves ``R`` by a rank-one
       update of ``Y = H R^-1``. An update loses up to ``log10(1 + SINR)`` digits, so ``Y`` is
-      rebuilt exactly after a block or once the accumulated loss exceeds 3 digits (rank-one
-      removal of strong signals alone gave errors of 6e-9 against a fresh inverse).
+      rebuilt exactly after a block or once the accumulated loss exceeds 3 digits (why: the
+      README's "Where this departs from DESIGN.md").
     """
     gains, _, power = _check_shapes(gains, power=power)
     if power.shape != gains.shape:

@@ -9,7 +9,6 @@ torch nor ``training``: the actors run on onnxruntime, and the physics (``core.m
 import os as _os
 
 # The numpy work of a request is on tiny matrices, where a multi-threaded BLAS only contends
-# (a 4x4 triangular solve took 29 ms instead of 0.14 ms on a loaded 2-core machine). This
-# default takes effect when the service is the first to import numpy (uvicorn, python -m
+# (benchmarks/service_latency.py has the measurement). This default takes effect when the service is the first to import numpy (uvicorn, python -m
 # service); the lifespan also limits the BLAS pools at run time (threadpoolctl).
 _os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")

@@ -99,20 +99,17 @@ class PPOConfig(ConfigDict):
     sum_n J_n(1) (same optimum, O(1) values); "log" uses -log(cost / floor) (changes the
     objective; kept as an option for the measurements in the README)."""
     entropy_per_dim: bool = True
-    """Deviation (paper: not stated): the entropy bonus is the mean over the D virtual dims,
-    not their sum. Measured at (10,5), Scenario 1: with the sum and w = 0.01 the policy std
-    rose from 0.5 to 0.9 in 100 updates with no MSE gain; the mean keeps w's effect
-    independent of D (D = 10 ... 60 here)."""
+    """Deviation (paper: not stated, the sum): the entropy bonus is the mean over the D virtual
+    dims, which keeps ent_coef's effect independent of D (measured: training/README.md)."""
     norm_adv: bool = True
     """Deviation (paper: not stated): standardise advantages per minibatch (CleanRL)."""
     value_target: str = "gae"
     """Critic target: "gae" (lambda-return, CleanRL; deviation) or "td0" (the paper's
     R(t) = r(t) + beta V(s(t+1)))."""
     init_std: float = 0.15
-    """Initial policy std (softplus bias at init; the paper does not say). Measured at (10,5)
-    after 100 updates: with 0.5 the *deterministic* (mean) policy diverged (avg sum MSE 2e21
-    in Scenario 1, 4e77 in Scenario 2: the mean ignored some sensors and only the noise ever
-    scheduled them); with 0.15 it was 141 and 75."""
+    """Initial policy std (softplus bias at init; the paper does not say). Small, so that the
+    deterministic (mean) policy schedules every sensor from the start (measured:
+    training/README.md)."""
     eval_every: int = 25
     """Deviation (model selection, SB3 EvalCallback habit): every this many updates the
     deterministic policy is evaluated for eval_slots slots on fixed seeds (CRN); the best
