@@ -34,9 +34,8 @@ import argparse
 import dataclasses
 import json
 import sys
-from pathlib import Path
-
 from functools import partial
+from pathlib import Path
 
 from core.cli import user_errors
 from core.mapping import MAPPINGS
