@@ -153,16 +153,34 @@ def sic_decoding(gains, channel, power, noise, blocklength=200, rate=2.0) -> Dec
     )
 
 
-_REFRESH_ABOVE = 1e3  # error growth of the rank-one updates above which Y is rebuilt
 _SURE = 1e-20  # a step this reliable cannot change any product of (1 - eps) in float64
+#: SINRs this close (relative) are a tie, resolved to the lower index: the SVD does not give
+#: bit-identical rows for identical signatures, and float64 SINRs carry ~1e-12 of error anyway.
+_TIE = 1e-9
 
 
-def _signal_times_inverse(h: np.ndarray, remaining: np.ndarray) -> np.ndarray:
-    """``Y = H R^-1`` (B, N, M) with ``R = I + sum_{remaining i} h_i h_i^T`` (noise units)."""
+def _irc_sinr(h: np.ndarray, remaining: np.ndarray) -> np.ndarray:
+    """IRC SINR (B, N) of every remaining signal against the other remaining ones and noise.
+
+    ``h`` (B, N, M) in noise units, ``R = I + H_rem^T H_rem``, ``s_n = h_n^T R^-1 h_n`` and
+    SINR ``s_n / (1 - s_n)`` (matrix inversion lemma). R's condition number is ~ gain * p /
+    noise, 1e20 and more at the accepted gains, where inverting it fails or returns garbage.
+    With the full SVD ``H_rem = U S V^T`` instead, ``s_n = sum_k U_nk^2 S_k^2 / (1 + S_k^2)``
+    and, the rows of ``U`` being orthonormal, ``1 - s_n = sum_k U_nk^2 / (1 + S_k^2)`` (S
+    padded with zeros): sums of positive terms, right for any gain.
+    """
     hr = np.where(remaining[..., None], h, 0.0)
-    r = hr.transpose(0, 2, 1) @ hr  # batched BLAS, far faster than einsum here
-    r[:, np.arange(h.shape[-1]), np.arange(h.shape[-1])] += 1.0
-    return h @ np.linalg.inv(r)  # R is symmetric, so H R^-1 = (R^-1 H^T)^T
+    u, sv, _ = np.linalg.svd(hr, full_matrices=True)
+    # Singular values under the SVD's own error (numpy.linalg.matrix_rank's tolerance) are
+    # zero: as computed, ~1e3 where the rank is 1 at S = 1e19, they would pass for signal.
+    rtol = max(h.shape[1:]) * np.finfo(np.float64).eps
+    sv = np.where(sv > rtol * sv[:, :1], sv, 0.0)
+    s2 = np.zeros(u.shape[:2])
+    s2[:, :sv.shape[-1]] = sv * sv
+    w = u * u
+    s = (w * (s2 / (1.0 + s2))[:, None, :]).sum(-1)
+    one_minus_s = (w / (1.0 + s2)[:, None, :]).sum(-1)
+    return np.where(remaining, s / np.maximum(one_minus_s, 1e-300), -np.inf)
 
 
 def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding:
@@ -171,76 +189,57 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
     ``gains`` (..., N, M) power gains, used as amplitudes ``sqrt(g)``; ``power`` (..., N, M)
     watts per sensor and channel; ``noise`` watts. Signature ``h_n = sqrt(p_n * g_n)``.
     Each round decodes the remaining signal with the largest IRC SINR
-    ``h_n^T (noise I + sum_{i != n remaining} h_i h_i^T)^-1 h_n`` (ties: lower index) and
-    the decoder stops at the first failure.
+    ``h_n^T (noise I + sum_{i != n remaining} h_i h_i^T)^-1 h_n`` (ties, within a relative
+    ``_TIE``: lower index) and the decoder stops at the first failure.
 
-    By the matrix inversion lemma that SINR is ``s_n / (1 - s_n)`` with
-    ``s_n = h_n^T R^-1 h_n`` and ``R`` the covariance of *all* remaining signals plus noise,
-    so one inverse serves every sensor of a round. Two exact shortcuts keep rounds few:
-
-    - Signals whose step error is below ``_SURE`` (1e-20) are all decoded in one round:
-      removing a signal only raises the others' SINR, so they would be decoded, each surely,
-      before any uncertain step whatever their order, and ``1 - eps`` rounds to 1. Their
-      order within the block is by decreasing SINR.
-    - After an uncertain step (moderate SINR) the decoded signal leaves ``R`` by a rank-one
-      update of ``Y = H R^-1``. An update loses up to ``log10(1 + SINR)`` digits, so ``Y`` is
-      rebuilt exactly after a block or once the accumulated loss exceeds 3 digits (why: the
-      README's "Where this departs from DESIGN.md").
+    One SVD per round gives every remaining sensor's SINR (:func:`_irc_sinr`), right for any
+    accepted gain. Signals whose step error is below ``_SURE`` (1e-20) are all decoded in one round:
+    removing a signal only raises the others' SINR, so they would be decoded, each surely,
+    before any uncertain step whatever their order, and ``1 - eps`` rounds to 1. Their order
+    within the block is by decreasing SINR (README, "Where this departs from DESIGN.md").
     """
     gains, _, power = _check_shapes(gains, power=power)
     if power.shape != gains.shape:
         raise ValueError(f"power: expected shape {gains.shape}, got {power.shape}")
     batch = gains.shape[:-2]
     n_sensors, n_channels = gains.shape[-2:]
-    # Work in units of the noise so that R = I + H^T H is well conditioned.
+    # Noise units: R = I + H^T H.
     h = np.sqrt(power * gains / noise).reshape(-1, n_sensors, n_channels)
     b = h.shape[0]
     scheduled = (h > 0).any(-1)  # (B, N)
     remaining = scheduled.copy()
-    y = np.zeros_like(h)
     step_eps = np.ones((b, n_sensors))
     order = np.full((b, n_sensors), UNSCHEDULED, dtype=np.int64)
     decoded = np.zeros(b, dtype=np.int64)  # steps taken so far in each row
     alive = np.ones(b, dtype=bool)  # the chain can still succeed
-    growth = np.full(b, np.inf)  # error growth of Y since it was last rebuilt
-    rows = np.arange(b)
     while True:
-        active = alive & remaining.any(-1)
-        if not active.any():
+        rows = np.flatnonzero(alive & remaining.any(-1))
+        if not rows.size:
             break
-        stale = active & (growth > _REFRESH_ABOVE)
-        if stale.any():
-            y[stale] = _signal_times_inverse(h[stale], remaining[stale])
-            growth[stale] = 1.0
-        s = (y * h).sum(-1)
-        sinr = np.where(remaining, s / np.maximum(1.0 - s, 1e-300), -np.inf)
+        left = remaining[rows]
+        sinr = _irc_sinr(h[rows], left)
         eps = block_error_rate(np.maximum(sinr, 0.0), blocklength, rate)
-        sure = remaining & (eps < _SURE) & active[:, None]
+        sure = left & (eps < _SURE)
         block = sure.any(-1)
         # Block rounds: every sure signal at once, by decreasing SINR (ties: lower index).
         rank = np.argsort(np.argsort(-np.where(sure, sinr, -np.inf), axis=-1, kind="stable"),
                           axis=-1, kind="stable")
-        order = np.where(sure, decoded[:, None] + rank, order)
-        step_eps = np.where(sure, eps, step_eps)
-        decoded += sure.sum(-1)
-        remaining &= ~sure
-        growth[block] = np.inf
-        # Uncertain rounds: the single strongest signal, then a rank-one downdate.
-        single = active & ~block
+        order[rows] = np.where(sure, decoded[rows, None] + rank, order[rows])
+        step_eps[rows] = np.where(sure, eps, step_eps[rows])
+        decoded[rows] += sure.sum(-1)
+        remaining[rows] = left & ~sure
+        # Uncertain rounds: the single strongest signal (first of the near-maxima).
+        single = ~block
         if not single.any():
             continue
-        pick = np.argmax(sinr, axis=-1)  # first maximum = lower index on ties
-        r, p = rows[single], pick[single]
-        step_eps[r, p] = eps[r, p]
+        r, s = rows[single], sinr[single]
+        p = np.argmax(s >= s.max(-1, keepdims=True) * (1.0 - _TIE), axis=-1)
+        e = eps[single, p]
+        step_eps[r, p] = e
         order[r, p] = decoded[r]
         decoded[r] += 1
         remaining[r, p] = False
-        alive[r] &= eps[r, p] < 1.0  # after a sure failure nothing more is delivered
-        # R^-1 += u u^T / (1 - s_p) with u = R^-1 h_p = Y[p]
-        coef = 1.0 / np.maximum(1.0 - s[r, p], 1e-300)
-        u = y[r, p]
-        y[r] += (np.einsum("bnm,bm->bn", y[r], h[r, p]) * coef[:, None])[..., None] * u[:, None, :]
-        growth[r] *= np.maximum(coef, 1.0)
+        alive[r] &= e < 1.0  # after a sure failure nothing more is delivered
     # Scheduled sensors behind a sure failure are decoded after it and fail: keep them in the
     # chain (step eps 1) so the order is complete.
     order = np.where(scheduled & (order == UNSCHEDULED), n_sensors, order)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mpmath
 import numpy as np
 
 from core.bler import block_error_rate
@@ -24,18 +25,36 @@ def sic_failure_loop(gains, channel, power, noise, blocklength=200, rate=2.0):
     return fail
 
 
-def irc_sic_failure_loop(gains, power, noise, blocklength=200, rate=2.0):
-    """Scenario 3 for one slot with a fresh inverse per sensor per round: -> failure (N,)."""
+def _sinr_float(h, i, others, noise):
+    r = noise * np.eye(h.shape[1]) + sum(np.outer(h[j], h[j]) for j in others)
+    return h[i] @ np.linalg.solve(r, h[i])
+
+
+def _sinr_exact(h, i, others, noise):
+    """The same SINR in 80-digit arithmetic (mpmath): right at any gain, however ill-posed."""
+    with mpmath.workdps(80):
+        hm = [mpmath.matrix([mpmath.sqrt(mpmath.mpf(x)) for x in row]) for row in h]
+        r = noise * mpmath.eye(h.shape[1])
+        for j in others:
+            r += hm[j] * hm[j].T
+        return float((hm[i].T * mpmath.lu_solve(r, hm[i]))[0])
+
+
+def irc_sic_failure_loop(gains, power, noise, blocklength=200, rate=2.0, exact=False):
+    """Scenario 3 for one slot with a fresh inverse per sensor per round: -> failure (N,).
+
+    ``exact``: solve in 80-digit arithmetic (slow; for gains where float64 cannot).
+    """
     n, m = gains.shape
-    h = np.sqrt(power * gains)
+    h = power * gains if exact else np.sqrt(power * gains)  # exact: sqrt taken in mpmath
     remaining = [i for i in range(n) if np.any(h[i] > 0)]
+    sinr_of = _sinr_exact if exact else _sinr_float
     fail = np.ones(n)
     ok = 1.0
     while remaining:
         best, best_sinr = None, -1.0
         for i in remaining:
-            r = noise * np.eye(m) + sum(np.outer(h[j], h[j]) for j in remaining if j != i)
-            sinr = h[i] @ np.linalg.solve(r, h[i])
+            sinr = sinr_of(h, i, [j for j in remaining if j != i], noise)
             if sinr > best_sinr:  # strict: the lower index wins ties
                 best, best_sinr = i, sinr
         ok *= 1.0 - block_error_rate(best_sinr, blocklength, rate)

@@ -176,3 +176,24 @@ def test_markov_channels_follow_their_transitions():
                 sigma = np.sqrt(p * (1 - p) / draws)
                 assert np.all(np.abs(freq - p) <= 5 * sigma + 1e-12)
     assert (nxt[:, 1, 1] == 0).all()  # level 7 -> 0 on the cycle
+
+
+@pytest.mark.parametrize("gain", [1e9, 1e11, 1e20, 1e30])
+def test_irc_sic_extreme_gains_against_exact_oracle(gain):
+    # Accepted gains reach 1e30: R = I + H^T H then has a condition number far beyond float64
+    # (a plain inverse raised "Singular matrix"). Equal signatures, one stronger sensor, and
+    # random spreads over twelve decades, against the loop in 80-digit arithmetic.
+    rng = np.random.default_rng(int(np.log10(gain)))
+    cases = [(np.full((4, 2), gain), np.full((4, 2), 0.04)),
+             (np.full((3, 2), gain), np.array([[0.2, 0.0], [0.02, 0.02], [0.0, 1e-12]]))]
+    for _ in range(3):
+        cases.append((gain * 10.0 ** rng.uniform(-12, 0, (5, 3)),
+                      rng.uniform(0, P_MAX, (5, 3)) * (rng.random((5, 3)) < 0.7)))
+    for gains, power in cases:
+        fail = irc_sic_failure(gains, power, NOISE)
+        np.testing.assert_allclose(fail, irc_sic_failure_loop(gains, power, NOISE, exact=True),
+                                   atol=1e-9)
+    # A batch is decided row by row: one extreme state never spoils the others.
+    gains, power = (np.stack(x) for x in zip(*cases[2:]))
+    np.testing.assert_allclose(irc_sic_failure(gains, power, NOISE),
+                               [irc_sic_failure(g, p, NOISE) for g, p in cases[2:]], atol=1e-12)

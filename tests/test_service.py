@@ -268,6 +268,19 @@ def test_aoi_zero_and_max_aoi_are_served(client, models_dir):
         assert out["expected_cost"] is None
 
 
+@pytest.mark.parametrize("policy", POLICIES)
+def test_extreme_accepted_gains_are_served_in_scenario_3(client, policy):
+    # Gains of 1e9 and above made R = I + H^T H singular in float64: a 500, a whole batch lost.
+    for gain in (1e9, 1e11, 1e30):
+        r = client.post(f"/v1/models/s3-n5-m3/allocate?policy={policy}",
+                        json={"aoi": [1] * 5, "csi": [[gain] * 3] * 5})
+        assert r.status_code == 200, r.text
+    rng = np.random.default_rng(13)
+    body = {"aoi": [[1] * 5] * 40, "csi": (10.0 ** rng.uniform(0, 12, (40, 5, 3))).tolist()}
+    r = client.post(f"/v1/models/s3-n5-m3/allocate/batch?policy={policy}", json=body)
+    assert r.status_code == 200, r.text
+
+
 def test_large_bodies_are_computed_off_the_event_loop_with_the_same_result(one_model_dir):
     body = state("s2-n4-m2", np.random.default_rng(8), batch=4)
     results = []
