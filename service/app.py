@@ -33,6 +33,7 @@ from pydantic import ValidationError
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.concurrency import run_in_threadpool
 from starlette.middleware import Middleware
+from starlette.requests import ClientDisconnect
 from starlette.responses import Response
 from threadpoolctl import threadpool_limits
 
@@ -40,7 +41,7 @@ from core import __version__
 from core.bake import bake, baked_card, baked_id, write_model
 from core.policies import POLICIES
 from core.spec import SystemSpec, error_summary
-from service.errors import ApiError
+from service.errors import ApiError, short
 from service.middleware import (BodyLimitMiddleware, BodyTooLarge, Metrics, MetricsMiddleware,
                                 too_large_body)
 from service.registry import LoadedModel, Registry, load_registry
@@ -74,7 +75,9 @@ def _error(status: int, description: str) -> dict:
 
 AUTH_ERRORS = _error(401, "Missing or wrong API key (when the service has one).")
 MODEL_ERRORS = {**AUTH_ERRORS, **_error(404, "Unknown or unavailable model.")}
-ALLOCATE_ERRORS = {**MODEL_ERRORS, **_error(413, "Request body too large."),
+POST_ERRORS = {**_error(408, "The request body was not received in time."),
+               **_error(415, "Content-Type is not application/json.")}
+ALLOCATE_ERRORS = {**MODEL_ERRORS, **POST_ERRORS, **_error(413, "Request body too large."),
                    **_error(422, "Invalid state (the message names the field).")}
 
 
@@ -103,6 +106,29 @@ async def require_api_key(request: Request) -> None:
                        headers={"WWW-Authenticate": "Bearer"})
 
 
+async def require_json(request: Request) -> None:
+    """POST routes take ``application/json`` only.
+
+    Browsers send a cross-origin POST of ``text/plain`` or a form without a preflight: were it
+    accepted, any web page could make a visitor's browser reload or bake on a keyless service.
+    """
+    given = request.headers.get("content-type")
+    if given is None or given.partition(";")[0].strip().lower() != "application/json":
+        raise ApiError(415, "Content-Type", "expected application/json, got "
+                                            f"{'none' if given is None else short(given, 60)}")
+
+
+async def single_query_values(request: Request) -> None:
+    """Every query parameter at most once: FastAPI would silently keep the last value."""
+    if request.scope["query_string"]:
+        params = request.query_params
+        if len(params.multi_items()) != len(params):
+            twice = next(k for k in params if len(params.getlist(k)) > 1)
+            raise ApiError(422, short(twice, 40).strip("'"), "given more than once in the "
+                                                               "query; give it once")
+
+
+JSON_BODY = [Depends(require_json)]
 ModelId = Annotated[str, Path(description="Model id, as listed by GET /v1/models.")]
 PolicyQuery = Annotated[PolicyName, Query(description="'actor' (default): the model's exported "
                                           "actor; or a baseline of core.policies.")]
@@ -120,8 +146,13 @@ async def healthz(registry: RegistryDep) -> Response:
                       "models_unavailable": len(registry.unavailable)})
 
 
-@root.get("/metrics", tags=["service"], response_class=Response,
-          responses={200: {"content": {"text/plain": {}}, "description": "Prometheus text."}})
+#: /metrics on its own router: it lists the model ids and their traffic, so it follows the API
+#: key unless the setting metrics_public says otherwise.
+metrics_router = APIRouter()
+
+
+@metrics_router.get("/metrics", tags=["service"], response_class=Response, responses={
+    **AUTH_ERRORS, 200: {"content": {"text/plain": {}}, "description": "Prometheus text."}})
 async def metrics(request: Request) -> Response:
     """Prometheus metrics: requests, errors and latency by route and model; decisions."""
     return Response(generate_latest(request.app.state.metrics.registry),
@@ -134,8 +165,8 @@ async def list_models(registry: RegistryDep) -> Response:
     return JSONBytes(registry.list_json)
 
 
-@v1.post("/models/reload", response_model=ReloadResponse, responses=AUTH_ERRORS,
-         tags=["models"])
+@v1.post("/models/reload", response_model=ReloadResponse,
+         responses={**AUTH_ERRORS, **POST_ERRORS}, dependencies=JSON_BODY, tags=["models"])
 async def reload_models(request: Request) -> Response:
     """Load the models folder again and swap the registry atomically.
 
@@ -157,13 +188,13 @@ async def _reload(app: FastAPI) -> tuple[Registry, float]:
     return registry, seconds
 
 
-BAKE_ERRORS = {**AUTH_ERRORS, **_error(404, "Unknown generalist."),
+BAKE_ERRORS = {**AUTH_ERRORS, **POST_ERRORS, **_error(404, "Unknown generalist."),
                **_error(409, "A model of that id exists."), **_error(413, "Body too large."),
                **_error(422, "Invalid request or system spec (the message names the field).")}
 
 
 @v1.post("/models", response_model=BakeResponse, status_code=201, responses=BAKE_ERRORS,
-         openapi_extra=body_schema(BakeRequest), tags=["models"])
+         openapi_extra=body_schema(BakeRequest), dependencies=JSON_BODY, tags=["models"])
 async def bake_model(request: Request, registry: RegistryDep) -> Response:
     """Bake a generalist for a new system: a servable model in seconds, with no training.
 
@@ -214,7 +245,8 @@ async def get_model(model_id: ModelId, registry: RegistryDep) -> Response:
 
 
 @v1.post("/models/{model_id}/allocate", response_model=AllocateResponse,
-         responses=ALLOCATE_ERRORS, openapi_extra=body_schema(AllocateRequest), tags=["allocate"])
+         responses=ALLOCATE_ERRORS, openapi_extra=body_schema(AllocateRequest),
+         dependencies=JSON_BODY, tags=["allocate"])
 async def allocate(model_id: ModelId, request: Request, registry: RegistryDep,
                    policy: PolicyQuery = PolicyName.actor) -> Response:
     """Allocate one slot: channels and powers, exact failure probabilities, expected cost.
@@ -227,7 +259,7 @@ async def allocate(model_id: ModelId, request: Request, registry: RegistryDep,
 
 @v1.post("/models/{model_id}/allocate/batch", response_model=BatchAllocateResponse,
          responses=ALLOCATE_ERRORS, openapi_extra=body_schema(BatchAllocateRequest),
-         tags=["allocate"])
+         dependencies=JSON_BODY, tags=["allocate"])
 async def allocate_batch(model_id: ModelId, request: Request, registry: RegistryDep,
                          policy: PolicyQuery = PolicyName.actor) -> Response:
     """Allocate B independent slots in one vectorised call (onnxruntime and core batched).
@@ -235,7 +267,21 @@ async def allocate_batch(model_id: ModelId, request: Request, registry: Registry
     Request body: ``BatchAllocateRequest`` (``aoi`` [B][N], ``csi`` [B][N][M], ``slot``).
     """
     model = registry.get(model_id)
+    _bound_batch(request.app.state.settings.max_batch, model, await request.body())
     return await _serve(request, model, policy.value, _parse_many, _respond_many)
+
+
+def _bound_batch(limit: int, model: LoadedModel, body: bytes) -> None:
+    """max_batch, checked before the parse (a 4 MB body costs ~1 s of it, then a 422 anyway).
+
+    A valid batch of B states holds ``2 + B (N + 2)`` brackets (one per aoi row, one per csi
+    state and row, the two outer lists; one more for a list of slots): counting them, at
+    memory speed, gives B exactly. An invalid body that only looks large is a 422 either way.
+    """
+    states = (body.count(b"[") - 2) // (model.n_sensors + 2)
+    if states > limit:
+        raise ApiError(422, "aoi", f"at most {limit} states per batch (setting max_batch), got "
+                                   f"{states}")
 
 
 async def _serve(request: Request, model: LoadedModel, policy: str, parse, respond) -> Response:
@@ -275,10 +321,6 @@ def _respond_one(app: FastAPI, model: LoadedModel, policy: str, state) -> Respon
 
 def _parse_many(app: FastAPI, model: LoadedModel, body: bytes):
     req = parse_body(BatchAllocateRequest, body)
-    limit = app.state.settings.max_batch
-    if len(req.aoi) > limit:
-        raise ApiError(422, "aoi", f"at most {limit} states per batch (setting max_batch), got "
-                                   f"{len(req.aoi)}")
     aoi, csi = model.state_arrays(req.aoi, req.csi, batch=True)
     slot = req.slot
     if isinstance(slot, list):
@@ -325,6 +367,13 @@ async def _body_too_large(request: Request, exc: BodyTooLarge) -> Response:
     return JSONBytes(too_large_body(exc.limit), status_code=413, headers={"connection": "close"})
 
 
+async def _client_gone(request: Request, exc: ClientDisconnect) -> Response:
+    """A client that hung up mid-body: nobody reads the answer, and it is not the service's
+    error (a 500 here let any client inflate the error rate and the logs)."""
+    log.info("client left during the body of %s %s", request.method, request.url.path)
+    return Response(status_code=499)  # nginx's "client closed request"; never sent
+
+
 async def _unexpected(request: Request, exc: Exception) -> Response:
     log.exception("unexpected error on %s %s", request.method, request.url.path)
     return JSONBytes({"detail": "internal error", "field": None}, status_code=500)
@@ -364,13 +413,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         middleware=[Middleware(MetricsMiddleware, metrics=metrics_),
                     Middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)],
         exception_handlers={ApiError: _api_error, RequestValidationError: _validation_error,
-                            BodyTooLarge: _body_too_large, Exception: _unexpected},
+                            BodyTooLarge: _body_too_large, ClientDisconnect: _client_gone,
+                            Exception: _unexpected},
+        dependencies=[Depends(single_query_values)],
     )
     app.state.settings = settings
     app.state.metrics = metrics_
     app.include_router(root)
-    keyed = settings.api_key is not None
-    app.include_router(v1, dependencies=[Depends(require_api_key)] if keyed else [])
+    keyed = [Depends(require_api_key)] if settings.api_key is not None else []
+    app.include_router(v1, dependencies=keyed)
+    app.include_router(metrics_router, dependencies=[] if settings.metrics_public else keyed)
     app.openapi = lambda: _openapi(app)
     return app
 
@@ -388,7 +440,8 @@ def _openapi(app: FastAPI) -> dict:
                 "type": "http", "scheme": "bearer",
                 "description": "The service's API key (setting ALLOCATOR_API_KEY)."}}
             for path, operations in schema["paths"].items():
-                if path.startswith("/v1/"):
+                if path.startswith("/v1/") or (path == "/metrics"
+                                               and not app.state.settings.metrics_public):
                     for operation in operations.values():
                         operation["security"] = [{"APIKey": []}]
     return app.openapi_schema

@@ -7,7 +7,8 @@ straight from numpy arrays, and the response models below document them in the O
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+import json
+from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -42,10 +43,15 @@ COST_DOC = ("Expected sum estimation MSE of the next slot, sum_n [(1 - f_n) J_n(
 
 class _Request(BaseModel):
     model_config = ConfigDict(extra="forbid")
+    #: Whether every string of a valid body is one of the model's keys (its values are only
+    #: numbers and arrays): then duplicate keys are found by counting them (see parse_body).
+    flat: ClassVar[bool] = False
 
 
 class AllocateRequest(_Request):
     """The state of one slot: every request carries the whole state (the service keeps none)."""
+
+    flat: ClassVar[bool] = True
 
     aoi: list[Aoi] = Field(description=AOI_DOC + " Length N.", examples=[[1, 3, 2]])
     csi: list[list[Gain]] = Field(description=CSI_DOC + " Shape [N][M].",
@@ -55,6 +61,8 @@ class AllocateRequest(_Request):
 
 class BatchAllocateRequest(_Request):
     """B independent states, decided in one vectorised call (same fields, one leading axis)."""
+
+    flat: ClassVar[bool] = True
 
     aoi: list[list[Aoi]] = Field(description=AOI_DOC + " Shape [B][N].")
     csi: list[list[list[Gain]]] = Field(description=CSI_DOC + " Shape [B][N][M].")
@@ -210,15 +218,51 @@ def errors_of(err: ValidationError) -> list[dict]:
 
 
 def parse_body(model: type[_Request], body: bytes) -> _Request:
-    """Validate JSON ``body`` against ``model``; a 422 naming the first bad field otherwise."""
+    """Validate JSON ``body`` against ``model``; a 422 naming the first bad field otherwise.
+
+    A key given twice is a 422 naming it: JSON parsers (pydantic's too) keep the last value,
+    which silently resolves what the client may have meant otherwise.
+    """
     try:
-        return model.model_validate_json(body)
+        parsed = model.model_validate_json(body)
     except ValidationError as err:
         errors = errors_of(err)
         # The most specific problem first: of a union (slot: int | list[int]) pydantic reports
         # every member; the one that got deepest into the input is the one meant.
         first = max(errors, key=lambda e: e["field"].count("["))
         raise ApiError(422, first["field"], first["message"], errors=errors) from None
+    twice = _repeated_key(model, body)
+    if twice is not None:
+        raise ApiError(422, twice, "given twice in the body; give each key once")
+    return parsed
+
+
+class _Repeated(Exception):
+    pass
+
+
+def _reject_repeats(pairs: list) -> dict:
+    seen = set()
+    for key, _ in pairs:
+        if key in seen:
+            raise _Repeated(key)
+        seen.add(key)
+    return dict(pairs)
+
+
+def _repeated_key(model: type[_Request], body: bytes) -> str | None:
+    """A key that occurs twice in an object of the (valid) JSON ``body``, or None.
+
+    A flat body without escapes (the allocate routes' bodies: every string is a key) is
+    checked by counting its keys, ~1 us; any other by a second parse, keeping every pair.
+    """
+    if model.flat and b"\\" not in body:
+        return next((k for k in model.model_fields if body.count(f'"{k}"'.encode()) > 1), None)
+    try:
+        json.loads(body, object_pairs_hook=_reject_repeats)
+    except _Repeated as twice:
+        return str(twice.args[0])
+    return None
 
 
 REF = "#/components/schemas/{model}"

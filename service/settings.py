@@ -19,7 +19,8 @@ class Settings(BaseSettings):
 
     models_dir: Path = Field(DEFAULT_MODELS_DIR, description="Folder of model folders "
                              "(<id>/actor.onnx + <id>/card.json).")
-    api_key: SecretStr | None = Field(None, description="When set, every /v1 route needs "
+    api_key: SecretStr | None = Field(None, description="When set, every /v1 route (and "
+                                      "/metrics, unless metrics_public) needs "
                                       "'Authorization: Bearer <key>' (compared in constant time).")
     max_body_bytes: int = Field(8 * 1024 * 1024, gt=0, description="Largest request body "
                                 "accepted, bytes; larger ones get 413.")
@@ -36,6 +37,9 @@ class Settings(BaseSettings):
                                "many bytes are computed in a worker thread so that the event "
                                "loop keeps serving; smaller ones run inline (a thread hop costs "
                                "more than their whole computation).")
+    metrics_public: bool = Field(False, description="Serve /metrics without the API key "
+                                 "(by default it needs the key when one is set: it lists the "
+                                 "model ids and their traffic).")
     access_log: bool = Field(False, description="Keep uvicorn's access log (it costs "
                              "0.1-0.2 ms per request and multi-ms tails).")
 

@@ -24,6 +24,7 @@ from service.schemas import AllocateResponse, BatchAllocateResponse, ModelDetail
 from service.settings import Settings
 
 POLICIES = ("actor", *BASELINES)  # spelled out: core.policies.POLICIES is under test
+JSON = {"content-type": "application/json"}
 
 
 @pytest.fixture(scope="module")
@@ -391,12 +392,13 @@ def test_body_too_large_is_413(one_model_dir):
                    headers={"content-type": "application/json"})
         assert r.status_code == 413 and r.json()["field"] == "body"
         # without Content-Length (chunked): counted while reading
-        r = c.post("/v1/models/s2-n4-m2/allocate/batch",
+        r = c.post("/v1/models/s2-n4-m2/allocate/batch", headers=JSON,
                    content=iter([body[i:i + 300] for i in range(0, len(body), 300)]))
         assert r.status_code == 413 and r.json()["field"] == "body"
         small = json.dumps(state("s2-n4-m2", np.random.default_rng(12))).encode()
         assert len(small) < 1000
-        assert c.post("/v1/models/s2-n4-m2/allocate", content=small).status_code == 200
+        assert c.post("/v1/models/s2-n4-m2/allocate", content=small,
+                      headers=JSON).status_code == 200
 
 
 def test_the_service_keeps_serving_after_bad_requests(client):
@@ -443,14 +445,14 @@ def test_reload_swaps_the_registry(models_dir, tmp_path):
         assert [m["id"] for m in c.get("/v1/models").json()["models"]] == ["s1-n4-m2"]
         shutil.copytree(models_dir / "s3-n4-m2", tmp_path / "s3-n4-m2")
         shutil.copytree(models_dir / "garbage-actor", tmp_path / "garbage-actor")
-        r = c.post("/v1/models/reload")
+        r = c.post("/v1/models/reload", headers=JSON)
         assert r.status_code == 200 and r.json()["seconds"] >= 0
         rows = {m["id"]: m["available"] for m in r.json()["models"]}
         assert rows == {"s1-n4-m2": True, "s3-n4-m2": True, "garbage-actor": False}
         assert c.post("/v1/models/s3-n4-m2/allocate",
                       json=state("s3-n4-m2", np.random.default_rng(13))).status_code == 200
         shutil.rmtree(tmp_path / "s1-n4-m2")
-        c.post("/v1/models/reload")
+        c.post("/v1/models/reload", headers=JSON)
         r = c.post("/v1/models/s1-n4-m2/allocate", json=state("s1-n4-m2", np.random.default_rng(0)))
         assert r.status_code == 404
 
@@ -473,7 +475,7 @@ def test_requests_during_reloads_see_a_whole_registry(models_dir, tmp_path):
         seen = set()
         for _ in range(3):
             before = app.state.registry
-            assert c.post("/v1/models/reload").status_code == 200
+            assert c.post("/v1/models/reload", headers=JSON).status_code == 200
             assert app.state.registry is not before  # a new object, swapped whole
             seen.add(id(app.state.registry))
         stop.set()
@@ -566,3 +568,103 @@ def test_one_version_from_the_package_metadata(client):
     pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
     assert core.__version__ == pyproject["project"]["version"]
     assert client.get("/openapi.json").json()["info"]["version"] == core.__version__
+
+
+# -- hostile input (issue 11) ----------------------------------------------------------------
+POSTS = [("/v1/models/s2-n4-m2/allocate", _good), ("/v1/models/s2-n4-m2/allocate/batch",
+         lambda: state("s2-n4-m2", np.random.default_rng(1), batch=2)),
+         ("/v1/models/reload", dict), ("/v1/models", lambda: {"generalist": "none", "system": {}})]
+
+
+@pytest.mark.parametrize("path,body", POSTS)
+@pytest.mark.parametrize("ctype", [None, "text/plain", "application/x-www-form-urlencoded",
+                                   "multipart/form-data; boundary=x", "application/jsonx"])
+def test_post_routes_take_json_only(client, path, body, ctype):
+    # A cross-origin text/plain or form POST needs no preflight: it must not act.
+    headers = {} if ctype is None else {"content-type": ctype}
+    r = client.post(path, content=json.dumps(body()), headers=headers)
+    assert r.status_code == 415, r.text
+    assert r.json()["field"] == "Content-Type"
+    ok = client.post(path, content=json.dumps(body()),
+                     headers={"content-type": "Application/JSON; charset=utf-8"})
+    assert ok.status_code != 415
+
+
+@pytest.mark.parametrize("raw,field", [
+    (b'{"aoi": [1, 1, 1, 1], "aoi": [2, 2, 2, 2], "csi": [[1e-3, 1e-3]]}', "aoi"),
+    (b'{"aoi": [1, 1, 1, 1], "csi": [[1e-3, 1e-3], [1e-3, 1e-3], [1e-3, 1e-3], [1e-3, 1e-3]],'
+     b' "slot": 1, "slot": 2}', "slot"),
+    (b'{"aoi": [1, 1, 1, 1], "csi": [[1e-3, 1e-3], [1e-3, 1e-3], [1e-3, 1e-3], [1e-3, 1e-3]],'
+     b' "sl\\u006ft": 1, "slot": 2}', "slot")])  # an escaped key is the same key
+def test_duplicate_keys_are_422_naming_the_key(client, raw, field):
+    r = client.post("/v1/models/s2-n4-m2/allocate", content=raw, headers=JSON)
+    assert r.status_code == 422 and r.json()["field"] == field, r.text
+
+
+def test_duplicate_keys_in_a_bake_request_are_422(client):
+    r = client.post("/v1/models", headers=JSON, content=b'{"generalist": "g", "system": '
+                    b'{"radio": {}, "radio": {}}, "generalist": "h"}')
+    assert r.status_code == 422 and r.json()["field"] in ("generalist", "radio"), r.text
+
+
+@pytest.mark.parametrize("query,field", [("policy=bogus&policy=actor", "policy"),
+                                         ("policy=actor&policy=actor", "policy"),
+                                         ("policy=actor&x=1&x=2", "x")])
+def test_repeated_query_parameters_are_422(client, query, field):
+    r = client.post(f"/v1/models/s2-n4-m2/allocate?{query}", json=_good())
+    assert r.status_code == 422 and r.json()["field"] == field, r.text
+
+
+def test_max_batch_is_checked_before_the_parse(one_model_dir):
+    # Many states and then garbage: the count answers before any parse would see the garbage.
+    body = b'{"aoi": [' + b"[1, 1, 1, 1], " * 4 + b'], "csi": [' + \
+        b"[[1e-3, 1e-3], [1e-3, 1e-3], [1e-3, 1e-3], [1e-3, 1e-3]], " * 4 + b"garbage"
+    with TestClient(create_app(Settings(models_dir=one_model_dir, max_batch=3))) as c:
+        r = c.post("/v1/models/s2-n4-m2/allocate/batch", content=body, headers=JSON)
+        assert r.status_code == 422 and r.json()["field"] == "aoi", r.text
+        assert r.json()["detail"] == "aoi: at most 3 states per batch (setting max_batch), got 4"
+        for b in (3, 1):  # exactly at the limit, with a list of slots too
+            ok = state("s2-n4-m2", np.random.default_rng(b), batch=b)
+            assert c.post("/v1/models/s2-n4-m2/allocate/batch", json=ok).status_code == 200
+            ok["slot"] = list(range(b))
+            assert c.post("/v1/models/s2-n4-m2/allocate/batch", json=ok).status_code == 200
+
+
+def test_a_client_hanging_up_mid_body_is_no_5xx_and_no_traceback(one_model_dir, caplog):
+    app = create_app(Settings(models_dir=one_model_dir))
+    sent = []
+
+    async def hang_up_mid_body():
+        chunks = [{"type": "http.request", "body": b'{"aoi": [1, ', "more_body": True},
+                  {"type": "http.disconnect"}]
+
+        async def receive():
+            return chunks.pop(0) if chunks else {"type": "http.disconnect"}
+
+        async def send(message):
+            sent.append(message)
+
+        scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1",
+                 "method": "POST", "scheme": "http", "path": "/v1/models/s2-n4-m2/allocate",
+                 "raw_path": b"/v1/models/s2-n4-m2/allocate", "query_string": b"",
+                 "root_path": "", "headers": [(b"content-type", b"application/json")],
+                 "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80)}
+        await app(scope, receive, send)
+
+    with caplog.at_level("INFO"), TestClient(app) as c:
+        c.portal.call(hang_up_mid_body)
+        text = c.get("/metrics").text
+    assert 'status="5' not in text
+    assert not [r for r in caplog.records if r.levelname in ("ERROR", "CRITICAL") or r.exc_info]
+    assert any("client left" in r.getMessage() for r in caplog.records)
+
+
+def test_metrics_follow_the_api_key_unless_public(one_model_dir):
+    with TestClient(create_app(Settings(models_dir=one_model_dir, api_key="k"))) as c:
+        assert c.get("/metrics").status_code == 401
+        assert c.get("/metrics", headers={"Authorization": "Bearer k"}).status_code == 200
+        schema = c.get("/openapi.json").json()
+        assert schema["paths"]["/metrics"]["get"]["security"] == [{"APIKey": []}]
+    public = Settings(models_dir=one_model_dir, api_key="k", metrics_public=True)
+    with TestClient(create_app(public)) as c:
+        assert c.get("/metrics").status_code == 200

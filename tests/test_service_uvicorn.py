@@ -87,8 +87,9 @@ def test_real_uvicorn_serves_every_route(server):
     status, _, body = _request(conn, "POST", "/v1/models/s1-n4-m2/allocate",
                                {"aoi": [1], "csi": [[1e-3, 1e-3]] * 4})
     assert status == 422 and json.loads(body)["field"] == "aoi"
-    assert _request(conn, "POST", "/v1/models/reload")[0] == 200
-    status, ctype, body = _request(conn, "GET", "/metrics", key="")
+    assert _request(conn, "POST", "/v1/models/reload", {})[0] == 200
+    assert _request(conn, "GET", "/metrics", key="")[0] == 401  # it follows the key
+    status, ctype, body = _request(conn, "GET", "/metrics")
     assert status == 200 and ctype.startswith("text/plain")
     assert b'allocator_requests_total{method="POST",model="s3-n4-m2"' in body
     conn.close()
@@ -131,6 +132,6 @@ def test_bounded_concurrent_load_has_no_errors(server):
     assert not failures, failures[:5]
     assert len(counts) == CLIENTS and all(c > 0 for c in counts)
     conn = http.client.HTTPConnection("127.0.0.1", server, timeout=10)
-    status, _, body = _request(conn, "GET", "/metrics", key="")
+    status, _, body = _request(conn, "GET", "/metrics")
     assert b'status="5' not in body  # no 5xx was ever counted
     conn.close()
