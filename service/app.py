@@ -42,8 +42,8 @@ from core.bake import bake, baked_card, baked_id, write_model
 from core.policies import POLICIES
 from core.spec import SystemSpec, error_summary
 from service.errors import ApiError, short
-from service.middleware import (BodyLimitMiddleware, BodyTooLarge, Metrics, MetricsMiddleware,
-                                too_large_body)
+from service.middleware import (BodyLimitMiddleware, BodyTimeout, BodyTooLarge, Metrics,
+                                MetricsMiddleware, too_large_body)
 from service.registry import LoadedModel, Registry, load_registry
 from service.schemas import (AllocateRequest, AllocateResponse, BakeRequest, BakeResponse,
                              BatchAllocateRequest, BatchAllocateResponse, ErrorResponse, Health,
@@ -367,6 +367,12 @@ async def _body_too_large(request: Request, exc: BodyTooLarge) -> Response:
     return JSONBytes(too_large_body(exc.limit), status_code=413, headers={"connection": "close"})
 
 
+async def _body_timeout(request: Request, exc: BodyTimeout) -> Response:
+    return JSONBytes({"detail": f"body: not complete within {exc.seconds:g} s of the headers "
+                                "(setting body_timeout_s)", "field": "body"}, status_code=408,
+                     headers={"connection": "close"})
+
+
 async def _client_gone(request: Request, exc: ClientDisconnect) -> Response:
     """A client that hung up mid-body: nobody reads the answer, and it is not the service's
     error (a 500 here let any client inflate the error rate and the logs)."""
@@ -411,9 +417,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     "request carries the whole state (AoI and CSI).",
         lifespan=lifespan,
         middleware=[Middleware(MetricsMiddleware, metrics=metrics_),
-                    Middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)],
+                    Middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes,
+                               timeout_s=settings.body_timeout_s)],
         exception_handlers={ApiError: _api_error, RequestValidationError: _validation_error,
-                            BodyTooLarge: _body_too_large, ClientDisconnect: _client_gone,
+                            BodyTooLarge: _body_too_large, BodyTimeout: _body_timeout,
+                            ClientDisconnect: _client_gone,
                             Exception: _unexpected},
         dependencies=[Depends(single_query_values)],
     )

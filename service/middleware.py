@@ -1,7 +1,8 @@
-"""Pure ASGI middleware (no per-request task or Request object): metrics and the body limit."""
+"""Pure ASGI middleware (no per-request task or Request object): metrics and the body limits."""
 
 from __future__ import annotations
 
+import asyncio
 import time
 
 import orjson
@@ -87,22 +88,34 @@ class BodyTooLarge(Exception):
         self.limit = limit
 
 
+class BodyTimeout(Exception):
+    """Raised from ``receive`` when a body is not complete ``seconds`` after its headers."""
+
+    def __init__(self, seconds: float):
+        super().__init__(f"request body not complete within {seconds:g} s")
+        self.seconds = seconds
+
+
 def too_large_body(limit: int, size: int | None = None) -> dict:
-    got = "" if size is None else f" is {size} bytes,"
+    got = " is" if size is None else f" is {size} bytes,"
     return {"detail": f"body: the request body{got} above the limit of {limit} bytes "
                       "(setting max_body_bytes)", "field": "body"}
 
 
 class BodyLimitMiddleware:
-    """413 for a body above ``max_bytes``: at once from Content-Length, else while reading."""
+    """413 for a body above ``max_bytes`` (at once from Content-Length, else while reading);
+    408 (:class:`BodyTimeout`) for one not complete ``timeout_s`` after the headers."""
 
-    def __init__(self, app, max_bytes: int):
+    def __init__(self, app, max_bytes: int, timeout_s: float):
         self.app = app
         self.max_bytes = max_bytes
+        self.timeout_s = timeout_s
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
+        receive = _timed(receive, asyncio.get_running_loop().time() + self.timeout_s,
+                         self.timeout_s)
         length = None
         for key, value in scope["headers"]:
             if key == b"content-length":
@@ -129,6 +142,26 @@ class BodyLimitMiddleware:
             return message
 
         await self.app(scope, counted, send)
+
+
+def _timed(receive, deadline: float, seconds: float):
+    """``receive`` with a deadline on the body's messages (not on the wait for a disconnect
+    after it, which may last as long as the response)."""
+    done = False
+
+    async def timed():
+        nonlocal done
+        if done:
+            return await receive()
+        try:
+            async with asyncio.timeout_at(deadline):
+                message = await receive()
+        except TimeoutError:
+            raise BodyTimeout(seconds) from None
+        done = message["type"] != "http.request" or not message.get("more_body", False)
+        return message
+
+    return timed
 
 
 async def _send_json(send, status: int, body: dict) -> None:

@@ -37,6 +37,14 @@ class Settings(BaseSettings):
                                "many bytes are computed in a worker thread so that the event "
                                "loop keeps serving; smaller ones run inline (a thread hop costs "
                                "more than their whole computation).")
+    header_timeout_s: float = Field(10.0, gt=0, description="python -m service closes a "
+                                    "connection whose request headers are not complete this "
+                                    "many seconds after it opened or after its last response.")
+    body_timeout_s: float = Field(10.0, gt=0, description="A request body not complete this "
+                                  "many seconds after its headers gets 408.")
+    max_connections: int | None = Field(1000, ge=1, description="python -m service answers "
+                                        "503 to new requests while this many connections are "
+                                        "open (uvicorn's limit_concurrency; None: no limit).")
     metrics_public: bool = Field(False, description="Serve /metrics without the API key "
                                  "(by default it needs the key when one is set: it lists the "
                                  "model ids and their traffic).")

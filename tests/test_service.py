@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import shutil
 import threading
+import time
 
 import numpy as np
 import onnxruntime as ort
@@ -395,6 +397,7 @@ def test_body_too_large_is_413(one_model_dir):
         r = c.post("/v1/models/s2-n4-m2/allocate/batch", headers=JSON,
                    content=iter([body[i:i + 300] for i in range(0, len(body), 300)]))
         assert r.status_code == 413 and r.json()["field"] == "body"
+        assert "the request body is above the limit of 1000 bytes" in r.json()["detail"]
         small = json.dumps(state("s2-n4-m2", np.random.default_rng(12))).encode()
         assert len(small) < 1000
         assert c.post("/v1/models/s2-n4-m2/allocate", content=small,
@@ -630,33 +633,61 @@ def test_max_batch_is_checked_before_the_parse(one_model_dir):
             assert c.post("/v1/models/s2-n4-m2/allocate/batch", json=ok).status_code == 200
 
 
-def test_a_client_hanging_up_mid_body_is_no_5xx_and_no_traceback(one_model_dir, caplog):
-    app = create_app(Settings(models_dir=one_model_dir))
+def _raw_post(app, path: str, receive) -> list[dict]:
+    """POST ``path`` to the ASGI ``app`` with messages from ``receive``; what it sent back."""
     sent = []
 
-    async def hang_up_mid_body():
-        chunks = [{"type": "http.request", "body": b'{"aoi": [1, ', "more_body": True},
-                  {"type": "http.disconnect"}]
+    async def send(message):
+        sent.append(message)
 
-        async def receive():
-            return chunks.pop(0) if chunks else {"type": "http.disconnect"}
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1",
+             "method": "POST", "scheme": "http", "path": path, "raw_path": path.encode(),
+             "query_string": b"", "root_path": "",
+             "headers": [(b"content-type", b"application/json")],
+             "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80)}
+    return app(scope, receive, send), sent
 
-        async def send(message):
-            sent.append(message)
 
-        scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1",
-                 "method": "POST", "scheme": "http", "path": "/v1/models/s2-n4-m2/allocate",
-                 "raw_path": b"/v1/models/s2-n4-m2/allocate", "query_string": b"",
-                 "root_path": "", "headers": [(b"content-type", b"application/json")],
-                 "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80)}
-        await app(scope, receive, send)
+def _first_chunk_then(then):
+    """A receive(): the first bytes of a body, then ``then()`` for every later message."""
+    chunks = [{"type": "http.request", "body": b'{"aoi": [1, ', "more_body": True}]
+
+    async def receive():
+        return chunks.pop(0) if chunks else await then()
+
+    return receive
+
+
+def test_a_client_hanging_up_mid_body_is_no_5xx_and_no_traceback(one_model_dir, caplog):
+    app = create_app(Settings(models_dir=one_model_dir))
+
+    async def gone():
+        return {"type": "http.disconnect"}
 
     with caplog.at_level("INFO"), TestClient(app) as c:
-        c.portal.call(hang_up_mid_body)
+        call, _ = _raw_post(app, "/v1/models/s2-n4-m2/allocate", _first_chunk_then(gone))
+        c.portal.call(lambda: call)
         text = c.get("/metrics").text
     assert 'status="5' not in text
     assert not [r for r in caplog.records if r.levelname in ("ERROR", "CRITICAL") or r.exc_info]
     assert any("client left" in r.getMessage() for r in caplog.records)
+
+
+def test_a_stalled_body_is_cut_with_408(one_model_dir):
+    app = create_app(Settings(models_dir=one_model_dir, body_timeout_s=0.2))
+
+    async def stall():
+        await asyncio.sleep(60)
+
+    with TestClient(app) as c:
+        call, sent = _raw_post(app, "/v1/models/s2-n4-m2/allocate", _first_chunk_then(stall))
+        start = time.monotonic()
+        c.portal.call(lambda: call)
+        assert time.monotonic() - start < 5
+        assert sent[0]["status"] == 408
+        assert dict(sent[0]["headers"])[b"connection"] == b"close"
+        assert json.loads(sent[1]["body"])["field"] == "body"
+        assert c.post("/v1/models/s2-n4-m2/allocate", json=_good()).status_code == 200
 
 
 def test_metrics_follow_the_api_key_unless_public(one_model_dir):

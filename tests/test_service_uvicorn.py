@@ -41,10 +41,14 @@ def _request(conn, method, path, body=None, key=KEY):
 def server(models_dir):
     port = _free_port()
     env = {**os.environ, "ALLOCATOR_MODELS_DIR": str(models_dir), "ALLOCATOR_API_KEY": KEY}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1",
-         "--port", str(port), "--log-level", "warning"],
-        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    yield from _serve([sys.executable, "-m", "uvicorn", "service.app:app", "--host",
+                       "127.0.0.1", "--port", str(port), "--log-level", "warning"], env, port)
+
+
+def _serve(command: list[str], env: dict, port: int):
+    """Run the server ``command``, yield ``port`` once /healthz answers, stop it after."""
+    proc = subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 90
     try:
         while True:
@@ -135,3 +139,59 @@ def test_bounded_concurrent_load_has_no_errors(server):
     status, _, body = _request(conn, "GET", "/metrics")
     assert b'status="5' not in body  # no 5xx was ever counted
     conn.close()
+
+
+SLOW = 500  # slow connections held open at once
+
+
+@pytest.fixture(scope="module")
+def deadline_server(models_dir):
+    """``python -m service`` (its protocol and limits) with 2-second header and body timeouts."""
+    port = _free_port()
+    env = {**os.environ, "ALLOCATOR_MODELS_DIR": str(models_dir), "ALLOCATOR_API_KEY": KEY,
+           "ALLOCATOR_HEADER_TIMEOUT_S": "2", "ALLOCATOR_BODY_TIMEOUT_S": "2",
+           "ALLOCATOR_MAX_CONNECTIONS": str(SLOW + 100)}
+    yield from _serve([sys.executable, "-m", "service", "--port", str(port), "--log-level",
+                       "warning"], env, port)
+
+
+def _slow_connection(port: int, i: int) -> socket.socket:
+    """Half a request: headers cut short (even i) or a body that stops after 10 bytes."""
+    s = socket.create_connection(("127.0.0.1", port), timeout=10)
+    if i % 2 == 0:
+        s.sendall(b"POST /v1/models/s1-n4-m2/allocate HTTP/1.1\r\nHost: x\r\n")
+    else:
+        s.sendall(b"POST /v1/models/s1-n4-m2/allocate HTTP/1.1\r\nHost: x\r\n"
+                  b"Content-Type: application/json\r\nContent-Length: 1000\r\n"
+                  b"Authorization: Bearer " + KEY.encode() + b"\r\n\r\n" + b'{"aoi": [1,')
+    return s
+
+
+def test_slow_clients_are_cut_and_others_served(deadline_server):
+    """500 half-sent requests open: others are served within 10 ms p99, and the slow ones are
+    closed (headers) or answered 408 (bodies) once their 2 s have passed."""
+    slow = [_slow_connection(deadline_server, i) for i in range(SLOW)]
+    try:
+        conn = http.client.HTTPConnection("127.0.0.1", deadline_server, timeout=10)
+        rng = np.random.default_rng(0)
+        bodies = [state("s1-n4-m2", rng) for _ in range(16)]
+        times = []
+        for k in range(200):
+            start = time.perf_counter()
+            status, _, _ = _request(conn, "POST", "/v1/models/s1-n4-m2/allocate",
+                                    bodies[k % 16])
+            times.append(time.perf_counter() - start)
+            assert status == 200
+        assert _request(conn, "GET", "/healthz")[0] == 200
+        conn.close()
+        assert np.percentile(times, 99) < 0.010, np.percentile(times, [50, 99])
+        for i, s in enumerate(slow):
+            s.settimeout(8)
+            answer = s.recv(4096)
+            if i % 2 == 0:
+                assert answer == b"", answer[:80]  # closed without a word
+            else:
+                assert answer.startswith(b"HTTP/1.1 408"), answer[:80]
+    finally:
+        for s in slow:
+            s.close()
