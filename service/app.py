@@ -180,7 +180,8 @@ async def reload_models(request: Request) -> Response:
 async def _reload(app: FastAPI) -> tuple[Registry, float]:
     async with app.state.reload_lock:
         start = time.perf_counter()
-        registry = await run_in_threadpool(load_registry, app.state.settings)
+        registry = await run_in_threadpool(load_registry, app.state.settings,
+                                           app.state.registry)
         app.state.registry = registry
         seconds = time.perf_counter() - start
     log.info("reloaded %d models (%d unavailable) in %.2f s", len(registry.models),
@@ -237,10 +238,13 @@ def _bake(models_dir, generalist, spec: SystemSpec, model_id: str) -> None:
     write_model(models_dir, model_id, graph, orjson.dumps(card, option=orjson.OPT_INDENT_2))
 
 
-@v1.get("/models/{model_id}", response_model=ModelDetail, responses=MODEL_ERRORS,
-        tags=["models"])
+@v1.get("/models/{model_id}", response_model=ModelDetail, tags=["models"], responses={
+    **MODEL_ERRORS, **_error(405, "GET /v1/models/reload: reload is POST only.")})
 async def get_model(model_id: ModelId, registry: RegistryDep) -> Response:
     """A model's card (with its full system spec) and the stability report of that system."""
+    if model_id == "reload":  # the path of POST /v1/models/reload, which this route shadows
+        raise ApiError(405, "method", "reload is POST /v1/models/reload",
+                       headers={"Allow": "POST"})
     return JSONBytes(registry.get(model_id).detail_json)
 
 

@@ -355,19 +355,25 @@ class Registry:
     unavailable: dict[str, str]
     models_dir: Path
     generalists: dict[str, Generalist] = field(default_factory=dict)
+    #: Why the last load of a folder failed, where its last good version is still served.
+    reload_errors: dict[str, str] = field(default_factory=dict)
     list_json: bytes = field(repr=False, default=b"")  # GET /v1/models, prepared once
 
     @classmethod
     def build(cls, models: dict[str, LoadedModel], unavailable: dict[str, str],
-              models_dir: Path, generalists: dict[str, Generalist] | None = None) -> Registry:
-        generalists = generalists or {}
-        rows = [m.summary() for m in models.values()]
+              models_dir: Path, generalists: dict[str, Generalist] | None = None,
+              reload_errors: dict[str, str] | None = None) -> Registry:
+        generalists, reload_errors = generalists or {}, reload_errors or {}
+        rows = [{**m.summary(), "reload_error": reload_errors.get(m.id)}
+                for m in models.values()]
         rows += [{"id": k, "available": False, "reason": v, "baselines": []}
                  for k, v in unavailable.items()]
         rows.sort(key=lambda r: r["id"])
-        listing = {"models": rows, "generalists": [g.summary() for _, g in sorted(
-            generalists.items())]}
-        return cls(models, unavailable, models_dir, generalists, orjson.dumps(listing))
+        listing = {"models": rows, "generalists": [
+            {**g.summary(), "reload_error": reload_errors.get(k)}
+            for k, g in sorted(generalists.items())]}
+        return cls(models, unavailable, models_dir, generalists, reload_errors,
+                   orjson.dumps(listing))
 
     def taken(self, model_id: str) -> bool:
         """Whether ``model_id`` names a folder of the registry (served, skipped or generalist)."""
@@ -399,10 +405,15 @@ class Registry:
                                         f"{listed or 'none'})")
 
 
-def load_registry(settings: Settings) -> Registry:
-    """Load every model folder under ``settings.models_dir`` (skipping bad ones, logged)."""
+def load_registry(settings: Settings, previous: Registry | None = None) -> Registry:
+    """Load every model folder under ``settings.models_dir`` (skipping bad ones, logged).
+
+    A folder that fails to load but was served by ``previous`` (a reload) keeps its last good
+    version, with the failure in ``reload_errors``: a half-copied or corrupted update must not
+    take a working model out of service.
+    """
     root = Path(settings.models_dir)
-    models, unavailable, generalists = {}, {}, {}
+    models, unavailable, generalists, reload_errors = {}, {}, {}, {}
     if not root.is_dir():
         log.warning("models folder %s does not exist: serving no models", root)
         folders = []
@@ -421,16 +432,34 @@ def load_registry(settings: Settings) -> Registry:
                 log.info("generalist %s loaded", folder.name)
                 continue
             model = LoadedModel(folder, settings, card)
-        except ModelLoadError as exc:
-            unavailable[folder.name] = str(exc)
-            log.warning("model %s skipped: %s", folder.name, exc)
-            continue
         except Exception as exc:  # one broken folder must never stop the others
-            unavailable[folder.name] = f"unexpected error: {type(exc).__name__}: {exc}"
-            log.exception("model %s skipped: unexpected error", folder.name)
+            if isinstance(exc, ModelLoadError):
+                reason = str(exc)
+            else:
+                reason = f"unexpected error: {type(exc).__name__}: {exc}"
+                log.exception("model %s: unexpected error", folder.name)
+            kept = _last_good(previous, folder.name, models, generalists)
+            if kept:
+                reload_errors[folder.name] = reason
+                log.warning("model %s: reload failed, still serving its last good version: "
+                            "%s", folder.name, reason)
+            else:
+                unavailable[folder.name] = reason
+                log.warning("model %s skipped: %s", folder.name, reason)
             continue
         models[model.id] = model
         log.info("model %s loaded (scenario %d, N = %d, M = %d) in %.0f ms", model.id,
                  model.scenario, model.n_sensors, model.n_channels,
                  1e3 * (time.perf_counter() - start))
-    return Registry.build(models, unavailable, root, generalists)
+    return Registry.build(models, unavailable, root, generalists, reload_errors)
+
+
+def _last_good(previous: Registry | None, name: str, models: dict, generalists: dict) -> bool:
+    """Put ``previous``'s model or generalist ``name`` into ``models``/``generalists``."""
+    if previous is None:
+        return False
+    for old, new in ((previous.models, models), (previous.generalists, generalists)):
+        if name in old:
+            new[name] = old[name]
+            return True
+    return False

@@ -113,6 +113,8 @@ class ModelSummary(BaseModel):
     virtual_dim: int | None = Field(None, description="D, the actor's output size.")
     baselines: list[str] = Field([], description="Baseline policies served for it (?policy=).")
     version: Any = Field(None, description="Project version that exported it (from the card).")
+    reload_error: str | None = Field(None, description="Why the last reload of its folder "
+                                     "failed, while its last good version is still served.")
 
 
 class GeneralistSummary(BaseModel):
@@ -124,6 +126,8 @@ class GeneralistSummary(BaseModel):
     systems: dict[str, Any] | None = Field(None, description="The systems it was trained on "
                                            "(ranges of N, M, N/M; channel families).")
     version: Any = Field(None, description="Project version that exported it.")
+    reload_error: str | None = Field(None, description="Why the last reload of its folder "
+                                     "failed, while its last good version is still kept.")
 
 
 class ModelList(BaseModel):

@@ -699,3 +699,26 @@ def test_metrics_follow_the_api_key_unless_public(one_model_dir):
     public = Settings(models_dir=one_model_dir, api_key="k", metrics_public=True)
     with TestClient(create_app(public)) as c:
         assert c.get("/metrics").status_code == 200
+
+
+def test_a_model_corrupted_on_disk_keeps_its_last_good_version_on_reload(models_dir, tmp_path):
+    shutil.copytree(models_dir / "s1-n4-m2", tmp_path / "s1-n4-m2")
+    actor = tmp_path / "s1-n4-m2" / "actor.onnx"
+    good = actor.read_bytes()
+    with TestClient(create_app(Settings(models_dir=tmp_path))) as c:
+        want = c.post("/v1/models/s1-n4-m2/allocate", json=_good()).json()
+        actor.write_bytes(b"not an onnx file")
+        r = c.post("/v1/models/reload", headers=JSON)
+        assert r.status_code == 200
+        row, = r.json()["models"]
+        assert row["available"] and "onnxruntime cannot load it" in row["reload_error"]
+        assert c.get("/v1/models").json()["models"][0]["reload_error"] == row["reload_error"]
+        assert c.post("/v1/models/s1-n4-m2/allocate", json=_good()).json() == want
+        actor.write_bytes(good)
+        c.post("/v1/models/reload", headers=JSON)
+        assert c.get("/v1/models").json()["models"][0]["reload_error"] is None
+
+
+def test_get_on_reload_is_405(client):
+    r = client.get("/v1/models/reload")
+    assert r.status_code == 405 and r.headers["allow"] == "POST", r.text
