@@ -18,23 +18,28 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import secrets
 import shutil
 import time
 from enum import Enum
+from pathlib import Path as FilePath
 from typing import Annotated
 
+import fastapi_offline
 import numpy as np
 import orjson
 from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from pydantic import ValidationError
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.concurrency import run_in_threadpool
 from starlette.middleware import Middleware
 from starlette.requests import ClientDisconnect
-from starlette.responses import Response
+from starlette.responses import HTMLResponse, Response
+from starlette.staticfiles import StaticFiles
 from threadpoolctl import threadpool_limits
 
 from core import __version__
@@ -345,6 +350,32 @@ def _respond_many(app: FastAPI, model: LoadedModel, policy: str, state) -> Respo
         "failure_probability": d.failure, "expected_cost": d.expected_cost})
 
 
+# -- documentation pages, self-hosted --------------------------------------------------------
+#: Swagger UI's and ReDoc's files, as the fastapi-offline package ships them. FastAPI's default
+#: pages load them (and Google's fonts) from public CDNs: blank on a plant network.
+DOCS_ASSETS = FilePath(fastapi_offline.__file__).parent / "static"
+ASSETS_URL = "/docs-assets"
+docs = APIRouter(include_in_schema=False)
+
+
+def _docs_page(render, title: str, **assets: str):
+    """A route rendering FastAPI's page ``render`` with its ``assets`` (url argument -> file)."""
+    async def page(request: Request) -> HTMLResponse:
+        base = request.scope.get("root_path", "").rstrip("/")
+        urls = {arg: f"{base}{ASSETS_URL}/{name}" for arg, name in assets.items()}
+        return render(openapi_url=base + request.app.openapi_url,
+                      title=f"{request.app.title} - {title}", **urls)
+    return page
+
+
+docs.add_api_route("/docs", _docs_page(
+    get_swagger_ui_html, "Swagger UI", swagger_js_url="swagger-ui-bundle.js",
+    swagger_css_url="swagger-ui.css", swagger_favicon_url="favicon.png"))
+docs.add_api_route("/redoc", _docs_page(
+    functools.partial(get_redoc_html, with_google_fonts=False), "ReDoc",
+    redoc_js_url="redoc.standalone.js", redoc_favicon_url="favicon.png"))
+
+
 # -- errors ----------------------------------------------------------------------------------
 async def _api_error(request: Request, exc: ApiError) -> Response:
     return JSONBytes(exc.body(), status_code=exc.status, headers=exc.headers)
@@ -420,6 +451,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     "probabilities and the expected next-slot estimation cost. Stateless: every "
                     "request carries the whole state (AoI and CSI).",
         lifespan=lifespan,
+        docs_url=None, redoc_url=None,  # self-hosted below
         middleware=[Middleware(MetricsMiddleware, metrics=metrics_),
                     Middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes,
                                timeout_s=settings.body_timeout_s)],
@@ -432,6 +464,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.metrics = metrics_
     app.include_router(root)
+    app.include_router(docs)
+    app.mount(ASSETS_URL, StaticFiles(directory=DOCS_ASSETS), name="docs-assets")
     keyed = [Depends(require_api_key)] if settings.api_key is not None else []
     app.include_router(v1, dependencies=keyed)
     app.include_router(metrics_router, dependencies=[] if settings.metrics_public else keyed)

@@ -722,3 +722,19 @@ def test_a_model_corrupted_on_disk_keeps_its_last_good_version_on_reload(models_
 def test_get_on_reload_is_405(client):
     r = client.get("/v1/models/reload")
     assert r.status_code == 405 and r.headers["allow"] == "POST", r.text
+
+
+@pytest.mark.parametrize("page", ["/docs", "/redoc"])
+def test_documentation_pages_need_no_outside_host(client, page):
+    import re
+
+    r = client.get(page)
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    assert not re.findall(r"(?:https?:)?//[\w.-]+\.\w+", r.text), "an outside host is referenced"
+    assets = re.findall(r"""(?:src|href)=["']([^"']+)["']""", r.text)
+    assets += re.findall(r"""(?:url|_url|Url)\s*[:=]\s*["']([^"']+\.(?:js|css|png))["']""", r.text)
+    assert any(a.endswith(".js") for a in assets), assets
+    for asset in set(assets):
+        got = client.get(asset)
+        assert got.status_code == 200 and len(got.content) > 100, asset
+    assert client.get("/openapi.json").status_code == 200
