@@ -154,9 +154,22 @@ def sic_decoding(gains, channel, power, noise, blocklength=200, rate=2.0) -> Dec
 
 
 _SURE = 1e-20  # a step this reliable cannot change any product of (1 - eps) in float64
+_REFRESH_ABOVE = 1e3  # error growth of the rank-one updates above which Y is rebuilt
+#: Rows whose trace of R = I + H^T H (a bound on its condition number) is below this keep
+#: Y = H R^-1 with rank-one downdates (the paper's gains give 1e9 at most); the others take an
+#: SVD per round (:func:`_irc_sinr`), 3x slower at (50, 25) but right for any gain.
+_INVERSE_BELOW = 1e10
 #: SINRs this close (relative) are a tie, resolved to the lower index: the SVD does not give
 #: bit-identical rows for identical signatures, and float64 SINRs carry ~1e-12 of error anyway.
 _TIE = 1e-9
+
+
+def _signal_times_inverse(h: np.ndarray, remaining: np.ndarray) -> np.ndarray:
+    """``Y = H R^-1`` (B, N, M) with ``R = I + sum_{remaining i} h_i h_i^T`` (noise units)."""
+    hr = np.where(remaining[..., None], h, 0.0)
+    r = hr.transpose(0, 2, 1) @ hr  # batched BLAS, far faster than einsum here
+    r[:, np.arange(h.shape[-1]), np.arange(h.shape[-1])] += 1.0
+    return h @ np.linalg.inv(r)  # R is symmetric, so H R^-1 = (R^-1 H^T)^T
 
 
 def _irc_sinr(h: np.ndarray, remaining: np.ndarray) -> np.ndarray:
@@ -192,11 +205,20 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
     ``h_n^T (noise I + sum_{i != n remaining} h_i h_i^T)^-1 h_n`` (ties, within a relative
     ``_TIE``: lower index) and the decoder stops at the first failure.
 
-    One SVD per round gives every remaining sensor's SINR (:func:`_irc_sinr`), right for any
-    accepted gain. Signals whose step error is below ``_SURE`` (1e-20) are all decoded in one round:
-    removing a signal only raises the others' SINR, so they would be decoded, each surely,
-    before any uncertain step whatever their order, and ``1 - eps`` rounds to 1. Their order
-    within the block is by decreasing SINR (README, "Where this departs from DESIGN.md").
+    By the matrix inversion lemma that SINR is ``s_n / (1 - s_n)`` with
+    ``s_n = h_n^T R^-1 h_n`` and ``R`` the covariance of *all* remaining signals plus noise,
+    so one inverse serves every sensor of a round; where ``R`` is too ill-conditioned to
+    invert (trace above ``_INVERSE_BELOW``), one SVD per round does (:func:`_irc_sinr`).
+    Two exact shortcuts keep rounds few:
+
+    - Signals whose step error is below ``_SURE`` (1e-20) are all decoded in one round:
+      removing a signal only raises the others' SINR, so they would be decoded, each surely,
+      before any uncertain step whatever their order, and ``1 - eps`` rounds to 1. Their
+      order within the block is by decreasing SINR.
+    - After an uncertain step (moderate SINR) the decoded signal leaves ``R`` by a rank-one
+      update of ``Y = H R^-1``. An update loses up to ``log10(1 + SINR)`` digits, so ``Y`` is
+      rebuilt exactly after a block or once the accumulated loss exceeds 3 digits (why: the
+      README's "Where this departs from DESIGN.md").
     """
     gains, _, power = _check_shapes(gains, power=power)
     if power.shape != gains.shape:
@@ -212,34 +234,53 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
     order = np.full((b, n_sensors), UNSCHEDULED, dtype=np.int64)
     decoded = np.zeros(b, dtype=np.int64)  # steps taken so far in each row
     alive = np.ones(b, dtype=bool)  # the chain can still succeed
+    well = n_channels + (h * h).sum((1, 2)) < _INVERSE_BELOW  # trace of R
+    y = np.zeros_like(h)
+    growth = np.full(b, np.inf)  # error growth of Y since it was last rebuilt
+    rows = np.arange(b)
     while True:
-        rows = np.flatnonzero(alive & remaining.any(-1))
-        if not rows.size:
+        active = alive & remaining.any(-1)
+        if not active.any():
             break
-        left = remaining[rows]
-        sinr = _irc_sinr(h[rows], left)
+        stale = active & well & (growth > _REFRESH_ABOVE)
+        if stale.any():
+            y[stale] = _signal_times_inverse(h[stale], remaining[stale])
+            growth[stale] = 1.0
+        s = (y * h).sum(-1)
+        sinr = np.where(remaining, s / np.maximum(1.0 - s, 1e-300), -np.inf)
+        ill = active & ~well
+        if ill.any():
+            sinr[ill] = _irc_sinr(h[ill], remaining[ill])
         eps = block_error_rate(np.maximum(sinr, 0.0), blocklength, rate)
-        sure = left & (eps < _SURE)
+        sure = remaining & (eps < _SURE) & active[:, None]
         block = sure.any(-1)
         # Block rounds: every sure signal at once, by decreasing SINR (ties: lower index).
         rank = np.argsort(np.argsort(-np.where(sure, sinr, -np.inf), axis=-1, kind="stable"),
                           axis=-1, kind="stable")
-        order[rows] = np.where(sure, decoded[rows, None] + rank, order[rows])
-        step_eps[rows] = np.where(sure, eps, step_eps[rows])
-        decoded[rows] += sure.sum(-1)
-        remaining[rows] = left & ~sure
-        # Uncertain rounds: the single strongest signal (first of the near-maxima).
-        single = ~block
+        order = np.where(sure, decoded[:, None] + rank, order)
+        step_eps = np.where(sure, eps, step_eps)
+        decoded += sure.sum(-1)
+        remaining &= ~sure
+        growth[block] = np.inf
+        # Uncertain rounds: the single strongest signal (first of the near-maxima), then a
+        # rank-one downdate where Y is kept.
+        single = active & ~block
         if not single.any():
             continue
-        r, s = rows[single], sinr[single]
-        p = np.argmax(s >= s.max(-1, keepdims=True) * (1.0 - _TIE), axis=-1)
-        e = eps[single, p]
-        step_eps[r, p] = e
+        near = sinr >= sinr.max(-1, keepdims=True) * (1.0 - _TIE)
+        r, p = rows[single], np.argmax(near, axis=-1)[single]
+        step_eps[r, p] = eps[r, p]
         order[r, p] = decoded[r]
         decoded[r] += 1
         remaining[r, p] = False
-        alive[r] &= e < 1.0  # after a sure failure nothing more is delivered
+        alive[r] &= eps[r, p] < 1.0  # after a sure failure nothing more is delivered
+        kept = well[r]
+        r, p = r[kept], p[kept]
+        # R^-1 += u u^T / (1 - s_p) with u = R^-1 h_p = Y[p]
+        coef = 1.0 / np.maximum(1.0 - s[r, p], 1e-300)
+        u = y[r, p]
+        y[r] += (np.einsum("bnm,bm->bn", y[r], h[r, p]) * coef[:, None])[..., None] * u[:, None, :]
+        growth[r] *= np.maximum(coef, 1.0)
     # Scheduled sensors behind a sure failure are decoded after it and fail: keep them in the
     # chain (step eps 1) so the order is complete.
     order = np.where(scheduled & (order == UNSCHEDULED), n_sensors, order)

@@ -197,3 +197,19 @@ def test_irc_sic_extreme_gains_against_exact_oracle(gain):
     gains, power = (np.stack(x) for x in zip(*cases[2:]))
     np.testing.assert_allclose(irc_sic_failure(gains, power, NOISE),
                                [irc_sic_failure(g, p, NOISE) for g, p in cases[2:]], atol=1e-12)
+
+
+def test_irc_sic_batch_mixing_ordinary_and_extreme_gains():
+    # One batch, rows on both sides of the inverse/SVD switch: each as if alone, and the
+    # ordinary rows as the float oracle has them.
+    rng = np.random.default_rng(11)
+    gains = LEVELS[rng.integers(0, len(LEVELS), (6, 5, 3))]
+    gains[::2] *= 1e20
+    power = rng.uniform(0, P_MAX, (6, 5, 3)) * (rng.random((6, 5, 3)) < 0.7)
+    fail = irc_sic_failure(gains, power, NOISE)
+    for i in range(6):
+        np.testing.assert_allclose(fail[i], irc_sic_failure(gains[i], power[i], NOISE),
+                                   atol=1e-12)
+        if i % 2:
+            np.testing.assert_allclose(fail[i], irc_sic_failure_loop(gains[i], power[i], NOISE),
+                                       atol=1e-9)
