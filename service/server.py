@@ -48,8 +48,9 @@ class HeaderDeadlineProtocol(HttpToolsProtocol):
         super().on_headers_complete()
 
     def on_response_complete(self) -> None:
+        idle = not self.pipeline  # else the next request, headers complete, starts now
         super().on_response_complete()
-        if not self.transport.is_closing():
+        if idle and not self.transport.is_closing():
             self._arm()
 
     def connection_lost(self, exc) -> None:
