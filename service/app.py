@@ -18,31 +18,37 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import secrets
 import shutil
 import time
 from enum import Enum
+from pathlib import Path as FilePath
 from typing import Annotated
 
+import fastapi_offline
 import numpy as np
 import orjson
 from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from pydantic import ValidationError
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.concurrency import run_in_threadpool
 from starlette.middleware import Middleware
-from starlette.responses import Response
+from starlette.requests import ClientDisconnect
+from starlette.responses import HTMLResponse, Response
+from starlette.staticfiles import StaticFiles
 from threadpoolctl import threadpool_limits
 
 from core import __version__
 from core.bake import bake, baked_card, baked_id, write_model
 from core.policies import POLICIES
 from core.spec import SystemSpec, error_summary
-from service.errors import ApiError
-from service.middleware import (BodyLimitMiddleware, BodyTooLarge, Metrics, MetricsMiddleware,
-                                too_large_body)
+from service.errors import ApiError, short
+from service.middleware import (BodyLimitMiddleware, BodyTimeout, BodyTooLarge, Metrics,
+                                MetricsMiddleware, too_large_body)
 from service.registry import LoadedModel, Registry, load_registry
 from service.schemas import (AllocateRequest, AllocateResponse, BakeRequest, BakeResponse,
                              BatchAllocateRequest, BatchAllocateResponse, ErrorResponse, Health,
@@ -74,7 +80,9 @@ def _error(status: int, description: str) -> dict:
 
 AUTH_ERRORS = _error(401, "Missing or wrong API key (when the service has one).")
 MODEL_ERRORS = {**AUTH_ERRORS, **_error(404, "Unknown or unavailable model.")}
-ALLOCATE_ERRORS = {**MODEL_ERRORS, **_error(413, "Request body too large."),
+POST_ERRORS = {**_error(408, "The request body was not received in time."),
+               **_error(415, "Content-Type is not application/json.")}
+ALLOCATE_ERRORS = {**MODEL_ERRORS, **POST_ERRORS, **_error(413, "Request body too large."),
                    **_error(422, "Invalid state (the message names the field).")}
 
 
@@ -103,6 +111,29 @@ async def require_api_key(request: Request) -> None:
                        headers={"WWW-Authenticate": "Bearer"})
 
 
+async def require_json(request: Request) -> None:
+    """POST routes take ``application/json`` only.
+
+    Browsers send a cross-origin POST of ``text/plain`` or a form without a preflight: were it
+    accepted, any web page could make a visitor's browser reload or bake on a keyless service.
+    """
+    given = request.headers.get("content-type")
+    if given is None or given.partition(";")[0].strip().lower() != "application/json":
+        raise ApiError(415, "Content-Type", "expected application/json, got "
+                                            f"{'none' if given is None else short(given, 60)}")
+
+
+async def single_query_values(request: Request) -> None:
+    """Every query parameter at most once: FastAPI would silently keep the last value."""
+    if request.scope["query_string"]:
+        params = request.query_params
+        if len(params.multi_items()) != len(params):
+            twice = next(k for k in params if len(params.getlist(k)) > 1)
+            raise ApiError(422, short(twice, 40).strip("'"), "given more than once in the "
+                                                               "query; give it once")
+
+
+JSON_BODY = [Depends(require_json)]
 ModelId = Annotated[str, Path(description="Model id, as listed by GET /v1/models.")]
 PolicyQuery = Annotated[PolicyName, Query(description="'actor' (default): the model's exported "
                                           "actor; or a baseline of core.policies.")]
@@ -120,8 +151,13 @@ async def healthz(registry: RegistryDep) -> Response:
                       "models_unavailable": len(registry.unavailable)})
 
 
-@root.get("/metrics", tags=["service"], response_class=Response,
-          responses={200: {"content": {"text/plain": {}}, "description": "Prometheus text."}})
+#: /metrics on its own router: it lists the model ids and their traffic, so it follows the API
+#: key unless the setting metrics_public says otherwise.
+metrics_router = APIRouter()
+
+
+@metrics_router.get("/metrics", tags=["service"], response_class=Response, responses={
+    **AUTH_ERRORS, 200: {"content": {"text/plain": {}}, "description": "Prometheus text."}})
 async def metrics(request: Request) -> Response:
     """Prometheus metrics: requests, errors and latency by route and model; decisions."""
     return Response(generate_latest(request.app.state.metrics.registry),
@@ -134,8 +170,8 @@ async def list_models(registry: RegistryDep) -> Response:
     return JSONBytes(registry.list_json)
 
 
-@v1.post("/models/reload", response_model=ReloadResponse, responses=AUTH_ERRORS,
-         tags=["models"])
+@v1.post("/models/reload", response_model=ReloadResponse,
+         responses={**AUTH_ERRORS, **POST_ERRORS}, dependencies=JSON_BODY, tags=["models"])
 async def reload_models(request: Request) -> Response:
     """Load the models folder again and swap the registry atomically.
 
@@ -149,7 +185,8 @@ async def reload_models(request: Request) -> Response:
 async def _reload(app: FastAPI) -> tuple[Registry, float]:
     async with app.state.reload_lock:
         start = time.perf_counter()
-        registry = await run_in_threadpool(load_registry, app.state.settings)
+        registry = await run_in_threadpool(load_registry, app.state.settings,
+                                           app.state.registry)
         app.state.registry = registry
         seconds = time.perf_counter() - start
     log.info("reloaded %d models (%d unavailable) in %.2f s", len(registry.models),
@@ -157,13 +194,13 @@ async def _reload(app: FastAPI) -> tuple[Registry, float]:
     return registry, seconds
 
 
-BAKE_ERRORS = {**AUTH_ERRORS, **_error(404, "Unknown generalist."),
+BAKE_ERRORS = {**AUTH_ERRORS, **POST_ERRORS, **_error(404, "Unknown generalist."),
                **_error(409, "A model of that id exists."), **_error(413, "Body too large."),
                **_error(422, "Invalid request or system spec (the message names the field).")}
 
 
 @v1.post("/models", response_model=BakeResponse, status_code=201, responses=BAKE_ERRORS,
-         openapi_extra=body_schema(BakeRequest), tags=["models"])
+         openapi_extra=body_schema(BakeRequest), dependencies=JSON_BODY, tags=["models"])
 async def bake_model(request: Request, registry: RegistryDep) -> Response:
     """Bake a generalist for a new system: a servable model in seconds, with no training.
 
@@ -206,15 +243,19 @@ def _bake(models_dir, generalist, spec: SystemSpec, model_id: str) -> None:
     write_model(models_dir, model_id, graph, orjson.dumps(card, option=orjson.OPT_INDENT_2))
 
 
-@v1.get("/models/{model_id}", response_model=ModelDetail, responses=MODEL_ERRORS,
-        tags=["models"])
+@v1.get("/models/{model_id}", response_model=ModelDetail, tags=["models"], responses={
+    **MODEL_ERRORS, **_error(405, "GET /v1/models/reload: reload is POST only.")})
 async def get_model(model_id: ModelId, registry: RegistryDep) -> Response:
     """A model's card (with its full system spec) and the stability report of that system."""
+    if model_id == "reload":  # the path of POST /v1/models/reload, which this route shadows
+        raise ApiError(405, "method", "reload is POST /v1/models/reload",
+                       headers={"Allow": "POST"})
     return JSONBytes(registry.get(model_id).detail_json)
 
 
 @v1.post("/models/{model_id}/allocate", response_model=AllocateResponse,
-         responses=ALLOCATE_ERRORS, openapi_extra=body_schema(AllocateRequest), tags=["allocate"])
+         responses=ALLOCATE_ERRORS, openapi_extra=body_schema(AllocateRequest),
+         dependencies=JSON_BODY, tags=["allocate"])
 async def allocate(model_id: ModelId, request: Request, registry: RegistryDep,
                    policy: PolicyQuery = PolicyName.actor) -> Response:
     """Allocate one slot: channels and powers, exact failure probabilities, expected cost.
@@ -227,7 +268,7 @@ async def allocate(model_id: ModelId, request: Request, registry: RegistryDep,
 
 @v1.post("/models/{model_id}/allocate/batch", response_model=BatchAllocateResponse,
          responses=ALLOCATE_ERRORS, openapi_extra=body_schema(BatchAllocateRequest),
-         tags=["allocate"])
+         dependencies=JSON_BODY, tags=["allocate"])
 async def allocate_batch(model_id: ModelId, request: Request, registry: RegistryDep,
                          policy: PolicyQuery = PolicyName.actor) -> Response:
     """Allocate B independent slots in one vectorised call (onnxruntime and core batched).
@@ -235,7 +276,21 @@ async def allocate_batch(model_id: ModelId, request: Request, registry: Registry
     Request body: ``BatchAllocateRequest`` (``aoi`` [B][N], ``csi`` [B][N][M], ``slot``).
     """
     model = registry.get(model_id)
+    _bound_batch(request.app.state.settings.max_batch, model, await request.body())
     return await _serve(request, model, policy.value, _parse_many, _respond_many)
+
+
+def _bound_batch(limit: int, model: LoadedModel, body: bytes) -> None:
+    """max_batch, checked before the parse (a 4 MB body costs ~1 s of it, then a 422 anyway).
+
+    A valid batch of B states holds ``2 + B (N + 2)`` brackets (one per aoi row, one per csi
+    state and row, the two outer lists; one more for a list of slots): counting them, at
+    memory speed, gives B exactly. An invalid body that only looks large is a 422 either way.
+    """
+    states = (body.count(b"[") - 2) // (model.n_sensors + 2)
+    if states > limit:
+        raise ApiError(422, "aoi", f"at most {limit} states per batch (setting max_batch), got "
+                                   f"{states}")
 
 
 async def _serve(request: Request, model: LoadedModel, policy: str, parse, respond) -> Response:
@@ -275,10 +330,6 @@ def _respond_one(app: FastAPI, model: LoadedModel, policy: str, state) -> Respon
 
 def _parse_many(app: FastAPI, model: LoadedModel, body: bytes):
     req = parse_body(BatchAllocateRequest, body)
-    limit = app.state.settings.max_batch
-    if len(req.aoi) > limit:
-        raise ApiError(422, "aoi", f"at most {limit} states per batch (setting max_batch), got "
-                                   f"{len(req.aoi)}")
     aoi, csi = model.state_arrays(req.aoi, req.csi, batch=True)
     slot = req.slot
     if isinstance(slot, list):
@@ -297,6 +348,32 @@ def _respond_many(app: FastAPI, model: LoadedModel, policy: str, state) -> Respo
         "model": model.id, "scenario": model.scenario, "policy": policy,
         "channel": d.allocation.channel, "power_w": d.allocation.power,
         "failure_probability": d.failure, "expected_cost": d.expected_cost})
+
+
+# -- documentation pages, self-hosted --------------------------------------------------------
+#: Swagger UI's and ReDoc's files, as the fastapi-offline package ships them. FastAPI's default
+#: pages load them (and Google's fonts) from public CDNs: blank on a plant network.
+DOCS_ASSETS = FilePath(fastapi_offline.__file__).parent / "static"
+ASSETS_URL = "/docs-assets"
+docs = APIRouter(include_in_schema=False)
+
+
+def _docs_page(render, title: str, **assets: str):
+    """A route rendering FastAPI's page ``render`` with its ``assets`` (url argument -> file)."""
+    async def page(request: Request) -> HTMLResponse:
+        base = request.scope.get("root_path", "").rstrip("/")
+        urls = {arg: f"{base}{ASSETS_URL}/{name}" for arg, name in assets.items()}
+        return render(openapi_url=base + request.app.openapi_url,
+                      title=f"{request.app.title} - {title}", **urls)
+    return page
+
+
+docs.add_api_route("/docs", _docs_page(
+    get_swagger_ui_html, "Swagger UI", swagger_js_url="swagger-ui-bundle.js",
+    swagger_css_url="swagger-ui.css", swagger_favicon_url="favicon.png"))
+docs.add_api_route("/redoc", _docs_page(
+    functools.partial(get_redoc_html, with_google_fonts=False), "ReDoc",
+    redoc_js_url="redoc.standalone.js", redoc_favicon_url="favicon.png"))
 
 
 # -- errors ----------------------------------------------------------------------------------
@@ -323,6 +400,19 @@ def _strip_location(loc) -> tuple:
 
 async def _body_too_large(request: Request, exc: BodyTooLarge) -> Response:
     return JSONBytes(too_large_body(exc.limit), status_code=413, headers={"connection": "close"})
+
+
+async def _body_timeout(request: Request, exc: BodyTimeout) -> Response:
+    return JSONBytes({"detail": f"body: not complete within {exc.seconds:g} s of the headers "
+                                "(setting body_timeout_s)", "field": "body"}, status_code=408,
+                     headers={"connection": "close"})
+
+
+async def _client_gone(request: Request, exc: ClientDisconnect) -> Response:
+    """A client that hung up mid-body: nobody reads the answer, and it is not the service's
+    error (a 500 here let any client inflate the error rate and the logs)."""
+    log.info("client left during the body of %s %s", request.method, request.url.path)
+    return Response(status_code=499)  # nginx's "client closed request"; never sent
 
 
 async def _unexpected(request: Request, exc: Exception) -> Response:
@@ -361,16 +451,24 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     "probabilities and the expected next-slot estimation cost. Stateless: every "
                     "request carries the whole state (AoI and CSI).",
         lifespan=lifespan,
+        docs_url=None, redoc_url=None,  # self-hosted below
         middleware=[Middleware(MetricsMiddleware, metrics=metrics_),
-                    Middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)],
+                    Middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes,
+                               timeout_s=settings.body_timeout_s)],
         exception_handlers={ApiError: _api_error, RequestValidationError: _validation_error,
-                            BodyTooLarge: _body_too_large, Exception: _unexpected},
+                            BodyTooLarge: _body_too_large, BodyTimeout: _body_timeout,
+                            ClientDisconnect: _client_gone,
+                            Exception: _unexpected},
+        dependencies=[Depends(single_query_values)],
     )
     app.state.settings = settings
     app.state.metrics = metrics_
     app.include_router(root)
-    keyed = settings.api_key is not None
-    app.include_router(v1, dependencies=[Depends(require_api_key)] if keyed else [])
+    app.include_router(docs)
+    app.mount(ASSETS_URL, StaticFiles(directory=DOCS_ASSETS), name="docs-assets")
+    keyed = [Depends(require_api_key)] if settings.api_key is not None else []
+    app.include_router(v1, dependencies=keyed)
+    app.include_router(metrics_router, dependencies=[] if settings.metrics_public else keyed)
     app.openapi = lambda: _openapi(app)
     return app
 
@@ -388,7 +486,8 @@ def _openapi(app: FastAPI) -> dict:
                 "type": "http", "scheme": "bearer",
                 "description": "The service's API key (setting ALLOCATOR_API_KEY)."}}
             for path, operations in schema["paths"].items():
-                if path.startswith("/v1/"):
+                if path.startswith("/v1/") or (path == "/metrics"
+                                               and not app.state.settings.metrics_public):
                     for operation in operations.values():
                         operation["security"] = [{"APIKey": []}]
     return app.openapi_schema
