@@ -1,0 +1,127 @@
+"""training.sweep: the smoke grid on a local Ray, resume, selection, tables and the estimate."""
+
+import csv
+import io
+import json
+import re
+
+import pytest
+
+from training import sweep as sw
+
+ROW = (4, 2)
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """The whole smoke grid, run once on a local Ray with 2 CPUs."""
+    out = tmp_path_factory.mktemp("sweep")
+    written = sw.sweep("smoke", out, cpus=2, log=lambda *_: None)
+    return out, written
+
+
+def test_smoke_grid_runs_every_cell_on_local_ray(smoke):
+    out, written = smoke
+    cells = sw.grid_cells(sw.GRIDS["smoke"])
+    assert sorted(r["column"] for r in written) == sorted(c.name for _, c in cells)
+    for _, col in cells:
+        record = json.loads(sw.cell_path(out, ROW, col.name, 1.0).read_text())
+        assert record["row"] == list(ROW) and record["budget_scale"] == 1.0
+        if col.kind == "baselines":
+            assert set(record["results"]) == {"round_robin", "greedy", "persistent"}
+        else:
+            envs = 4 if col.kind == "dqn" else 8
+            assert record["episodes"] == 16 and record["updates"] == 16 // envs
+        if col.kind == "ppo":
+            assert (out / "models" / record["model"] / "actor.onnx").is_file()
+    loaded = sw.load_cells(out)
+    # our recipe starts exactly at the greedy and keeps its start unless it beats it
+    for s in (1, 2, 3):
+        greedy = loaded[(ROW, f"baselines-s{s}")]["results"]["greedy"]["mean"]
+        assert loaded[(ROW, f"ours-s{s}")]["mean"] <= greedy * 1.02
+
+
+def test_finished_cells_are_skipped_and_a_lost_cell_resumes(smoke):
+    out, _ = smoke
+    assert sw.sweep("smoke", out, cpus=2, log=lambda *_: None) == []  # no Ray started
+    path = sw.cell_path(out, ROW, "paper-s2", 1.0)
+    before = json.loads(path.read_text())
+    path.unlink()  # as if the sweep was killed before writing it
+    [again] = sw.sweep("smoke", out, cpus=2, cells=["paper-s2"], log=lambda *_: None)
+    assert again["column"] == "paper-s2" and again["mean"] == before["mean"]
+    assert again["train_call_s"] < before["train_call_s"] + 5  # the finished run, not retrained
+
+
+def test_tables_and_figures_from_the_cells(smoke):
+    out, _ = smoke
+    files = sw.write_tables("smoke", out)
+    names = {p.name for p in files}
+    assert names == {"table3.md", "table3.csv", "table4.md", "estimate.md", "fig5a.png",
+                     "fig5b.png"}
+    table3 = (out / "table3.md").read_text()
+    assert "| (4, 2, 2) |" in table3 and "not run" not in table3
+    rows = list(csv.DictReader(io.StringIO((out / "table3.csv").read_text())))
+    assert len(rows) == len(sw.grid_cells(sw.GRIDS["smoke"]))
+    for r in rows:
+        assert r["status"] == "done" and float(r["ratio_to_bound"]) >= 1 - 1e-9
+    assert "not run" not in (out / "table4.md").read_text()
+    timing = json.loads((out / "timing.json").read_text())
+    assert all(t["onnx"] > 0 and t["actor"] > t["onnx"] for t in timing.values())
+    for name in ("fig5a.png", "fig5b.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_unrun_cells_say_so(tmp_path):
+    sw.write_tables("paper", tmp_path, timing=False)
+    table3 = (tmp_path / "table3.md").read_text()
+    assert len(re.findall(r"^\| \(\d+, \d+, [\d.]+\) \|", table3, re.M)) == 3 * 16
+    assert "not enumerable" in table3 and "46.62" in table3  # the paper's DQN at (6,3)
+    rows = list(csv.DictReader(io.StringIO((tmp_path / "table3.csv").read_text())))
+    assert {r["status"] for r in rows} == {"not run"}
+
+
+def test_dqn_cells_only_where_enumerable():
+    rows = {r for r, c in sw.grid_cells(sw.GRIDS["paper"]) if c.kind == "dqn"}
+    assert rows == {(6, 3), (10, 5), (10, 4)}  # 120, 30240 and 5040 actions; (15,5): 360360
+
+
+def test_cells_selection_narrows_and_names_mistakes():
+    cells = sw.grid_cells(sw.GRIDS["paper"])
+    picked = sw.select(cells, ["n10-m5,n20-m10", "paper-s1,baselines-s1"])
+    assert {(sw.row_name(r), c.name) for r, c in picked} == {
+        ("n10-m5", "paper-s1"), ("n10-m5", "baselines-s1"), ("n20-m10", "paper-s1"),
+        ("n20-m10", "baselines-s1")}
+    with pytest.raises(ValueError, match="--cells: unknown \\['n7-m3'\\]"):
+        sw.select(cells, ["n7-m3"])
+
+
+def test_bad_options_exit_with_one_line():
+    with pytest.raises(SystemExit, match="--budget-scale"):
+        sw.main(["--grid", "smoke", "--budget-scale", "0"])
+    with pytest.raises(SystemExit, match="--cells: unknown"):
+        sw.main(["--grid", "smoke", "--cells", "n9-m9"])
+
+
+def _baseline(row, wall_s, scale=1.0, mean=10.0):
+    return {"row": list(row), "column": "baselines-s1", "kind": "baselines", "scenario": 1,
+            "budget_scale": scale, "wall_s": wall_s, "best": "greedy",
+            "results": {"greedy": {"mean": mean, "ci95": [mean, mean]}},
+            "lower_bounds": {"floor": 5.0}}
+
+
+def test_the_largest_budget_of_a_cell_is_the_one_shown(tmp_path):
+    for scale, mean in ((0.1, 30.0), (1.0, 20.0), (0.5, 25.0)):
+        path = sw.cell_path(tmp_path, ROW, "baselines-s1", scale)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(_baseline(ROW, 1.0, scale, mean)))
+    [record] = sw.load_cells(tmp_path).values()
+    assert record["budget_scale"] == 1.0 and record["results"]["greedy"]["mean"] == 20.0
+
+
+def test_estimate_scales_measured_cells_by_the_input_size():
+    grid = sw.Grid(((4, 2), (8, 4)))
+    cells = {((4, 2), "baselines-s1"): _baseline((4, 2), wall_s=36.0)}
+    total, longest, count, unknown = sw.estimate_seconds(grid, cells)
+    assert (total, longest, count) == (144.0, 144.0, 1)  # (8,4): 4x the inputs of (4,2)
+    assert "n8-m4 paper-s1" in unknown and "n4-m2 baselines-s1" not in unknown
+    assert "| 2 | 0.0 h |" in sw.estimate(grid, cells, machines=(2,), cores=1)
