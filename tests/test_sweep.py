@@ -125,3 +125,13 @@ def test_estimate_scales_measured_cells_by_the_input_size():
     assert (total, longest, count) == (144.0, 144.0, 1)  # (8,4): 4x the inputs of (4,2)
     assert "n8-m4 paper-s1" in unknown and "n4-m2 baselines-s1" not in unknown
     assert "| 2 | 0.0 h |" in sw.estimate(grid, cells, machines=(2,), cores=1)
+
+
+def test_the_bound_comes_from_any_cell_of_the_row_and_scenario():
+    learner = {"row": [4, 2], "column": "paper-s3", "kind": "ppo", "scenario": 3,
+               "budget_scale": 0.5, "mean": 30.0, "ci95": [29.0, 31.0],
+               "lower_bounds": {"floor": 12.0}}
+    cells = {((4, 2), "paper-s3"): learner}
+    assert sw.bound(cells, (4, 2), 3) == 12.0
+    assert sw.bound(cells, (4, 2), 2) is None
+    assert sw._mark(cells, (4, 2), "paper-s3") == "30.00 (2.50x) [budget x0.5]"

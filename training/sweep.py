@@ -49,7 +49,7 @@ import numpy as np
 from core.cli import user_errors
 from core.files import atomic_write_bytes
 from core.spec import SystemSpec, generate
-from training.common import atomic_write_json, model_id, paper_episodes
+from training.common import atomic_write_json, is_hard, model_id, paper_episodes, read_jsonl
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEM_SEED = 0
@@ -234,15 +234,13 @@ def _learner(grid: Grid, spec, row, col: Column, scale: float, out: Path) -> dic
         from training.evaluate import onnx_mean_fn
         from training.export import export
         mapping = cfg.mapping
-        model = model_id(col.scenario, row[0], row[1], mapping, col.recipe,
-                         grid.channels == "transition")
-        model = cell_name(model, scale)
+        model = cell_name(model_id(col.scenario, row[0], row[1], mapping, col.recipe,
+                                   is_hard(spec)), scale)
         folder = export(ckpt, out / "models", evaluate=False, model_name=model)
         policy = virtual_action_policy(onnx_mean_fn(folder / "actor.onnx"), spec,
                                        col.scenario, mapping)
     report = _evaluate(grid, spec, col.scenario, {"actor": policy}, mapping)
-    log = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()
-           if line.strip()]
+    log = read_jsonl(run_dir / "metrics.jsonl")
     updates = [r for r in log if "update_s" in r]
     return {"recipe": "dqn" if col.kind == "dqn" else col.recipe, "mapping": mapping,
             "model": model, "episodes": episodes,
@@ -322,8 +320,11 @@ def load_cells(out) -> dict:
 
 
 def bound(cells: dict, row, scenario: int) -> float | None:
-    base = cells.get((row, f"baselines-s{scenario}"))
-    return None if base is None else max(base["lower_bounds"].values())
+    """The largest lower bound of ``row`` in ``scenario``, from any finished cell of it."""
+    for (r, column), record in cells.items():
+        if r == tuple(row) and COLUMN[column].scenario == scenario:
+            return max(record["lower_bounds"].values())
+    return None
 
 
 def _value(cells: dict, row, column: str) -> float | None:
