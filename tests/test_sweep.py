@@ -91,6 +91,9 @@ def test_cells_selection_narrows_and_names_mistakes():
     assert {(sw.row_name(r), c.name) for r, c in picked} == {
         ("n10-m5", "paper-s1"), ("n10-m5", "baselines-s1"), ("n20-m10", "paper-s1"),
         ("n20-m10", "baselines-s1")}
+    one = sw.select(cells, ["n6-m3/dqn-s1,n20-m10/ours-s2"])
+    assert {(sw.row_name(r), c.name) for r, c in one} == {("n6-m3", "dqn-s1"),
+                                                           ("n20-m10", "ours-s2")}
     with pytest.raises(ValueError, match="--cells: unknown \\['n7-m3'\\]"):
         sw.select(cells, ["n7-m3"])
 

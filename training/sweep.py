@@ -4,6 +4,7 @@
 
     python -m training.sweep --grid paper                        # local Ray, every CPU
     python -m training.sweep --grid paper --cells n10-m5,n20-m10 --cells paper-s1,baselines-s1
+    python -m training.sweep --grid paper --cells n6-m3/dqn-s1,n10-m5/dqn-s1
     python -m training.sweep --grid paper --cells n51-m17 --budget-scale 0.05   # a quick look
     python -m training.sweep --grid hard --address ray://head:10001 --out /shared/results/hard
     python -m training.sweep --grid paper --tables-only          # rewrite the tables and figures
@@ -153,15 +154,18 @@ def grid_cells(grid: Grid) -> list[tuple[tuple[int, int], Column]]:
 
 
 def select(cells, patterns: list[str]) -> list:
-    """Keep the cells every ``--cells`` option (comma-separated row and/or column names) names."""
-    known = {row_name(r) for r, _ in cells} | set(COLUMN)
+    """Keep the cells every ``--cells`` option names: comma-separated rows (``n10-m5``),
+    columns (``paper-s1``) and single cells (``n10-m5/paper-s1``)."""
+    known = {row_name(r) for r, _ in cells} | set(COLUMN) | {
+        f"{row_name(r)}/{c.name}" for r, c in cells}
     for group in patterns:
         names = {x.strip() for x in group.split(",") if x.strip()}
         unknown = names - known
         if unknown:
             raise ValueError(f"--cells: unknown {sorted(unknown)}; rows are like n10-m5, "
-                             f"columns {list(COLUMN)}")
-        cells = [(r, c) for r, c in cells if row_name(r) in names or c.name in names]
+                             f"columns {list(COLUMN)}, cells like n10-m5/paper-s1")
+        cells = [(r, c) for r, c in cells if names & {
+            row_name(r), c.name, f"{row_name(r)}/{c.name}"}]
     return cells
 
 
@@ -590,8 +594,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Ray cluster: auto or ray://HOST:PORT (default: a local Ray)")
     p.add_argument("--cpus", type=int, default=None, help="local Ray's CPUs (default: all)")
     p.add_argument("--cells", action="append", default=[],
-                   help="comma-separated rows (n10-m5) and/or columns (paper-s1); repeatable, "
-                        "each option narrows the selection")
+                   help="comma-separated rows (n10-m5), columns (paper-s1) and cells "
+                        "(n10-m5/paper-s1); repeatable, each option narrows the selection")
     p.add_argument("--budget-scale", type=float, default=1.0,
                    help="multiply every training budget (quick looks; kept in the results)")
     p.add_argument("--tables-only", action="store_true", help="only rewrite the tables")
