@@ -130,6 +130,17 @@ def test_estimate_scales_measured_cells_by_the_input_size():
     assert "| 2 | 0.0 h |" in sw.estimate(grid, cells, machines=(2,), cores=1)
 
 
+def test_estimate_of_a_cell_run_at_a_smaller_budget_uses_its_own_cost():
+    grid = sw.Grid(((6, 3),))
+    e = sw.paper_episodes(6, 3)  # 2122
+    dqn = {"row": [6, 3], "column": "dqn-s1", "kind": "dqn", "scenario": 1,
+           "budget_scale": 0.1, "slots": 212 * 128, "train_s": 212.0, "eval_s": 30.0,
+           "lower_bounds": {"floor": 1.0}}
+    total, _, count, unknown = sw.estimate_seconds(grid, {((6, 3), "dqn-s1"): dqn})
+    assert count == 1 and total == pytest.approx(e + 30.0)  # 1 s per episode, then the eval
+    assert "n6-m3 dqn-s1" not in unknown and "n6-m3 paper-s1" in unknown
+
+
 def test_the_bound_comes_from_any_cell_of_the_row_and_scenario():
     learner = {"row": [4, 2], "column": "paper-s3", "kind": "ppo", "scenario": 3,
                "budget_scale": 0.5, "mean": 30.0, "ci95": [29.0, 31.0],

@@ -55,6 +55,7 @@ from training.common import atomic_write_json, is_hard, model_id, paper_episodes
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEM_SEED = 0
 EVAL_SEED = 12345  # = training.evaluate.DEFAULT_SEED: the cards' evaluation streams
+EPISODE_SLOTS = 128  # T of Table II, every learner's episode_length
 
 #: Table III of the paper, (N, M) -> column -> average sum MSE (10,000 slots).
 PAPER_TABLE3 = {
@@ -209,21 +210,31 @@ def _baselines(grid: Grid, spec, scenario: int) -> dict:
             "best": report["best_baseline"], "lower_bounds": report["lower_bounds"]}
 
 
+def full_episodes(grid: Grid, row, col: Column) -> int:
+    """A learner cell's training episodes at budget scale 1: the grid's override, else 800
+    for our recipe (PPO after its expert start), else the paper's E (Table II)."""
+    from training.train import OURS_EPISODES
+    override = grid.overrides.get("dqn" if col.kind == "dqn" else col.recipe, {})
+    if "episodes" in override:
+        return override["episodes"]
+    return OURS_EPISODES if col.recipe == "ours" else paper_episodes(*row)
+
+
 def _learner(grid: Grid, spec, row, col: Column, scale: float, out: Path) -> dict:
     run_dir = out / "runs" / row_name(row) / cell_name(col.name, scale)
     ckpt = run_dir / "checkpoint.pt"
     if col.kind == "dqn":
         from training.dqn import DQNConfig as Config, load_dqn_policy, train
-        fields, base = dict(grid.overrides.get("dqn", {})), paper_episodes(*row)
+        fields = dict(grid.overrides.get("dqn", {}))
     else:
         from training.ppo import PPOConfig as Config, train
-        from training.train import OURS_EPISODES, recipe_fields
+        from training.train import recipe_fields
         fields = recipe_fields(col.recipe, col.scenario)
         if col.mapping:
             fields["mapping"] = col.mapping
         fields.update(grid.overrides.get(col.recipe, {}))
-        base = OURS_EPISODES if col.recipe == "ours" else paper_episodes(*row)
-    episodes = max(1, round(fields.pop("episodes", base) * scale))
+    fields.pop("episodes", None)
+    episodes = max(1, round(full_episodes(grid, row, col) * scale))
     cfg = Config(scenario=col.scenario, n_sensors=row[0], n_channels=row[1], seed=0,
                  episodes=episodes, **fields)
     t0 = time.perf_counter()
@@ -249,7 +260,7 @@ def _learner(grid: Grid, spec, row, col: Column, scale: float, out: Path) -> dic
     return {"recipe": "dqn" if col.kind == "dqn" else col.recipe, "mapping": mapping,
             "model": model, "episodes": episodes,
             "updates": math.ceil(episodes / cfg.num_envs),
-            "slots": episodes * cfg.episode_length,
+            "slots": episodes * EPISODE_SLOTS,
             "mean": report["results"]["actor"]["mean"],
             "ci95": report["results"]["actor"]["ci95"],
             "lower_bounds": report["lower_bounds"],
@@ -521,9 +532,11 @@ def estimate_seconds(grid: Grid, cells: dict) -> tuple[float, float, int, list[s
     """(total CPU seconds, longest cell, cells estimated, cells without an estimate) of the
     cells not run at full budget, from the measured ones.
 
-    A column's cost per training slot is taken from its largest full-budget row and scaled
-    linearly in N M (the input size; the networks' widths and the env step grow about so);
-    its evaluation (and a baseline cell) from the same row, likewise."""
+    A cell run at a smaller budget gives its own cost per training slot (its evaluation does
+    not scale). Otherwise a column's cost per slot and its evaluation (or a baseline cell)
+    come from its largest full-budget row, scaled linearly in N M (the input size: the
+    networks' widths and the env step grow about so); not so the DQN, whose output layer
+    grows with N!/(N-M)!: it needs a measured cell of its own row."""
     measured: dict = {}  # column -> (row, record) of its largest full-budget row
     for (row, column), r in sorted(cells.items(), key=lambda kv: kv[0][0][0] * kv[0][0][1]):
         if r["budget_scale"] == 1:
@@ -533,16 +546,17 @@ def estimate_seconds(grid: Grid, cells: dict) -> tuple[float, float, int, list[s
         r = cells.get((row, col.name))
         if r is not None and r["budget_scale"] == 1:
             continue
-        if col.name not in measured:
+        slots = full_episodes(grid, row, col) * EPISODE_SLOTS
+        if r is not None:
+            seconds = r["train_s"] / r["slots"] * slots + r["eval_s"]
+        elif col.name in measured and col.kind != "dqn":
+            r0, m0 = measured[col.name]
+            size = row[0] * row[1] / (r0[0] * r0[1])
+            seconds = size * (m0["wall_s"] if col.kind == "baselines" else
+                              m0["train_s"] / m0["slots"] * slots + m0["eval_s"])
+        else:
             unknown.append(f"{row_name(row)} {col.name}")
             continue
-        r0, m0 = measured[col.name]
-        size = row[0] * row[1] / (r0[0] * r0[1])
-        if col.kind == "baselines":
-            seconds = m0["wall_s"] * size
-        else:
-            slots = m0["slots"] if col.recipe == "ours" else paper_episodes(*row) * 128
-            seconds = (m0["train_s"] / m0["slots"] * slots + m0["eval_s"]) * size
         total, longest, count = total + seconds, max(longest, seconds), count + 1
     return total, longest, count, unknown
 
