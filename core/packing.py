@@ -12,6 +12,8 @@ scenario's own decoder.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -44,6 +46,10 @@ def pack(weight, csi, power_levels, radio, allowed=None):
     -------
     channel : (B, N) int, -1 = not scheduled.
     power : (B, N) float, watts; 0 where not scheduled.
+
+    Each channel's group is kept in sensor order (the decoder's tie rule), so a candidate
+    group is the group with the new sensor slotted in; its failure probabilities are those of
+    :func:`core.access.sic_decoding` on one channel, computed by :func:`_group_failure`.
     """
     weight = np.asarray(weight, dtype=np.float64)
     csi = np.asarray(csi, dtype=np.float64)
@@ -51,30 +57,33 @@ def pack(weight, csi, power_levels, radio, allowed=None):
     b, n, m = csi.shape
     n_levels = levels.shape[-1]
     rows = np.arange(b)
-    members = np.full((b, m, n), n)  # sensor ids per channel group, n = empty
+    members = np.full((b, m, n), n)  # sensor ids per channel group, ascending; n = empty
     received = np.zeros((b, m, n))  # their received powers, watts
     count = np.zeros((b, m), dtype=np.int64)
     value = np.zeros((b, m))  # sum_k (1 - f_k) w_k of each group
     channel = np.full((b, n), -1, dtype=np.int64)
     power = np.zeros((b, n))
     weight_of = np.concatenate([weight, np.zeros((b, 1))], axis=1)  # id n weighs 0
+    allowed = None if allowed is None else np.asarray(allowed)
+    slots = np.arange(n)
+    grid_b, grid_c = rows[:, None, None], np.arange(m)[None, :, None]  # (B, M, k) indexing
+    args = (radio.noise_w, radio.blocklength, radio.rate)
     for sensor in np.argsort(-weight, axis=-1, kind="stable").T:  # (B,) j-th heaviest
         k = int(count.max()) + 1
-        # candidate groups (channel, level), channel-major: (B, M, L, k)
-        shape = (b, m, n_levels, k - 1)
-        ids = np.concatenate([np.broadcast_to(members[:, :, None, : k - 1], shape),
-                              np.broadcast_to(sensor[:, None, None, None], (*shape[:3], 1))], -1)
+        idx = slots[:k]
+        # Candidate groups (B, M, k): the group with the sensor at its place in id order.
+        at = (members[:, :, : k - 1] < sensor[:, None, None]).sum(-1)[..., None]  # (B, M, 1)
+        here = idx == at
+        src = idx - (idx > at)  # slot i takes member i, or member i - 1 after the sensor
+        ids = np.where(here, sensor[:, None, None], members[grid_b, grid_c, src])
         new_rx = csi[rows, sensor][:, :, None] * levels[rows, sensor][:, None, :]  # (B, M, L)
-        rx = np.concatenate([np.broadcast_to(received[:, :, None, : k - 1], shape),
-                             new_rx[..., None]], -1)
-        by_id = np.argsort(ids, axis=-1, kind="stable")  # sensor order: the decoder's tie rule
-        ids, rx = np.take_along_axis(ids, by_id, -1), np.take_along_axis(rx, by_id, -1)
-        failure = sic_decoding(np.ones((*rx.shape, 1)), np.zeros(rx.shape, dtype=np.int64), rx,
-                               radio.noise_w, radio.blocklength, radio.rate).failure()
-        w = np.take_along_axis(weight_of, ids.reshape(b, -1), 1).reshape(ids.shape)
-        rise = ((1.0 - failure) * w).sum(-1) - value[:, :, None]  # (B, M, L)
+        rx = np.where(here[:, :, None, :], new_rx[..., None],
+                      received[grid_b, grid_c, src][:, :, None, :])  # (B, M, L, k)
+        failure = _group_failure(rx, *args)
+        rise = ((1.0 - failure) * weight_of[grid_b, ids][:, :, None, :]).sum(-1)
+        rise -= value[:, :, None]  # (B, M, L)
         if allowed is not None:
-            rise = np.where(np.asarray(allowed)[rows, sensor][:, :, None], rise, -np.inf)
+            rise = np.where(allowed[rows, sensor][:, :, None], rise, -np.inf)
         # Near-ties (rounding in the group sums) go to the first candidate, whatever the
         # scale of the weights: the packing depends only on their order and ratios.
         flat = rise.reshape(b, m * n_levels)
@@ -85,14 +94,37 @@ def pack(weight, csi, power_levels, radio, allowed=None):
         if take.size == 0:
             continue
         c, lvl, s_ = c[take], lvl[take], sensor[take]
-        slot = count[take, c]
-        members[take, c, slot] = s_
-        received[take, c, slot] = new_rx[take, c, lvl]
+        members[take, c, :k] = ids[take, c]
+        received[take, c, :k] = rx[take, c, lvl]
         count[take, c] += 1
         value[take, c] += rise[take, c, lvl]
         channel[take, s_] = c
         power[take, s_] = levels[take, s_, lvl]
     return channel, power
+
+
+def _group_failure(rx, noise, blocklength, rate):
+    """Failure probabilities (..., k) of one channel's SIC group, received powers ``rx``
+    (..., k) watts in sensor order (0 = empty): :func:`core.access.sic_decoding` on a single
+    channel, with its arithmetic (the same sums in the same order, so the same bits) and
+    without its general checks and masks (tests/test_packing.py compares the two)."""
+    eye, lower = _masks(rx.shape[-1])
+    sent = rx > 0
+    rx_j, rx_n = rx[..., None, :], rx[..., :, None]
+    # before[n, j]: j is decoded before n (stronger; ties: lower index), j sent
+    before = sent[..., None, :] & ((rx_j > rx_n) | ((rx_j == rx_n) & lower))
+    sinr = rx / (np.where(before | eye, 0.0, rx_j * sent[..., None, :]).sum(-1) + noise)
+    eps = np.where(sent, block_error_rate(sinr, blocklength, rate), 1.0)
+    with np.errstate(divide="ignore"):
+        log_ok = np.where(sent, np.log1p(-eps), 0.0)
+    total = np.where(before | eye, log_ok[..., None, :], 0.0).sum(-1)
+    return np.where(sent, 0.0 - np.expm1(total), 1.0)
+
+
+@functools.cache
+def _masks(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(k, k) bool: the identity, and ``[n, j] = j < n``."""
+    return np.eye(k, dtype=bool), np.tri(k, k, -1, bool)
 
 
 def assign(weight, csi, cap, radio, allowed=None):
@@ -124,21 +156,27 @@ def power_matrix(channel, power, n_channels: int) -> np.ndarray:
 
 def expected_delivery(scenario: int, weight, csi, channel, power, radio) -> np.ndarray:
     """(B,) ``sum_n w_n (1 - f_n)`` of a one-channel-per-sensor plan under scenario 2 or 3."""
+    return ((1.0 - plan_failure(scenario, csi, channel, power, radio)) * weight).sum(-1)
+
+
+def plan_failure(scenario: int, csi, channel, power, radio) -> np.ndarray:
+    """(B, N) exact failure probabilities of a one-channel-per-sensor plan under scenario 2
+    (:func:`core.access.sic_decoding`) or 3 (:func:`core.access.irc_sic_decoding`)."""
     args = (radio.noise_w, radio.blocklength, radio.rate)
     if scenario == 2:
-        failure = sic_decoding(csi, channel, power, *args).failure()
-    else:
-        failure = irc_sic_decoding(csi, power_matrix(channel, power, csi.shape[-1]),
-                                   *args).failure()
-    return ((1.0 - failure) * weight).sum(-1)
+        return sic_decoding(csi, channel, power, *args).failure()
+    return irc_sic_decoding(csi, power_matrix(channel, power, csi.shape[-1]), *args).failure()
 
 
-def plan(scenario: int, weight, csi, cap, radio, allowed=None, levels: int = POWER_LEVELS):
+def plan(scenario: int, weight, csi, cap, radio, allowed=None, levels: int = POWER_LEVELS,
+         with_failure: bool = False):
     """The better of :func:`pack` (power levels ``cap / 2^k``, k < ``levels``) and
     :func:`assign` (at ``cap``), per batch row, by :func:`expected_delivery`.
 
     ``weight`` (B, N) >= 0, ``csi`` (B, N, M), ``cap`` (B, N) watts, ``allowed`` (B, N, M)
-    bool or None. Returns channel (B, N) (-1 = none) and power (B, N) watts.
+    bool or None. Returns channel (B, N) (-1 = none) and power (B, N) watts; with
+    ``with_failure``, also the plan's exact failure probabilities (B, N) (those of
+    :func:`plan_failure`, computed here anyway to compare the two plans).
     """
     weight, csi = np.asarray(weight, dtype=np.float64), np.asarray(csi, dtype=np.float64)
     cap = np.broadcast_to(np.asarray(cap, dtype=np.float64), weight.shape)
@@ -146,8 +184,12 @@ def plan(scenario: int, weight, csi, cap, radio, allowed=None, levels: int = POW
     channel, power = pack(weight, csi, tried, radio, allowed)
     oma = assign(weight, csi, cap, radio, allowed)
     oma_power = np.where(oma >= 0, cap, 0.0)
-    packed_value = expected_delivery(scenario, weight, csi, channel, power, radio)
-    use_oma = (expected_delivery(scenario, weight, csi, oma, oma_power, radio)
-               > packed_value + TIE * np.abs(packed_value))  # near-ties: the packing
-    return (np.where(use_oma[:, None], oma, channel),
-            np.where(use_oma[:, None], oma_power, power))
+    packed_failure = plan_failure(scenario, csi, channel, power, radio)
+    oma_failure = plan_failure(scenario, csi, oma, oma_power, radio)
+    packed_value = ((1.0 - packed_failure) * weight).sum(-1)
+    use_oma = (((1.0 - oma_failure) * weight).sum(-1)
+               > packed_value + TIE * np.abs(packed_value))[:, None]  # near-ties: the packing
+    chosen = np.where(use_oma, oma, channel), np.where(use_oma, oma_power, power)
+    if with_failure:
+        return (*chosen, np.where(use_oma, oma_failure, packed_failure))
+    return chosen

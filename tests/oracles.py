@@ -5,7 +5,9 @@ from __future__ import annotations
 import mpmath
 import numpy as np
 
+from core.access import sic_decoding
 from core.bler import block_error_rate
+from core.packing import TIE as PACK_TIE
 
 
 def sic_failure_loop(gains, channel, power, noise, blocklength=200, rate=2.0):
@@ -61,3 +63,76 @@ def irc_sic_failure_loop(gains, power, noise, blocklength=200, rate=2.0, exact=F
         fail[best] = 1.0 - ok
         remaining.remove(best)
     return fail
+
+
+def pack_v1(weight, csi, power_levels, radio, allowed=None):
+    """core.packing.pack as it was before its candidate groups were built in sensor order
+    (the exact oracle of the faster one: same arithmetic, so the same bits).
+
+    Parameters
+    ----------
+    weight : (B, N) float >= 0
+        Value of delivering each sensor's packet now; sensors are visited in decreasing
+        weight (ties: lower index). A sensor of weight 0 is never scheduled.
+    csi : (B, N, M) float
+        Channel power gains.
+    power_levels : (B, N, L) float
+        Candidate transmit powers of each sensor, watts. Ties (within ``TIE`` of the sensor's
+        weight) go to the lower channel, then the lower level index.
+    radio : anything with ``noise_w``, ``blocklength`` and ``rate`` (a core.spec.Radio).
+    allowed : (B, N, M) bool or None
+        Channels each sensor may use (None: all).
+
+    Returns
+    -------
+    channel : (B, N) int, -1 = not scheduled.
+    power : (B, N) float, watts; 0 where not scheduled.
+    """
+    weight = np.asarray(weight, dtype=np.float64)
+    csi = np.asarray(csi, dtype=np.float64)
+    levels = np.asarray(power_levels, dtype=np.float64)
+    b, n, m = csi.shape
+    n_levels = levels.shape[-1]
+    rows = np.arange(b)
+    members = np.full((b, m, n), n)  # sensor ids per channel group, n = empty
+    received = np.zeros((b, m, n))  # their received powers, watts
+    count = np.zeros((b, m), dtype=np.int64)
+    value = np.zeros((b, m))  # sum_k (1 - f_k) w_k of each group
+    channel = np.full((b, n), -1, dtype=np.int64)
+    power = np.zeros((b, n))
+    weight_of = np.concatenate([weight, np.zeros((b, 1))], axis=1)  # id n weighs 0
+    for sensor in np.argsort(-weight, axis=-1, kind="stable").T:  # (B,) j-th heaviest
+        k = int(count.max()) + 1
+        # candidate groups (channel, level), channel-major: (B, M, L, k)
+        shape = (b, m, n_levels, k - 1)
+        ids = np.concatenate([np.broadcast_to(members[:, :, None, : k - 1], shape),
+                              np.broadcast_to(sensor[:, None, None, None], (*shape[:3], 1))], -1)
+        new_rx = csi[rows, sensor][:, :, None] * levels[rows, sensor][:, None, :]  # (B, M, L)
+        rx = np.concatenate([np.broadcast_to(received[:, :, None, : k - 1], shape),
+                             new_rx[..., None]], -1)
+        by_id = np.argsort(ids, axis=-1, kind="stable")  # sensor order: the decoder's tie rule
+        ids, rx = np.take_along_axis(ids, by_id, -1), np.take_along_axis(rx, by_id, -1)
+        failure = sic_decoding(np.ones((*rx.shape, 1)), np.zeros(rx.shape, dtype=np.int64), rx,
+                               radio.noise_w, radio.blocklength, radio.rate).failure()
+        w = np.take_along_axis(weight_of, ids.reshape(b, -1), 1).reshape(ids.shape)
+        rise = ((1.0 - failure) * w).sum(-1) - value[:, :, None]  # (B, M, L)
+        if allowed is not None:
+            rise = np.where(np.asarray(allowed)[rows, sensor][:, :, None], rise, -np.inf)
+        # Near-ties (rounding in the group sums) go to the first candidate, whatever the
+        # scale of the weights: the packing depends only on their order and ratios.
+        flat = rise.reshape(b, m * n_levels)
+        top = flat.max(-1, keepdims=True)
+        best = np.argmax(flat >= top - PACK_TIE * weight[rows, sensor][:, None], axis=-1)
+        c, lvl = np.divmod(best, n_levels)
+        take = np.flatnonzero(rise[rows, c, lvl] > 0)
+        if take.size == 0:
+            continue
+        c, lvl, s_ = c[take], lvl[take], sensor[take]
+        slot = count[take, c]
+        members[take, c, slot] = s_
+        received[take, c, slot] = new_rx[take, c, lvl]
+        count[take, c] += 1
+        value[take, c] += rise[take, c, lvl]
+        channel[take, s_] = c
+        power[take, s_] = levels[take, s_, lvl]
+    return channel, power

@@ -7,7 +7,7 @@ from core.access import decode
 from core.packing import pack
 from core.policies import make_policy
 from core.spec import generate
-from oracles import sic_failure_loop
+from oracles import pack_v1, sic_failure_loop
 
 
 def pack_loop(weight, csi, levels, radio, allowed=None):
@@ -81,3 +81,28 @@ def test_noma_greedy_never_worse_than_the_oma_assignment(scenario, family):
         return ((1 - decode(scenario, csi, alloc, spec.radio).failure()) * weight).sum(-1)
 
     assert (value(got) >= value(as_noma) * (1 - 1e-8)).all()  # ties within core.packing.TIE
+
+
+@pytest.mark.parametrize("n, m, family", [(6, 3, "paper"), (6, 3, "transition"),
+                                          (10, 5, "paper"), (10, 5, "transition"),
+                                          (24, 2, "paper"), (24, 2, "transition"),
+                                          (50, 25, "paper")])
+def test_pack_equals_its_previous_version_bit_for_bit(family, n, m):
+    """The packing with candidate groups built in sensor order returns exactly what the
+    version that sorted every candidate group did (tests/oracles.pack_v1): same channels,
+    same powers, for batches, masks, weight ties and groups of 8 and more (N / M = 12)."""
+    spec = generate(n, m, seed=n + m, gain_levels=family)
+    radio = spec.radio
+    rng = np.random.default_rng(n * m)
+    b = 40 if n < 50 else 8
+    levels_of = spec.gain_levels_array
+    csi = levels_of[rng.integers(0, len(levels_of), (b, n, m))]
+    weight = rng.lognormal(0, 2, (b, n))
+    weight[: b // 4] = np.round(weight[: b // 4])  # ties, zeros
+    cap = radio.p_max_w * rng.uniform(0.05, 1.0, (b, n))
+    levels = cap[..., None] / 2.0 ** np.arange(4)
+    for allowed in (None, rng.random((b, n, m)) < 0.7):
+        channel, power = pack(weight, csi, levels, radio, allowed)
+        want_c, want_p = pack_v1(weight, csi, levels, radio, allowed)
+        np.testing.assert_array_equal(channel, want_c)
+        np.testing.assert_array_equal(power, want_p)
