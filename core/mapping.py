@@ -29,7 +29,7 @@ maps back to that same allocation (for ``pack``, given the weights that ordered 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -53,14 +53,20 @@ class Allocation:
         Channel of each sensor, -1 = not scheduled (scenarios 1 and 2); None in scenario 3.
     power : (..., N) or (..., N, M) float
         Transmit power in watts: per sensor (scenarios 1, 2), per sensor and channel (3).
+    failure : (..., N) float or None
+        Its exact failure probabilities (those of ``core.access.decode`` with the CSI it was
+        planned for) where the mapping or policy computed them anyway (``pack``, the S2/S3
+        greedy); None otherwise. Not part of the allocation's value: ignored by ``==``.
     """
 
     channel: np.ndarray | None
     power: np.ndarray
+    failure: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     def __getitem__(self, index) -> "Allocation":
         """The allocation of one batch element (or a slice of the batch)."""
-        return Allocation(None if self.channel is None else self.channel[index], self.power[index])
+        return Allocation(None if self.channel is None else self.channel[index], self.power[index],
+                          None if self.failure is None else self.failure[index])
 
 
 def channel_bits(n_channels: int) -> int:
@@ -157,13 +163,14 @@ def map_assign(action, n_sensors: int, n_channels: int, p_max: float) -> Allocat
     return Allocation(channel, np.where(channel >= 0, p_max, 0.0))
 
 
-def single_channel(scenario: int, channel, power, n_channels: int) -> Allocation:
+def single_channel(scenario: int, channel, power, n_channels: int, failure=None) -> Allocation:
     """One channel per sensor (``channel`` (..., N), ``power`` (..., N) watts) as an allocation
-    of ``scenario``: unchanged in scenarios 1, 2; a (..., N, M) power matrix in scenario 3."""
+    of ``scenario``: unchanged in scenarios 1, 2; a (..., N, M) power matrix in scenario 3.
+    ``failure``: its exact failure probabilities (..., N), where known."""
     channel, power = np.asarray(channel), np.asarray(power, dtype=np.float64)
     if scenario in (1, 2):
-        return Allocation(channel, np.where(channel >= 0, power, 0.0))
-    return Allocation(None, power_matrix(channel, power, n_channels))
+        return Allocation(channel, np.where(channel >= 0, power, 0.0), failure)
+    return Allocation(None, power_matrix(channel, power, n_channels), failure)
 
 
 def map_pack(action, scenario: int, n_sensors: int, n_channels: int, csi, radio) -> Allocation:
@@ -176,10 +183,11 @@ def map_pack(action, scenario: int, n_sensors: int, n_channels: int, csi, radio)
     csi = np.broadcast_to(np.asarray(csi, dtype=np.float64), (*batch, n_sensors, n_channels))
     weight = np.exp(PRIORITY_SCALE * np.clip(a[..., 0], -1.0, 1.0))
     cap = radio.p_max_w * _unit(a[..., 1] / POWER_REACH)
-    channel, power = plan(scenario, weight, csi.reshape(-1, n_sensors, n_channels), cap, radio,
-                          allowed=a[..., 2:] > 0)
-    return single_channel(scenario, channel.reshape(*batch, n_sensors),
-                          power.reshape(*batch, n_sensors), n_channels)
+    channel, power, failure = plan(scenario, weight, csi.reshape(-1, n_sensors, n_channels), cap,
+                                   radio, allowed=a[..., 2:] > 0, with_failure=True)
+    shape = (*batch, n_sensors)
+    return single_channel(scenario, channel.reshape(shape), power.reshape(shape), n_channels,
+                          failure.reshape(shape))
 
 
 def to_allocation(

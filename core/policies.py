@@ -98,8 +98,9 @@ class Greedy(_Baseline):
         if self.scenario == 1:
             channel = assign(gain, csi, np.full(gain.shape, p_max), self.radio)
             return single_channel(1, channel, np.where(channel >= 0, p_max, 0.0), self.n_channels)
-        channel, power = plan(self.scenario, gain, csi, p_max, self.radio)
-        return single_channel(self.scenario, channel, power, self.n_channels)
+        channel, power, failure = plan(self.scenario, gain, csi, p_max, self.radio,
+                                       with_failure=True)
+        return single_channel(self.scenario, channel, power, self.n_channels, failure)
 
 
 _POLICIES = {"round_robin": RoundRobin, "greedy": Greedy, "persistent": Persistent}

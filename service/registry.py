@@ -272,7 +272,9 @@ class LoadedModel:
                                        self.p_max_w, self.mapping, csi=csi, radio=self.radio)
         else:
             allocation = self.policy(policy)(aoi, csi, slot)
-        failure = decode(self.scenario, csi, allocation, self.radio).failure()
+        failure = allocation.failure  # where the mapping or policy computed it already
+        if failure is None:
+            failure = decode(self.scenario, csi, allocation, self.radio).failure()
         expected = self.costs.expected_next(aoi, failure)
         return Decision(allocation, failure, expected)
 

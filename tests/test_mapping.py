@@ -161,3 +161,29 @@ def test_pack_with_urgency_priorities_is_the_greedy(system, scenario):
 def test_pack_needs_csi():
     with pytest.raises(ValueError, match="csi"):
         to_allocation(2, np.zeros(8), 2, 2, P, "pack")
+
+
+@pytest.mark.parametrize("scenario", [2, 3])
+def test_pack_and_greedy_failure_is_the_decoders(system, scenario):
+    """The failure probabilities that 'pack' and the S2/S3 greedy attach to their allocation
+    (computed while planning) are exactly core.access.decode's on it, batched or one by one."""
+    from core.access import decode
+
+    rng = np.random.default_rng(scenario + 10)
+    n, m, radio = system.n_sensors, system.n_channels, system.radio
+    aoi, csi = _states(system, rng)
+    action = rng.normal(size=(40, virtual_dim(scenario, n, m, "pack")))
+    for alloc, one in (
+            (to_allocation(scenario, action, n, m, radio.p_max_w, "pack", csi=csi, radio=radio),
+             lambda i: to_allocation(scenario, action[i], n, m, radio.p_max_w, "pack",
+                                     csi=csi[i], radio=radio)),
+            (make_policy("greedy", system, scenario)(aoi, csi),
+             lambda i: make_policy("greedy", system, scenario)(aoi[i:i + 1], csi[i:i + 1]))):
+        np.testing.assert_array_equal(alloc.failure,
+                                      decode(scenario, csi, alloc, radio).failure())
+        for i in range(0, 40, 7):
+            single = one(i)
+            np.testing.assert_array_equal(single.failure.reshape(n), alloc.failure[i])
+            gains = csi[i].reshape(*single.failure.shape[:-1], n, m)
+            np.testing.assert_array_equal(single.failure,
+                                          decode(scenario, gains, single, radio).failure())
