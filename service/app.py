@@ -33,7 +33,7 @@ import orjson
 from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
-from pydantic import ValidationError
+from pydantic import TypeAdapter, ValidationError
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.concurrency import run_in_threadpool
 from starlette.middleware import Middleware
@@ -95,11 +95,8 @@ async def get_registry(request: Request) -> Registry:
 RegistryDep = Annotated[Registry, Depends(get_registry)]
 
 
-async def require_api_key(request: Request) -> None:
-    """Every /v1 route of an app with an API key: ``Authorization: Bearer <key>``.
-
-    (Attached only when a key is set, so that a keyless service pays nothing for it.)
-    """
+def check_api_key(request: Request) -> None:
+    """Every /v1 route of an app with an API key: ``Authorization: Bearer <key>``."""
     key = request.app.state.settings.api_key
     header = request.headers.get("authorization", "")
     scheme, _, given = header.partition(" ")
@@ -111,7 +108,7 @@ async def require_api_key(request: Request) -> None:
                        headers={"WWW-Authenticate": "Bearer"})
 
 
-async def require_json(request: Request) -> None:
+def check_json(request: Request) -> None:
     """POST routes take ``application/json`` only.
 
     Browsers send a cross-origin POST of ``text/plain`` or a form without a preflight: were it
@@ -123,7 +120,7 @@ async def require_json(request: Request) -> None:
                                             f"{'none' if given is None else short(given, 60)}")
 
 
-async def single_query_values(request: Request) -> None:
+def check_single_query_values(request: Request) -> None:
     """Every query parameter at most once: FastAPI would silently keep the last value."""
     if request.scope["query_string"]:
         params = request.query_params
@@ -131,6 +128,20 @@ async def single_query_values(request: Request) -> None:
             twice = next(k for k in params if len(params.getlist(k)) > 1)
             raise ApiError(422, short(twice, 40).strip("'"), "given more than once in the "
                                                                "query; give it once")
+
+
+# As FastAPI dependencies (async: a plain ``def`` one would run in the threadpool). The key is
+# attached only when one is set, so that a keyless service pays nothing for it.
+async def require_api_key(request: Request) -> None:
+    check_api_key(request)
+
+
+async def require_json(request: Request) -> None:
+    check_json(request)
+
+
+async def single_query_values(request: Request) -> None:
+    check_single_query_values(request)
 
 
 JSON_BODY = [Depends(require_json)]
@@ -253,7 +264,11 @@ async def get_model(model_id: ModelId, registry: RegistryDep) -> Response:
     return JSONBytes(registry.get(model_id).detail_json)
 
 
-@v1.post("/models/{model_id}/allocate", response_model=AllocateResponse,
+ALLOCATE_PATH = "/v1/models/{model_id}/allocate"
+BATCH_PATH = ALLOCATE_PATH + "/batch"
+
+
+@v1.post(ALLOCATE_PATH.removeprefix("/v1"), response_model=AllocateResponse,
          responses=ALLOCATE_ERRORS, openapi_extra=body_schema(AllocateRequest),
          dependencies=JSON_BODY, tags=["allocate"])
 async def allocate(model_id: ModelId, request: Request, registry: RegistryDep,
@@ -262,11 +277,10 @@ async def allocate(model_id: ModelId, request: Request, registry: RegistryDep,
 
     Request body: ``AllocateRequest`` (``aoi`` [N], ``csi`` [N][M], optional ``slot``).
     """
-    model = registry.get(model_id)
-    return await _serve(request, model, policy.value, _parse_one, _respond_one)
+    return await _allocate(request, registry.get(model_id), policy.value, batch=False)
 
 
-@v1.post("/models/{model_id}/allocate/batch", response_model=BatchAllocateResponse,
+@v1.post(BATCH_PATH.removeprefix("/v1"), response_model=BatchAllocateResponse,
          responses=ALLOCATE_ERRORS, openapi_extra=body_schema(BatchAllocateRequest),
          dependencies=JSON_BODY, tags=["allocate"])
 async def allocate_batch(model_id: ModelId, request: Request, registry: RegistryDep,
@@ -275,9 +289,50 @@ async def allocate_batch(model_id: ModelId, request: Request, registry: Registry
 
     Request body: ``BatchAllocateRequest`` (``aoi`` [B][N], ``csi`` [B][N][M], ``slot``).
     """
-    model = registry.get(model_id)
-    _bound_batch(request.app.state.settings.max_batch, model, await request.body())
-    return await _serve(request, model, policy.value, _parse_many, _respond_many)
+    return await _allocate(request, registry.get(model_id), policy.value, batch=True)
+
+
+async def _allocate(request: Request, model: LoadedModel, policy: str, batch: bool) -> Response:
+    if batch:
+        _bound_batch(request.app.state.settings.max_batch, model, await request.body())
+        return await _serve(request, model, policy, _parse_many, _respond_many)
+    return await _serve(request, model, policy, _parse_one, _respond_one)
+
+
+# -- the allocate routes, served without FastAPI's per-request dependency solving -------------
+#: The routes above document the allocate routes (OpenAPI) and define their checks; these plain
+#: Starlette routes, matched before them, serve them: the same checks in FastAPI's order
+#: (query parameters given once, API key, Content-Type, policy, model), the same errors, about
+#: 0.1 ms less per request (benchmarks/service_latency.py).
+_POLICY = TypeAdapter(PolicyName)
+
+
+def _policy_of(request: Request) -> str:
+    """The ``policy`` query parameter, checked as FastAPI checks ``PolicyQuery``."""
+    given = request.query_params.get("policy")
+    if given is None:
+        return PolicyName.actor.value
+    try:
+        return _POLICY.validate_python(given).value
+    except ValidationError as err:
+        raise RequestValidationError([{**e, "loc": ("query", "policy")}
+                                      for e in err.errors(include_url=False)]) from None
+
+
+def _add_fast_route(app: FastAPI, path: str, batch: bool) -> None:
+    async def endpoint(request: Request) -> Response:
+        request.scope["route"] = route  # FastAPI sets it for its own routes only (metrics)
+        check_single_query_values(request)
+        if request.app.state.settings.api_key is not None:
+            check_api_key(request)
+        check_json(request)
+        registry: Registry = request.app.state.registry
+        policy = _policy_of(request)
+        return await _allocate(request, registry.get(request.path_params["model_id"]), policy,
+                               batch)
+
+    app.add_route(path, endpoint, methods=["POST"], include_in_schema=False)
+    route = app.router.routes[-1]
 
 
 def _bound_batch(limit: int, model: LoadedModel, body: bytes) -> None:
@@ -439,8 +494,12 @@ async def lifespan(app: FastAPI):
         yield
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    """A new app (own settings, registry and metrics); ``app`` below uses the environment's."""
+def create_app(settings: Settings | None = None, *, fast_allocate: bool = True) -> FastAPI:
+    """A new app (own settings, registry and metrics); ``app`` below uses the environment's.
+
+    ``fast_allocate=False`` serves the allocate routes through their FastAPI routes (the
+    reference that tests/test_service.py compares the fast routes with).
+    """
     settings = get_settings() if settings is None else settings
     metrics_ = Metrics()
     app = FastAPI(
@@ -463,6 +522,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.metrics = metrics_
+    if fast_allocate:  # first: matched before every other route
+        _add_fast_route(app, ALLOCATE_PATH, batch=False)
+        _add_fast_route(app, BATCH_PATH, batch=True)
     app.include_router(root)
     app.include_router(docs)
     app.mount(ASSETS_URL, StaticFiles(directory=DOCS_ASSETS), name="docs-assets")

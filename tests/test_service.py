@@ -738,3 +738,51 @@ def test_documentation_pages_need_no_outside_host(client, page):
         got = client.get(asset)
         assert got.status_code == 200 and len(got.content) > 100, asset
     assert client.get("/openapi.json").status_code == 200
+
+
+# -- the fast allocate routes are the documented FastAPI routes ------------------------------
+def _requests_of_every_kind():
+    good, batch = _good(), state("s2-n4-m2", np.random.default_rng(1), batch=2)
+    one, many = "/v1/models/s2-n4-m2/allocate", "/v1/models/s2-n4-m2/allocate/batch"
+    text = {"content-type": "text/plain"}
+    out = [(one, "", good, JSON), (many, "", batch, JSON), (one, "?policy=greedy", good, JSON),
+           (many, "?policy=round_robin", {**batch, "slot": [3, 4]}, JSON),
+           (one, "?policy=bogus", good, JSON), (one, "?policy=", good, JSON),
+           (one, "?policy=Actor", good, JSON), (one, "?other=1", good, JSON),
+           (one, "?policy=bogus&policy=actor", good, JSON), (one, "?x=1&x=2", good, text),
+           (one, "", good, text), (one, "", good, {}), (one, "?policy=bogus", good, text),
+           ("/v1/models/nope/allocate", "", good, JSON),
+           ("/v1/models/nope/allocate", "?policy=bogus", good, JSON),
+           ("/v1/models/nope/allocate", "", good, text),
+           ("/v1/models/no-actor/allocate", "", good, JSON),
+           (many, "", {**batch, "slot": [1]}, JSON), (many, "", {"aoi": [], "csi": []}, JSON),
+           (one, "", {"aoi": [1]}, JSON), (one, "", b"{", JSON), (one, "", b"", JSON),
+           (many, "", {"aoi": [[1, 1, 1, 1]] * 5, "csi": []}, JSON)]
+    for field, mutate in BAD_BODIES[::3]:
+        out.append((one, "", mutate(good), JSON))
+    return out
+
+
+@pytest.mark.parametrize("key", [None, "s3cret"])
+def test_fast_allocate_routes_answer_as_the_fastapi_routes(models_dir, key):
+    """Every kind of request, good or bad, keyed or not, gets the same status, headers and
+    body from the fast routes as from the FastAPI routes that document them."""
+    settings = Settings(models_dir=models_dir, api_key=key, max_batch=4)
+    auths = [{}] if key is None else [{}, {"Authorization": "Bearer wrong"},
+                                      {"Authorization": f"Bearer {key}"}]
+    with TestClient(create_app(settings)) as fast, \
+            TestClient(create_app(settings, fast_allocate=False)) as ref:
+        for path, query, body, headers in _requests_of_every_kind():
+            content = body if isinstance(body, bytes) else json.dumps(body).encode()
+            for auth in auths:
+                for method in ("POST", "GET"):
+                    got, want = (c.request(method, path + query, content=content,
+                                           headers={**headers, **auth}) for c in (fast, ref))
+                    assert (got.status_code, got.content) == (want.status_code, want.content), \
+                        (method, path, query, headers, auth)
+                    assert {k: v for k, v in got.headers.items() if k != "date"} == \
+                        {k: v for k, v in want.headers.items() if k != "date"}
+        text = fast.get("/metrics", headers=auths[-1]).text
+        assert 'route="/v1/models/{model_id}/allocate/batch"' in text
+        assert fast.get("/openapi.json", headers=auths[-1]).json() == \
+            ref.get("/openapi.json", headers=auths[-1]).json()
