@@ -24,13 +24,21 @@ multi-threaded OpenBLAS makes tiny solves slow (a 4x4 triangular solve 29 ms ins
 ``clients``; httpx costs 1-3 ms a request (GET /healthz 3.4 ms vs 0.5 ms with ``http.client``),
 hence the client's stdlib connection.
 
-Models: the shipped ones in models/ (or ``--models DIR``), and for each size of ``--sizes``
-(default (10, 5) and (50, 25)) that no shipped model has, untrained stand-ins of the paper's
-actor size (hidden ceil(70K), ceil(50K), ceil(30K)) for scenarios 1-3, built with onnx.helper
-(tests/standin.py; the widths of training.common.hidden_sizes).
+Models: the shipped ones in models/ (or ``--models DIR``; ``--only REGEX`` keeps those whose
+id matches), and for each size of ``--standins`` (default: the sizes of ``--sizes``, (10, 5)
+and (50, 25), that no shipped model has) untrained stand-ins of the paper's actor size (hidden
+ceil(70K), ceil(50K), ceil(30K)) for scenarios 1-3 and the paper's mappings, built with
+onnx.helper (tests/standin.py; the widths of training.common.hidden_sizes).
 
-    .venv/bin/python benchmarks/service_latency.py            # ~2 minutes
+Before/after in one run: ``--baseline DIR`` serves the same models from a second checkout (say
+the commit before a change, ``git archive <commit> | tar -x -C DIR``) by a second server beside
+this one, and measures each model's HTTP runs on both servers one after the other; the table
+then adds the baseline's p50 and CPU per request and the ratios new / baseline (the ratios
+are what to compare: both servers see the same load at nearly the same time).
+
+    .venv/bin/python benchmarks/service_latency.py            # ~5 minutes
     .venv/bin/python benchmarks/service_latency.py --seconds 2 --sizes 10x5
+    .venv/bin/python benchmarks/service_latency.py --baseline /tmp/before --only 'n10-m5'
 """
 
 from __future__ import annotations
@@ -151,11 +159,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_server(models_dir: Path, port: int) -> subprocess.Popen:
-    env = {**os.environ, "ALLOCATOR_MODELS_DIR": str(models_dir)}
+def start_server(models_dir: Path, port: int, code: Path = REPO) -> subprocess.Popen:
+    """``python -m service`` of the checkout ``code`` serving ``models_dir`` on ``port``."""
+    env = {**os.environ, "ALLOCATOR_MODELS_DIR": str(models_dir), "PYTHONPATH": str(code)}
     env.pop("ALLOCATOR_API_KEY", None)  # measured without the key check
     proc = subprocess.Popen([sys.executable, "-m", "service", "--port", str(port),
-                             "--log-level", "warning"], cwd=REPO, env=env)
+                             "--log-level", "warning"], cwd=code, env=env)
     proc.port = port
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
@@ -300,7 +309,12 @@ def main(argv=None) -> int:
                     help="folder of shipped models (default: the repository's models/)")
     ap.add_argument("--sizes", default="10x5,50x25",
                     help="sizes NxM,... to time; stand-ins for those no shipped model has")
+    ap.add_argument("--standins", default=None,
+                    help="sizes NxM,... of stand-ins (default: the --sizes no shipped model has)")
     ap.add_argument("--scenarios", default="1,2,3", help="stand-in scenarios")
+    ap.add_argument("--only", default=None, help="regex: time only the models whose id matches")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="another checkout to serve beside this one (before/after ratios)")
     ap.add_argument("--seconds", type=float, default=3.0, help="length of each HTTP run")
     ap.add_argument("--client", choices=("auto", "wrk", "lean"), default="auto")
     args = ap.parse_args(argv)
@@ -315,9 +329,11 @@ def main(argv=None) -> int:
         if (folder / "actor.onnx").is_file() and (folder / "card.json").is_file():
             (tmp / folder.name).symlink_to(folder.resolve(), target_is_directory=True)
             card = orjson.loads((folder / "card.json").read_bytes())
-            have.add((card.get("n_sensors"), card.get("n_channels")))
+            if card.get("kind") != "generalist":  # generalists are baked, not served
+                have.add((card["n_sensors"], card["n_channels"]))
     sizes = [tuple(int(x) for x in s.split("x")) for s in args.sizes.split(",")]
-    missing = [nm for nm in sizes if nm not in have]
+    missing = [nm for nm in sizes if nm not in have] if args.standins is None else \
+        [tuple(int(x) for x in s.split("x")) for s in args.standins.split(",")]
     build_standins(tmp, missing, [int(s) for s in args.scenarios.split(",")])
     source = (f"shipped models of {shipped_dir} at {sorted(have) or 'no size'}; untrained "
               f"stand-ins (paper actor sizes, onnx.helper) at {missing or 'no size'}")
@@ -330,11 +346,20 @@ def main(argv=None) -> int:
         rng = np.random.default_rng(0)
         rows = []
         proc = start_server(models_dir, free_port())
+        base = None if args.baseline is None else start_server(models_dir, free_port(),
+                                                               args.baseline.resolve())
+        servers = [proc] if base is None else [proc, base]
+
+        def runs(path, bodies, conns):
+            """One load run per server, this one first: [new] or [new, baseline]."""
+            return [load(srv, path, bodies, conns, args.seconds, use_wrk) for srv in servers]
+
         try:
-            noop_1 = load(proc, "/healthz", None, 1, args.seconds, use_wrk)
-            noop_8 = load(proc, "/healthz", None, 8, args.seconds, use_wrk)
-            for mid, model in sorted(registry.models.items(),
-                                     key=lambda kv: (kv[1].n_sensors, kv[1].scenario)):
+            noop_1, noop_8 = runs("/healthz", None, 1), runs("/healthz", None, 8)
+            chosen = [(mid, model) for mid, model in registry.models.items()
+                      if args.only is None or re.search(args.only, mid)]
+            for mid, model in sorted(chosen, key=lambda kv: (kv[1].n_sensors, kv[1].scenario,
+                                                             kv[0])):
                 aoi, csi = random_states(model, rng, STATES)
                 one = [(aoi[i:i + 1], csi[i:i + 1]) for i in range(STATES)]
                 ort_p50, _ = percentiles_us(time_calls(model.actor_action, one, 1.0))
@@ -344,22 +369,21 @@ def main(argv=None) -> int:
                                        option=orjson.OPT_SERIALIZE_NUMPY) for i in range(STATES)]
                 path = f"/v1/models/{mid}/allocate"
                 app_p50 = in_process.time(path, bodies, 1.0)
-                lat = load(proc, path, bodies, 1, args.seconds, use_wrk)
-                thr = load(proc, path, bodies, 8, args.seconds, use_wrk)
+                lat, thr = runs(path, bodies, 1), runs(path, bodies, 8)
                 b = 256 if model.n_sensors <= 20 else 64
                 batch_bodies = []
                 for k in range(4):
                     ab, cb = random_states(model, rng, b)
                     batch_bodies.append(orjson.dumps({"aoi": ab, "csi": cb},
                                                      option=orjson.OPT_SERIALIZE_NUMPY))
-                bat = load(proc, path + "/batch", batch_bodies, 1, args.seconds, use_wrk)
-                bad = lat["non2xx"] + thr["non2xx"] + bat["non2xx"]
+                bat = runs(path + "/batch", batch_bodies, 1)
+                bad = sum(r["non2xx"] for r in lat + thr + bat)
                 rows.append((mid, f"({model.n_sensors},{model.n_channels})", model.scenario,
-                             ort_p50, dec_p50, app_p50, lat["p50"], lat["p99"], lat["cpu_us"],
-                             thr["rps"], b, bat["rps"] * b, bat["cpu_us"] / b, bad))
+                             model.mapping, ort_p50, dec_p50, app_p50, lat, thr, b, bat, bad))
         finally:
-            proc.terminate()
-            proc.wait(15)
+            for srv in servers:
+                srv.terminate()
+                srv.wait(15)
             in_process.close()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -368,23 +392,45 @@ def main(argv=None) -> int:
     print(f"\nservice_latency: {source}; client {'wrk' if use_wrk else 'lean socket client'}; "
           f"one uvicorn worker; {os.cpu_count()} cores; load average "
           f"{load_avg[0]:.1f} {load_avg[1]:.1f} {load_avg[2]:.1f}\n")
-    head = ("model", "(N,M)", "sc", "ort p50", "decide p50", "app p50", "HTTP p50", "HTTP p99",
-            "server CPU/req", "req/s 8c", "B", "batch dec/s", "batch CPU/dec", "non-2xx")
+    head = ["model", "(N,M)", "sc", "mapping", "ort p50", "decide p50", "app p50", "HTTP p50",
+            "HTTP p99", "server CPU/req", "req/s 8c", "B", "batch dec/s", "batch CPU/dec",
+            "non-2xx"]
+    if args.baseline is not None:
+        head += ["base HTTP p50", "p50 new/base", "base CPU/req", "CPU new/base",
+                 "base batch dec/s", "batch dec/s new/base"]
     print("| " + " | ".join(head) + " |")
     print("|" + "|".join("---" for _ in head) + "|")
-    print(f"| no-op GET /healthz | - | - | - | - | - | {noop_1['p50'] / 1e3:.3f} ms | "
-          f"{noop_1['p99'] / 1e3:.3f} ms | {noop_1['cpu_us']:.0f} us | {noop_8['rps']:.0f} | "
-          f"- | - | - | {noop_1['non2xx'] + noop_8['non2xx']} |")
-    for mid, nm, sc, o, d, a, p50, p99, cpu, rps, b, dps, bcpu, bad in rows:
-        print(f"| {mid} | {nm} | {sc} | {o:.0f} us | {d:.0f} us | {a:.0f} us | "
-              f"{p50 / 1e3:.3f} ms | {p99 / 1e3:.3f} ms | {cpu:.0f} us | {rps:.0f} | {b} | "
-              f"{dps:.0f} | {bcpu:.1f} us | {bad} |")
+
+    def ratio_cells(lat, bat, b):
+        if args.baseline is None:
+            return ""
+        new, old = lat
+        return (f" {old['p50'] / 1e3:.3f} ms | {new['p50'] / old['p50']:.2f} | "
+                f"{old['cpu_us']:.0f} us | {new['cpu_us'] / old['cpu_us']:.2f} |"
+                + ("" if bat is None else f" {bat[1]['rps'] * b:.0f} | "
+                   f"{bat[0]['rps'] / bat[1]['rps']:.2f} |"))
+
+    bad = sum(r["non2xx"] for r in noop_1 + noop_8)
+    print(f"| no-op GET /healthz | - | - | - | - | - | - | {noop_1[0]['p50'] / 1e3:.3f} ms | "
+          f"{noop_1[0]['p99'] / 1e3:.3f} ms | {noop_1[0]['cpu_us']:.0f} us | "
+          f"{noop_8[0]['rps']:.0f} | - | - | - | {bad} |"
+          + ratio_cells(noop_1, None, 0) + (" - | - |" if args.baseline is not None else ""))
+    for mid, nm, sc, mapping, o, d, a, lat, thr, b, bat, bad in rows:
+        print(f"| {mid} | {nm} | {sc} | {mapping} | {o:.0f} us | {d:.0f} us | {a:.0f} us | "
+              f"{lat[0]['p50'] / 1e3:.3f} ms | {lat[0]['p99'] / 1e3:.3f} ms | "
+              f"{lat[0]['cpu_us']:.0f} us | {thr[0]['rps']:.0f} | {b} | "
+              f"{bat[0]['rps'] * b:.0f} | {bat[0]['cpu_us'] / b:.1f} us | {bad} |"
+              + ratio_cells(lat, bat, b))
     print("\nort, decide: in this process, batch 1; app: the whole ASGI app called in this "
           "process (FastAPI, middleware, parsing, decide, JSON; no socket). "
           "HTTP p50/p99: one keep-alive connection. "
           "server CPU/req: the server process's CPU time per request over that run (robust to "
           "a loaded machine, unlike wall-clock figures). req/s 8c: 8 connections. batch dec/s: "
-          "B states per request, one connection; batch CPU/dec: server CPU per decision there.")
+          "B states per request, one connection; batch CPU/dec: server CPU per decision there."
+          + ("" if args.baseline is None else
+             f" base: the same runs against the checkout {args.baseline}, served beside this "
+             "one, each right after this one's; new/base: this checkout's figure over the "
+             "baseline's (below 1: faster, for p50 and CPU; above 1 for dec/s)."))
     return 0
 
 
