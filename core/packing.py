@@ -184,8 +184,10 @@ def plan(scenario: int, weight, csi, cap, radio, allowed=None, levels: int = POW
     channel, power = pack(weight, csi, tried, radio, allowed)
     oma = assign(weight, csi, cap, radio, allowed)
     oma_power = np.where(oma >= 0, cap, 0.0)
-    packed_failure = plan_failure(scenario, csi, channel, power, radio)
-    oma_failure = plan_failure(scenario, csi, oma, oma_power, radio)
+    # Both plans decoded in one batched call (rows are independent: the same numbers as two).
+    both = plan_failure(scenario, np.concatenate([csi, csi]), np.concatenate([channel, oma]),
+                        np.concatenate([power, oma_power]), radio)
+    packed_failure, oma_failure = both[: len(csi)], both[len(csi):]
     packed_value = ((1.0 - packed_failure) * weight).sum(-1)
     use_oma = (((1.0 - oma_failure) * weight).sum(-1)
                > packed_value + TIE * np.abs(packed_value))[:, None]  # near-ties: the packing

@@ -136,3 +136,21 @@ def pack_v1(weight, csi, power_levels, radio, allowed=None):
         channel[take, s_] = c
         power[take, s_] = levels[take, s_, lvl]
     return channel, power
+
+
+def plan_v1(scenario, weight, csi, cap, radio, allowed=None, levels=4):
+    """core.packing.plan as it was before it decoded both plans in one call (with
+    :func:`pack_v1`): the exact oracle of the faster one."""
+    from core.packing import assign, expected_delivery
+
+    weight, csi = np.asarray(weight, dtype=np.float64), np.asarray(csi, dtype=np.float64)
+    cap = np.broadcast_to(np.asarray(cap, dtype=np.float64), weight.shape)
+    tried = cap[..., None] / 2.0 ** np.arange(levels)
+    channel, power = pack_v1(weight, csi, tried, radio, allowed)
+    oma = assign(weight, csi, cap, radio, allowed)
+    oma_power = np.where(oma >= 0, cap, 0.0)
+    packed_value = expected_delivery(scenario, weight, csi, channel, power, radio)
+    use_oma = (expected_delivery(scenario, weight, csi, oma, oma_power, radio)
+               > packed_value + PACK_TIE * np.abs(packed_value))
+    return (np.where(use_oma[:, None], oma, channel),
+            np.where(use_oma[:, None], oma_power, power))

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from core.access import decode
-from core.packing import pack
+from core.packing import pack, plan, plan_failure
 from core.policies import make_policy
 from core.spec import generate
-from oracles import pack_v1, sic_failure_loop
+from oracles import pack_v1, plan_v1, sic_failure_loop
 
 
 def pack_loop(weight, csi, levels, radio, allowed=None):
@@ -106,3 +106,31 @@ def test_pack_equals_its_previous_version_bit_for_bit(family, n, m):
         want_c, want_p = pack_v1(weight, csi, levels, radio, allowed)
         np.testing.assert_array_equal(channel, want_c)
         np.testing.assert_array_equal(power, want_p)
+
+
+@pytest.mark.parametrize("scenario", [2, 3])
+@pytest.mark.parametrize("n, m, family", [(6, 3, "transition"), (10, 5, "paper"),
+                                          (20, 10, "paper")])
+def test_plan_equals_its_previous_version_bit_for_bit(scenario, n, m, family):
+    """plan (both plans decoded in one batched call, failure probabilities attached) returns
+    exactly what the version of tests/oracles.plan_v1 did, and its failures are the decoder's
+    on the chosen plan, for a batch and for each row alone."""
+    spec = generate(n, m, seed=n, gain_levels=family)
+    radio = spec.radio
+    rng = np.random.default_rng(n + scenario)
+    b = 24
+    levels_of = spec.gain_levels_array
+    csi = levels_of[rng.integers(0, len(levels_of), (b, n, m))]
+    weight = rng.lognormal(0, 2, (b, n))
+    cap = radio.p_max_w * rng.uniform(0.05, 1.0, (b, n))
+    allowed = rng.random((b, n, m)) < 0.8
+    channel, power, failure = plan(scenario, weight, csi, cap, radio, allowed, with_failure=True)
+    want_c, want_p = plan_v1(scenario, weight, csi, cap, radio, allowed)
+    np.testing.assert_array_equal(channel, want_c)
+    np.testing.assert_array_equal(power, want_p)
+    np.testing.assert_array_equal(failure, plan_failure(scenario, csi, channel, power, radio))
+    for i in range(0, b, 5):
+        one = plan(scenario, weight[i:i + 1], csi[i:i + 1], cap[i:i + 1], radio,
+                   allowed[i:i + 1], with_failure=True)
+        for got, want in zip(one, (channel, power, failure)):
+            np.testing.assert_array_equal(got[0], want[i])
