@@ -84,8 +84,10 @@ def sample_delivery(decoding: Decoding, uniforms: np.ndarray) -> np.ndarray:
 
 def _scheduled_gain(gains: np.ndarray, channel: np.ndarray) -> np.ndarray:
     """Power gain of each sensor on its own channel, (..., N); 0 where channel == -1."""
-    picked = np.take_along_axis(gains, np.maximum(channel, 0)[..., None], axis=-1)[..., 0]
-    return np.where(channel >= 0, picked, 0.0)
+    # Flat indexing: the entries take_along_axis would pick, without its index grids.
+    flat = gains.reshape(-1, gains.shape[-1])
+    picked = flat[np.arange(flat.shape[0]), np.maximum(channel, 0).reshape(-1)]
+    return np.where(channel >= 0, picked.reshape(channel.shape), 0.0)
 
 
 def _check_shapes(gains, channel=None, power=None):
@@ -97,9 +99,9 @@ def _check_shapes(gains, channel=None, power=None):
         channel = np.asarray(channel)
         if channel.shape != batch_n:
             raise ValueError(f"channel: expected shape {batch_n}, got {channel.shape}")
-        if not np.issubdtype(channel.dtype, np.integer):
+        if channel.dtype.kind not in "iu":  # numpy's integer types (not bool)
             raise ValueError(f"channel: expected integers, got {channel.dtype}")
-        if (channel < -1).any() or (channel >= gains.shape[-1]).any():
+        if channel.size and (channel.min() < -1 or channel.max() >= gains.shape[-1]):
             raise ValueError(f"channel: entries must be -1 or in [0, {gains.shape[-1] - 1}]")
     if power is not None:
         power = np.asarray(power, dtype=np.float64)
