@@ -111,13 +111,14 @@ def _group_failure(rx, noise, blocklength, rate):
     eye, lower = _masks(rx.shape[-1])
     sent = rx > 0
     rx_j, rx_n = rx[..., None, :], rx[..., :, None]
-    # before[n, j]: j is decoded before n (stronger; ties: lower index), j sent
-    before = sent[..., None, :] & ((rx_j > rx_n) | ((rx_j == rx_n) & lower))
-    sinr = rx / (np.where(before | eye, 0.0, rx_j * sent[..., None, :]).sum(-1) + noise)
-    eps = np.where(sent, block_error_rate(sinr, blocklength, rate), 1.0)
+    # [n, j]: j is decoded before n (stronger; ties: lower index), or j is n. An empty j (rx 0)
+    # is never before a sent n, and rows of empty n are masked out at the end.
+    first = np.where(lower, rx_j >= rx_n, rx_j > rx_n) | eye
+    sinr = rx / (np.where(first, 0.0, rx_j).sum(-1) + noise)  # the later ones interfere
+    eps = block_error_rate(sinr, blocklength, rate)  # exactly 1 where empty (sinr 0)
     with np.errstate(divide="ignore"):
         log_ok = np.where(sent, np.log1p(-eps), 0.0)
-    total = np.where(before | eye, log_ok[..., None, :], 0.0).sum(-1)
+    total = np.where(first, log_ok[..., None, :], 0.0).sum(-1)
     return np.where(sent, 0.0 - np.expm1(total), 1.0)
 
 
