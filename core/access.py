@@ -240,6 +240,7 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
     y = np.zeros_like(h)
     growth = np.full(b, np.inf)  # error growth of Y since it was last rebuilt
     rows = np.arange(b)
+    all_well = bool(well.all())  # then no row takes the SVD path (the usual case)
     while True:
         active = alive & remaining.any(-1)
         if not active.any():
@@ -250,25 +251,28 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
             growth[stale] = 1.0
         s = (y * h).sum(-1)
         sinr = np.where(remaining, s / np.maximum(1.0 - s, 1e-300), -np.inf)
-        ill = active & ~well
-        if ill.any():
-            sinr[ill] = _irc_sinr(h[ill], remaining[ill])
+        if not all_well:
+            ill = active & ~well
+            if ill.any():
+                sinr[ill] = _irc_sinr(h[ill], remaining[ill])
         eps = block_error_rate(np.maximum(sinr, 0.0), blocklength, rate)
         sure = remaining & (eps < _SURE) & active[:, None]
         block = sure.any(-1)
-        # Block rounds: every sure signal at once, by decreasing SINR (ties: lower index).
-        rank = np.argsort(np.argsort(-np.where(sure, sinr, -np.inf), axis=-1, kind="stable"),
-                          axis=-1, kind="stable")
-        order = np.where(sure, decoded[:, None] + rank, order)
-        step_eps = np.where(sure, eps, step_eps)
-        decoded += sure.sum(-1)
-        remaining &= ~sure
-        growth[block] = np.inf
+        single = active
+        if block.any():
+            # Block rounds: every sure signal at once, by decreasing SINR (ties: lower index).
+            rank = np.argsort(np.argsort(-np.where(sure, sinr, -np.inf), axis=-1,
+                                         kind="stable"), axis=-1, kind="stable")
+            order = np.where(sure, decoded[:, None] + rank, order)
+            step_eps = np.where(sure, eps, step_eps)
+            decoded += sure.sum(-1)
+            remaining &= ~sure
+            growth[block] = np.inf
+            single = active & ~block
+            if not single.any():
+                continue
         # Uncertain rounds: the single strongest signal (first of the near-maxima), then a
         # rank-one downdate where Y is kept.
-        single = active & ~block
-        if not single.any():
-            continue
         near = sinr >= sinr.max(-1, keepdims=True) * (1.0 - _TIE)
         r, p = rows[single], np.argmax(near, axis=-1)[single]
         step_eps[r, p] = eps[r, p]
@@ -276,8 +280,9 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
         decoded[r] += 1
         remaining[r, p] = False
         alive[r] &= eps[r, p] < 1.0  # after a sure failure nothing more is delivered
-        kept = well[r]
-        r, p = r[kept], p[kept]
+        if not all_well:
+            kept = well[r]
+            r, p = r[kept], p[kept]
         # R^-1 += u u^T / (1 - s_p) with u = R^-1 h_p = Y[p]
         coef = 1.0 / np.maximum(1.0 - s[r, p], 1e-300)
         u = y[r, p]
