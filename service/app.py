@@ -309,7 +309,7 @@ _POLICY = TypeAdapter(PolicyName)
 
 def _policy_of(request: Request) -> str:
     """The ``policy`` query parameter, checked as FastAPI checks ``PolicyQuery``."""
-    given = request.query_params.get("policy")
+    given = request.query_params.get("policy") if request.scope["query_string"] else None
     if given is None:
         return PolicyName.actor.value
     try:
