@@ -11,7 +11,9 @@ compute inline (a decision takes 0.1-1 ms; a threadpool hop alone costs 0.2-0.5 
 requests with a large body, computed in a worker thread so the event loop keeps serving;
 bodies are parsed by pydantic's JSON parser and responses written by orjson from numpy;
 onnxruntime runs one thread per session (scale with ``--workers``); uvicorn's access log is off
-unless ``ALLOCATOR_ACCESS_LOG=true``.
+unless ``ALLOCATOR_ACCESS_LOG=true``; the two allocate routes are served by plain Starlette
+routes that do what their FastAPI routes (which document them) would, without FastAPI's
+per-request dependency solving (``_add_fast_route``).
 """
 
 from __future__ import annotations
@@ -88,7 +90,11 @@ ALLOCATE_ERRORS = {**MODEL_ERRORS, **POST_ERRORS, **_error(413, "Request body to
 
 # -- dependencies ----------------------------------------------------------------------------
 async def get_registry(request: Request) -> Registry:
-    """The registry of the moment (taken once per request: a reload never changes it mid-way)."""
+    """The registry of the moment (taken once per request: a reload never changes it mid-way).
+
+    The fast allocate routes (``_add_fast_route``) take ``app.state.registry`` themselves: an
+    override of this dependency reaches them only with ``create_app(fast_allocate=False)``.
+    """
     return request.app.state.registry
 
 
@@ -302,8 +308,9 @@ async def _allocate(request: Request, model: LoadedModel, policy: str, batch: bo
 # -- the allocate routes, served without FastAPI's per-request dependency solving -------------
 #: The routes above document the allocate routes (OpenAPI) and define their checks; these plain
 #: Starlette routes, matched before them, serve them: the same checks in FastAPI's order
-#: (query parameters given once, API key, Content-Type, policy, model), the same errors, about
-#: 0.1 ms less per request (benchmarks/service_latency.py).
+#: (query parameters given once, API key, Content-Type, policy, model), the same errors, and
+#: none of FastAPI's per-request dependency solving (what that saves: README, "Service
+#: latency"). tests/test_service.py compares the two byte for byte.
 _POLICY = TypeAdapter(PolicyName)
 
 
