@@ -84,8 +84,10 @@ def sample_delivery(decoding: Decoding, uniforms: np.ndarray) -> np.ndarray:
 
 def _scheduled_gain(gains: np.ndarray, channel: np.ndarray) -> np.ndarray:
     """Power gain of each sensor on its own channel, (..., N); 0 where channel == -1."""
-    picked = np.take_along_axis(gains, np.maximum(channel, 0)[..., None], axis=-1)[..., 0]
-    return np.where(channel >= 0, picked, 0.0)
+    # Flat indexing: the entries take_along_axis would pick, without its index grids.
+    flat = gains.reshape(-1, gains.shape[-1])
+    picked = flat[np.arange(flat.shape[0]), np.maximum(channel, 0).reshape(-1)]
+    return np.where(channel >= 0, picked.reshape(channel.shape), 0.0)
 
 
 def _check_shapes(gains, channel=None, power=None):
@@ -97,9 +99,9 @@ def _check_shapes(gains, channel=None, power=None):
         channel = np.asarray(channel)
         if channel.shape != batch_n:
             raise ValueError(f"channel: expected shape {batch_n}, got {channel.shape}")
-        if not np.issubdtype(channel.dtype, np.integer):
+        if channel.dtype.kind not in "iu":  # numpy's integer types (not bool)
             raise ValueError(f"channel: expected integers, got {channel.dtype}")
-        if (channel < -1).any() or (channel >= gains.shape[-1]).any():
+        if channel.size and (channel.min() < -1 or channel.max() >= gains.shape[-1]):
             raise ValueError(f"channel: entries must be -1 or in [0, {gains.shape[-1] - 1}]")
     if power is not None:
         power = np.asarray(power, dtype=np.float64)
@@ -238,6 +240,7 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
     y = np.zeros_like(h)
     growth = np.full(b, np.inf)  # error growth of Y since it was last rebuilt
     rows = np.arange(b)
+    all_well = bool(well.all())  # then no row takes the SVD path (the usual case)
     while True:
         active = alive & remaining.any(-1)
         if not active.any():
@@ -248,25 +251,28 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
             growth[stale] = 1.0
         s = (y * h).sum(-1)
         sinr = np.where(remaining, s / np.maximum(1.0 - s, 1e-300), -np.inf)
-        ill = active & ~well
-        if ill.any():
-            sinr[ill] = _irc_sinr(h[ill], remaining[ill])
+        if not all_well:
+            ill = active & ~well
+            if ill.any():
+                sinr[ill] = _irc_sinr(h[ill], remaining[ill])
         eps = block_error_rate(np.maximum(sinr, 0.0), blocklength, rate)
         sure = remaining & (eps < _SURE) & active[:, None]
         block = sure.any(-1)
-        # Block rounds: every sure signal at once, by decreasing SINR (ties: lower index).
-        rank = np.argsort(np.argsort(-np.where(sure, sinr, -np.inf), axis=-1, kind="stable"),
-                          axis=-1, kind="stable")
-        order = np.where(sure, decoded[:, None] + rank, order)
-        step_eps = np.where(sure, eps, step_eps)
-        decoded += sure.sum(-1)
-        remaining &= ~sure
-        growth[block] = np.inf
+        single = active
+        if block.any():
+            # Block rounds: every sure signal at once, by decreasing SINR (ties: lower index).
+            rank = np.argsort(np.argsort(-np.where(sure, sinr, -np.inf), axis=-1,
+                                         kind="stable"), axis=-1, kind="stable")
+            order = np.where(sure, decoded[:, None] + rank, order)
+            step_eps = np.where(sure, eps, step_eps)
+            decoded += sure.sum(-1)
+            remaining &= ~sure
+            growth[block] = np.inf
+            single = active & ~block
+            if not single.any():
+                continue
         # Uncertain rounds: the single strongest signal (first of the near-maxima), then a
         # rank-one downdate where Y is kept.
-        single = active & ~block
-        if not single.any():
-            continue
         near = sinr >= sinr.max(-1, keepdims=True) * (1.0 - _TIE)
         r, p = rows[single], np.argmax(near, axis=-1)[single]
         step_eps[r, p] = eps[r, p]
@@ -274,8 +280,9 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
         decoded[r] += 1
         remaining[r, p] = False
         alive[r] &= eps[r, p] < 1.0  # after a sure failure nothing more is delivered
-        kept = well[r]
-        r, p = r[kept], p[kept]
+        if not all_well:
+            kept = well[r]
+            r, p = r[kept], p[kept]
         # R^-1 += u u^T / (1 - s_p) with u = R^-1 h_p = Y[p]
         coef = 1.0 / np.maximum(1.0 - s[r, p], 1e-300)
         u = y[r, p]
