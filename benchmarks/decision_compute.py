@@ -14,27 +14,16 @@ Bounded: ``--states`` decisions per policy and model (default 60).
 from __future__ import annotations
 
 import argparse
+import json
 import sys
-import time
 from pathlib import Path
-
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.registry import LoadedModel  # noqa: E402
-from service.settings import Settings  # noqa: E402
+from training.sweep import decision_times  # noqa: E402
 
 DEFAULT_MODELS = ("s1-n50-m25", "s2-n50-m25", "s3-n50-m25")
-
-
-def states(spec, count: int, rng):
-    """(count) random states: AoI 1..4, gains drawn from the spec's levels."""
-    n, m = spec.n_sensors, spec.n_channels
-    aoi = rng.integers(1, 5, (count, 1, n))
-    csi = spec.gain_levels_array[rng.integers(0, spec.gain_levels_array.size, (count, 1, n, m))]
-    return aoi, csi
 
 
 def main(argv=None) -> list[dict]:
@@ -50,20 +39,9 @@ def main(argv=None) -> list[dict]:
         if not folder.is_dir():
             print(f"{mid}: not in {args.models_dir}, skipped")
             continue
-        model = LoadedModel(folder, Settings(models_dir=args.models_dir))
-        aoi, csi = states(model.spec, args.states, np.random.default_rng(0))
-        model.decide(aoi[0], csi[0], 0, "actor")  # warm the session and the cost table
-        times = {"actor": [], "greedy": [], "onnx": []}
-        for a, c in zip(aoi, csi):  # interleaved, so load drifts hit both alike
-            for name in ("actor", "greedy"):
-                t0 = time.perf_counter()
-                model.decide(a, c, 0, name)
-                times[name].append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            model.actor_action(a, c)
-            times["onnx"].append(time.perf_counter() - t0)
-        med = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
-        rows.append({"model": mid, "mapping": model.mapping, **med,
+        med = decision_times(folder, args.states)
+        mapping = json.loads((folder / "card.json").read_text())["mapping"]
+        rows.append({"model": mid, "mapping": mapping, **med,
                      "greedy_over_actor": med["greedy"] / med["actor"]})
     print(f"{'model':<14} {'mapping':<8} {'actor ms':>9} {'(onnx ms)':>10} {'greedy ms':>10} "
           f"{'greedy/actor':>13}")
