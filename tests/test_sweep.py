@@ -149,3 +149,11 @@ def test_the_bound_comes_from_any_cell_of_the_row_and_scenario():
     assert sw.bound(cells, (4, 2), 3) == 12.0
     assert sw.bound(cells, (4, 2), 2) is None
     assert sw._mark(cells, (4, 2), "paper-s3") == "30.00 (2.50x) [budget x0.5]"
+
+
+def test_a_diverged_actor_is_reported_not_a_crash():
+    record = {"row": [4, 2], "column": "paper-s1", "kind": "ppo", "scenario": 1,
+              "budget_scale": 1.0, "mean": "inf", "ci95": ["nan", "inf"], "episodes": 16,
+              "lower_bounds": {"floor": 10.0}}
+    assert sw._summary(record) == "inf after 16 episodes"
+    assert sw._mark({((4, 2), "paper-s1"): record}, (4, 2), "paper-s1") == "inf"

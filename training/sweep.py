@@ -314,10 +314,11 @@ def sweep(grid_name: str, out, *, cells: list[str] = (), scale: float = 1.0,
 
 
 def _summary(record: dict) -> str:
+    """One line of a finished cell (means may be the JSON-safe "inf" of a diverged actor)."""
     if record["kind"] == "baselines":
-        best = record["results"][record["best"]]["mean"]
+        best = float(record["results"][record["best"]]["mean"])
         return f"best baseline {record['best']} {best:.2f}"
-    return f"{record['mean']:.2f} after {record['episodes']} episodes"
+    return f"{float(record['mean']):.2f} after {record['episodes']} episodes"
 
 
 def load_cells(out) -> dict:
