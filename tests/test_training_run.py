@@ -2,6 +2,7 @@
 both Scenario-2 mappings and the DQN benchmark (CleanRL's smoke-test habit)."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -253,3 +254,18 @@ def test_final_check_keeps_the_start_over_a_noisy_selection(system, tmp_path):
     assert record["kept"] == "start" and algo.best["update"] == 0
     assert record["confirm_best_mse"] > record["confirm_start_mse"]
     assert algo.finish() is None  # nothing left to check
+
+
+
+@pytest.mark.parametrize("cap,finite", [(20.0, True), (math.inf, False)])
+def test_capped_logratio_keeps_the_gradient_finite(cap, finite):
+    """One sample whose log pi_new / pi_old is 800 (exp overflows) and whose advantage is
+    negative: uncapped the loss is inf and its gradient NaN (what poisoned the paper recipe's
+    actor at (51,17) in Scenario 3); capped, both are finite and the other samples still count."""
+    from training.ppo import clipped_surrogate
+    logratio = torch.tensor([800.0, 0.1, -0.1], requires_grad=True)
+    loss, ratio, _ = clipped_surrogate(logratio, torch.tensor([-1.0, 1.0, 1.0]), 0.2, cap)
+    loss.backward()
+    assert bool(torch.isfinite(logratio.grad).all()) == finite
+    if finite:
+        assert torch.isfinite(loss) and logratio.grad[1] < 0  # raise the good action's prob

@@ -162,6 +162,11 @@ class PPOConfig(ConfigDict):
     reward_clip: float = 1e4
     """Rewards are clipped at -reward_clip (in floor units): a diverging rollout's costs
     (up to inf) keep the losses finite. Every clipped rollout is counted and reported."""
+    max_logratio: float = 20.0
+    """Not in the paper: log pi_new / pi_old is capped here before exp. Over hundreds of action
+    dims one step can move it past 700, where the ratio is inf and the clipped surrogate's
+    gradient NaN, which poisons the actor for good (the paper recipe, Scenario 3 at (51,17),
+    in its first update). Below the cap nothing changes."""
     generalist: bool = False
     """Train one "pairs" actor across systems (training.generalist): every update draws a
     fresh generated system from the ranges below; n_sensors, n_channels are then those of
@@ -272,6 +277,16 @@ class Critic(nn.Module):
 
 
 # ------------------------------------------------------------------------------- GAE
+
+
+def clipped_surrogate(logratio: torch.Tensor, adv: torch.Tensor, clip_coef: float,
+                      max_logratio: float = math.inf):
+    """PPO's clipped policy loss over a minibatch, with log pi_new / pi_old capped at
+    ``max_logratio`` first (``PPOConfig.max_logratio``); returns (loss, ratio, capped logratio)."""
+    logratio = logratio.clamp(max=max_logratio)
+    ratio = logratio.exp()
+    loss = torch.max(-adv * ratio, -adv * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef))
+    return loss.mean(), ratio, logratio
 
 
 def gae(rewards, values, next_values, cuts, gamma: float, lam: float) -> torch.Tensor:
@@ -491,15 +506,14 @@ class PPO:
                 mean, std = actor(b_aoi[idx], b_csi[idx])
                 dist = Normal(mean, std)
                 logratio = dist.log_prob(b_act[idx]).sum(-1) - b_logp[idx]
-                ratio = logratio.exp()
-                with torch.no_grad():
-                    stats["approx_kl"].append(((ratio - 1) - logratio).mean().item())
-                    stats["clipfrac"].append(((ratio - 1).abs() > cfg.clip_coef).float().mean().item())
                 mb_adv = b_adv[idx]
                 if cfg.norm_adv:
                     mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                pg_loss = torch.max(-mb_adv * ratio, -mb_adv * torch.clamp(
-                    ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)).mean()
+                pg_loss, ratio, logratio = clipped_surrogate(logratio, mb_adv, cfg.clip_coef,
+                                                             cfg.max_logratio)
+                with torch.no_grad():
+                    stats["approx_kl"].append(((ratio - 1) - logratio).mean().item())
+                    stats["clipfrac"].append(((ratio - 1).abs() > cfg.clip_coef).float().mean().item())
                 entropy = dist.entropy().sum(-1).mean()
                 bonus = entropy / D if cfg.entropy_per_dim else entropy
                 actor_loss = pg_loss - cfg.ent_coef * bonus
