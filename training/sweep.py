@@ -505,27 +505,31 @@ def table4_markdown(grid: Grid, cells: dict, times: dict) -> str:
 
 def figures(grid: Grid, cells: dict, out: Path) -> list[Path]:
     """Fig. 5a (every learner of the largest row that trained, the paper's (51,17)) and
-    Fig. 5b (the paper recipe's Scenario 1 at each SCR, the largest row that ran)."""
+    Fig. 5b (the paper recipe's Scenario 1 at each SCR: the largest row at full budget, else
+    the largest at any); a scaled budget is named in the title or the legend's row."""
     from training.plot import plot
-    runs = {key: out / "runs" / row_name(key[0]) / cell_name(key[1], r["budget_scale"])
-            for key, r in cells.items() if r["kind"] != "baselines"}
+    runs = {key: (out / "runs" / row_name(key[0]) / cell_name(key[1], r["budget_scale"]),
+                  r["budget_scale"]) for key, r in cells.items() if r["kind"] != "baselines"}
     written = []
     trained = [row for row in grid.rows if any((row, c) in runs for c in COLUMN)]
     if trained:
         row = max(trained, key=lambda r: r[0] * r[1])
-        folders = [runs[(row, c.name)] for c in COLUMNS if (row, c.name) in runs]
-        written.append(plot(folders, out / "fig5a.png", smooth=20, log=True,
-                            title=f"Fig. 5a: ({row[0]},{row[1]}), every learner"))
-    per_scr: dict = {}
+        picked = [runs[(row, c.name)] for c in COLUMNS if (row, c.name) in runs]
+        budgets = sorted({s for _, s in picked if s != 1})
+        note = f" [budget x{', x'.join(f'{s:g}' for s in budgets)}]" if budgets else ""
+        written.append(plot([f for f, _ in picked], out / "fig5a.png", smooth=20, log=True,
+                            title=f"Fig. 5a: ({row[0]},{row[1]}), every learner{note}"))
+    per_scr: dict = {}  # SCR -> (full budget?, N M, row)
     for row in grid.rows:
         if (row, "paper-s1") in runs:
-            scr = row[0] / row[1]
-            if scr not in per_scr or row[0] * row[1] > per_scr[scr][0] * per_scr[scr][1]:
-                per_scr[scr] = row
+            rank = (runs[(row, "paper-s1")][1] == 1, row[0] * row[1], row)
+            per_scr[row[0] / row[1]] = max(per_scr.get(row[0] / row[1], rank), rank)
     if per_scr:
-        folders = [runs[(per_scr[s], "paper-s1")] for s in sorted(per_scr)]
-        written.append(plot(folders, out / "fig5b.png", smooth=20, log=True,
-                            title="Fig. 5b: Scenario 1 (paper recipe) per SCR"))
+        picked = [runs[(per_scr[s][2], "paper-s1")] for s in sorted(per_scr)]
+        budgets = sorted({s for _, s in picked if s != 1})
+        note = f" (some at budget x{', x'.join(f'{s:g}' for s in budgets)})" if budgets else ""
+        written.append(plot([f for f, _ in picked], out / "fig5b.png", smooth=20, log=True,
+                            title=f"Fig. 5b: Scenario 1 (paper recipe) per SCR{note}"))
     return written
 
 
