@@ -157,3 +157,12 @@ def test_a_diverged_actor_is_reported_not_a_crash():
               "lower_bounds": {"floor": 10.0}}
     assert sw._summary(record) == "inf after 16 episodes"
     assert sw._mark({((4, 2), "paper-s1"): record}, (4, 2), "paper-s1") == "inf"
+
+
+def test_the_hard_grid_draws_transition_channels_and_names_its_models():
+    from training.common import is_hard
+    assert is_hard(sw.system(sw.GRIDS["hard"], ROW))
+    assert not is_hard(sw.system(sw.GRIDS["paper"], ROW))
+    assert sw.GRIDS["hard"].rows == sw.GRIDS["paper"].rows
+    hard, paper = (sw.table3_markdown(sw.GRIDS[g], {}) for g in ("hard", "paper"))
+    assert "46.62" in paper and "46.62" not in hard  # the paper's numbers: paper channels only
