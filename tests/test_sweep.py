@@ -166,3 +166,13 @@ def test_the_hard_grid_draws_transition_channels_and_names_its_models():
     assert sw.GRIDS["hard"].rows == sw.GRIDS["paper"].rows
     hard, paper = (sw.table3_markdown(sw.GRIDS[g], {}) for g in ("hard", "paper"))
     assert "46.62" in paper and "46.62" not in hard  # the paper's numbers: paper channels only
+
+
+def test_a_failing_cell_is_reported_and_left_for_the_next_run(tmp_path, monkeypatch):
+    """A cell whose task raises (a grid only the driver knows) is written nowhere, and the
+    command exits non-zero naming it."""
+    monkeypatch.setitem(sw.GRIDS, "broken", sw.Grid(((4, 2),)))
+    with pytest.raises(SystemExit, match="1 cells failed \\(n4-m2/baselines-s1\\)"):
+        sw.main(["--grid", "broken", "--out", str(tmp_path), "--cpus", "1",
+                 "--cells", "n4-m2/baselines-s1", "--no-timing"])
+    assert not sw.cell_path(tmp_path, (4, 2), "baselines-s1", 1.0).exists()

@@ -57,7 +57,7 @@ SYSTEM_SEED = 0
 EVAL_SEED = 12345  # = training.evaluate.DEFAULT_SEED: the cards' evaluation streams
 EPISODE_SLOTS = 128  # T of Table II, every learner's episode_length
 
-#: Table III of the paper, (N, M) -> column -> average sum MSE (10,000 slots).
+#: Table III of the paper, (N, M) -> average sum MSE (10,000 slots) per PAPER_COLUMNS.
 PAPER_TABLE3 = {
     (6, 3): (46.6243, 44.7455, 39.0462, 38.0663, 45.8611),
     (10, 5): (None, 73.3188, 65.0766, 63.0768, 50.5058),
@@ -630,13 +630,18 @@ def main(argv=None) -> list[Path]:
         if args.cpus is not None and args.cpus < 1:
             raise ValueError(f"--cpus: expected >= 1, got {args.cpus}")
         out = Path(args.out or ("results" if args.grid == "paper" else f"results/{args.grid}"))
-        select(grid_cells(GRIDS[args.grid]), args.cells)  # bad names fail before Ray starts
+        chosen = select(grid_cells(GRIDS[args.grid]), args.cells)  # bad names fail here
         if not args.tables_only:
             sweep(args.grid, out, cells=args.cells, scale=args.budget_scale,
                   address=args.address, cpus=args.cpus)
         written = write_tables(args.grid, out, timing=not args.no_timing)
     for path in written:
         print(path)
+    failed = [f"{row_name(r)}/{c.name}" for r, c in chosen
+              if not cell_path(out, r, c.name, args.budget_scale).exists()]
+    if failed and not args.tables_only:
+        raise SystemExit(f"error: {len(failed)} cells failed ({', '.join(failed)}); "
+                         "rerun the same command to retry them")
     return written
 
 
