@@ -67,27 +67,8 @@ def irc_sic_failure_loop(gains, power, noise, blocklength=200, rate=2.0, exact=F
 
 def pack_v1(weight, csi, power_levels, radio, allowed=None):
     """core.packing.pack as it was before its candidate groups were built in sensor order
-    (the exact oracle of the faster one: same arithmetic, so the same bits).
-
-    Parameters
-    ----------
-    weight : (B, N) float >= 0
-        Value of delivering each sensor's packet now; sensors are visited in decreasing
-        weight (ties: lower index). A sensor of weight 0 is never scheduled.
-    csi : (B, N, M) float
-        Channel power gains.
-    power_levels : (B, N, L) float
-        Candidate transmit powers of each sensor, watts. Ties (within ``TIE`` of the sensor's
-        weight) go to the lower channel, then the lower level index.
-    radio : anything with ``noise_w``, ``blocklength`` and ``rate`` (a core.spec.Radio).
-    allowed : (B, N, M) bool or None
-        Channels each sensor may use (None: all).
-
-    Returns
-    -------
-    channel : (B, N) int, -1 = not scheduled.
-    power : (B, N) float, watts; 0 where not scheduled.
-    """
+    (the exact oracle of the faster one: same arithmetic, so the same bits). Arguments and
+    returns as :func:`core.packing.pack`."""
     weight = np.asarray(weight, dtype=np.float64)
     csi = np.asarray(csi, dtype=np.float64)
     levels = np.asarray(power_levels, dtype=np.float64)

@@ -396,7 +396,7 @@ def table3_markdown(grid: Grid, cells: dict) -> str:
             texts = [f"({row[0]}, {row[1]}, {row[0] / row[1]:g})"]
             for name, _ in columns:
                 if name in PAPER_COLUMNS:
-                    texts.append(_fmt(_paper(row, name)) if grid.channels == "paper" else "-")
+                    texts.append(_fmt(_paper(grid, row, name)))
                 texts.append(_mark(cells, row, name))
             texts.append(_fmt(bound(cells, row, scenario)))
             lines.append("| " + " | ".join(texts) + " |")
@@ -404,9 +404,12 @@ def table3_markdown(grid: Grid, cells: dict) -> str:
     return "\n".join(lines)
 
 
-def _paper(row, column: str) -> float | None:
+def _paper(grid: Grid, row, column: str) -> float | None:
+    """The paper's Table III value of a cell (paper channels only: the paper's were those)."""
     values = PAPER_TABLE3.get(tuple(row))
-    return None if values is None else values[PAPER_COLUMNS.index(column)]
+    if values is None or column not in PAPER_COLUMNS or grid.channels != "paper":
+        return None
+    return values[PAPER_COLUMNS.index(column)]
 
 
 CSV_FIELDS = ("n_sensors", "n_channels", "scr", "column", "scenario", "status", "paper",
@@ -424,8 +427,7 @@ def table3_csv(grid: Grid, cells: dict) -> str:
         line = {"n_sensors": row[0], "n_channels": row[1], "scr": f"{row[0] / row[1]:g}",
                 "column": col.name, "scenario": col.scenario, "lower_bound": b,
                 "status": "not run" if r is None else "done",
-                "paper": _paper(row, col.name) if col.name in PAPER_COLUMNS
-                and grid.channels == "paper" else None}
+                "paper": _paper(grid, row, col.name)}
         if r is not None:
             v = _value(cells, row, col.name)
             ci = (r["results"][r["best"]] if r["kind"] == "baselines" else r)["ci95"]
@@ -466,12 +468,12 @@ def decision_times(folder, states: int = 60, seed: int = 0) -> dict:
     return {k: 1e3 * float(np.median(v)) for k, v in times.items()}
 
 
-def timings(grid: Grid, cells: dict, out: Path, states: int = 60) -> dict:
+def timings(cells: dict, out: Path, states: int = 60) -> dict:
     """{model id: decision_times} for every exported actor of ``cells``, cached in
     ``OUT/timing.json`` (measured once per model, in the driver, after the sweep's cells)."""
     path = out / "timing.json"
     cache = json.loads(path.read_text()) if path.exists() else {}
-    for (row, column), r in cells.items():
+    for r in cells.values():
         model = r.get("model")
         if model and model not in cache and (out / "models" / model).is_dir():
             cache[model] = decision_times(out / "models" / model, states)
@@ -594,7 +596,7 @@ def write_tables(grid_name: str, out, *, timing: bool = True) -> list[Path]:
              out / "estimate.md": header + estimate(grid, cells) + "\n"}
     if timing:
         files[out / "table4.md"] = header + table4_markdown(grid, cells,
-                                                           timings(grid, cells, out)) + "\n"
+                                                           timings(cells, out)) + "\n"
     for path, text in files.items():
         atomic_write_bytes(path, text.encode())
     return [*files, *figures(grid, cells, out)]
