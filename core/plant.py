@@ -17,6 +17,9 @@ from scipy.linalg import solve_discrete_are
 #: policy's view of the state is the same.
 MAX_AOI = 10_000
 
+#: Costs from here up may have overflowed (the table saturates at the largest float).
+HUGE_COST = 1e300
+
 
 def steady_state_filter(A, C, W, V) -> tuple[np.ndarray, np.ndarray]:
     """Posterior error covariance ``P_bar`` (l, l) and gain ``K`` (l, r) of the steady-state
@@ -53,7 +56,8 @@ class CostTable:
         Initial table length - 1; lookups beyond it double the table.
 
     Costs overflow to ``inf`` for very large AoI of unstable plants (rho**(2 tau) > 1e308):
-    the honest value of a diverging estimator.
+    the honest value of a diverging estimator. :meth:`log_cost` keeps their logarithms, and
+    :meth:`weights` the urgencies scaled to stay finite, for the rules that compare them.
 
     Thread-safe: growth runs under a lock and replaces ``table`` in one assignment, so a
     concurrent lookup reads either the old table or the grown one (the service shares one
@@ -67,6 +71,7 @@ class CostTable:
         self._lock = threading.Lock()
         self.p_bar = [x.copy() for x in self._last]
         self.table = np.array([[np.trace(x)] for x in self._last])  # (N, 1)
+        self._log_table = None  # log J (N, T), built by log_cost on the first overflow
         self.extend(tau_max)
 
     @property
@@ -142,6 +147,68 @@ class CostTable:
     def urgency(self, aoi) -> np.ndarray:
         """(..., N) cost a delivery now avoids: ``J_n(tau_n + 1) - J_n(1)``."""
         return self(np.asarray(aoi) + 1) - self.table[:, 1]
+
+    def weights(self, aoi) -> np.ndarray:
+        """(..., N) the urgencies :meth:`urgency`, finite: rows where an urgency reaches
+        :data:`HUGE_COST` (sums of them could overflow) are rescaled by ``1 / max_n urgency``
+        in the log domain (so their largest is 1).
+
+        For rules that depend only on the order and ratios of the urgencies (the greedy):
+        rows without overflow are returned unchanged, bit for bit.
+        """
+        aoi = np.asarray(aoi)
+        urgency = self.urgency(aoi)
+        rows = ~(urgency < HUGE_COST).all(-1)
+        if not rows.any():
+            return urgency
+        j_one = self.table[:, 1]
+        log_j = self.log_cost(aoi[rows] + 1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            # log(J(tau+1) - J(1)) = log J(tau+1) + log(1 - J(1)/J(tau+1)); J(tau+1) >= J(1).
+            log_u = log_j + np.log1p(-np.exp(np.log(j_one) - log_j))
+        log_u = np.nan_to_num(log_u, nan=-np.inf, posinf=np.inf)
+        out = urgency.copy()
+        out[rows] = np.exp(log_u - log_u.max(-1, keepdims=True))
+        return out
+
+    def log_cost(self, aoi) -> np.ndarray:
+        """Per-sensor ``log J_n(aoi_n)`` (..., N), finite however large the AoI.
+
+        The recursion runs on ``X / Tr(X)`` with the scale kept as a logarithm, so nothing
+        overflows; the table is built on first use and grows with :attr:`table`.
+        """
+        aoi = np.asarray(aoi)
+        self(aoi)  # grows the table (and with it this one) to cover aoi
+        with self._lock:
+            length = self.table.shape[1]
+            if self._log_table is None or self._log_table.shape[1] < length:
+                self._log_table = self._log_costs(length)
+        return self._log_table[np.arange(self.n_sensors), aoi]
+
+    def _log_costs(self, length: int) -> np.ndarray:
+        """(N, length) log J for tau = 0..length - 1, by the normalised recursion."""
+        out = np.empty((self.n_sensors, length))
+        dims = np.array([a.shape[0] for a in self._A])
+        # A plant with P_bar = 0 and W = 0 costs 0 forever: its log is -inf (nan on the way).
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            self._log_groups(out, dims, length)
+        return np.nan_to_num(out, nan=-np.inf)
+
+    def _log_groups(self, out: np.ndarray, dims: np.ndarray, length: int) -> None:
+        for dim in np.unique(dims):
+            group = np.flatnonzero(dims == dim)
+            A = np.stack([self._A[n] for n in group])
+            W = np.stack([self._W[n] for n in group])
+            X = np.stack([self.p_bar[n] for n in group])
+            scale = np.trace(X, axis1=1, axis2=2)  # (G,)
+            X, log_scale = X / scale[:, None, None], np.log(scale)
+            out[group, 0] = log_scale
+            At = A.transpose(0, 2, 1)
+            for k in range(1, length):
+                X = A @ X @ At + W * np.exp(-log_scale)[:, None, None]
+                s = np.trace(X, axis1=1, axis2=2)
+                X, log_scale = X / s[:, None, None], log_scale + np.log(s)
+                out[group, k] = log_scale
 
     def floor(self) -> float:
         """Lower bound on the average sum cost of any policy: sum_n J_n(1) (AoI is >= 1)."""

@@ -49,8 +49,9 @@ class _Baseline:
         self.costs = CostTable(spec.plant_matrices()) if costs is None else costs
 
     def urgency(self, aoi: np.ndarray) -> np.ndarray:
-        """(B, N) cost avoided by a delivery now: J_n(tau_n + 1) - J_n(1)."""
-        return self.costs.urgency(aoi)
+        """(B, N) cost avoided by a delivery now, J_n(tau_n + 1) - J_n(1), up to a positive
+        factor per row that keeps it finite (:meth:`core.plant.CostTable.weights`)."""
+        return self.costs.weights(aoi)
 
     def __call__(self, aoi, csi, slot=0) -> Allocation:
         aoi = np.asarray(aoi, dtype=np.int64)

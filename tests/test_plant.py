@@ -5,7 +5,7 @@ import threading
 import numpy as np
 import pytest
 
-from core.plant import CostTable, steady_state_covariance, steady_state_filter
+from core.plant import HUGE_COST, CostTable, steady_state_covariance, steady_state_filter
 from core.spec import generate
 
 
@@ -115,3 +115,35 @@ def test_steady_state_gain_keeps_the_posterior_at_p_bar(i):
     ikc = np.eye(len(A)) - k @ C
     np.testing.assert_allclose(ikc @ prior @ ikc.T + k @ V @ k.T, p_bar, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(k, prior @ C.T @ np.linalg.inv(C @ prior @ C.T + V), rtol=1e-9)
+
+
+def test_log_cost_is_the_log_of_the_table_and_stays_finite_beyond_it():
+    costs = CostTable(_plants(), tau_max=8)
+    aoi = np.array([[0, 1, 5, 100, 300], [3000, 10_000, 2, 7000, 9]])
+    log_j = costs.log_cost(aoi)
+    direct = costs(aoi)
+    finite = direct < HUGE_COST
+    assert not finite.all()  # the unstable plants overflow at these ages
+    np.testing.assert_allclose(log_j[finite], np.log(direct[finite]), rtol=1e-10)
+    assert np.isfinite(log_j).all()
+    # log J grows like 2 tau log rho (rho the spectral radius of A) at large tau
+    rho = np.array([np.abs(np.linalg.eigvals(p[0])).max() for p in _plants()])
+    rise = np.diff(costs.log_cost(np.array([[5000] * 5, [10_000] * 5])), axis=0)[0] / 5000
+    np.testing.assert_allclose(rise, 2 * np.log(rho), atol=1e-3)
+
+
+def test_weights_keep_the_order_and_ratios_of_the_urgencies():
+    costs = CostTable(_plants())
+    small = np.array([[1, 4, 9, 2, 3]])
+    np.testing.assert_array_equal(costs.weights(small), costs.urgency(small))  # bit for bit
+    huge = np.array([[1, 2000, 3000, 5, 10_000], [10_000] * 5])
+    assert not (costs.urgency(huge) < HUGE_COST).all()
+    w = costs.weights(huge)
+    assert np.isfinite(w).all() and (w >= 0).all()
+    np.testing.assert_array_equal(w.max(-1), [1.0, 1.0])
+    # the order is that of log J(tau + 1) - J(1), computed without overflow
+    log_u = costs.log_cost(huge + 1)
+    for row, lu in zip(w, log_u):
+        big = row > 1e-300
+        assert list(np.argsort(-row[big], kind="stable")) == list(np.argsort(-lu[big], kind="stable"))
+        np.testing.assert_allclose(np.log(row[big]), lu[big] - lu.max(), atol=1e-9)
