@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 from functools import cached_property
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -52,6 +53,19 @@ def gain_levels_preset(name: str) -> tuple[float, ...]:
         names = ", ".join(repr(k) for k in GAIN_LEVEL_PRESETS)
         raise ValueError(f"gain_levels: must be one of {names} or a sequence of gains, "
                          f"got {name!r}") from None
+
+#: Physical bounds of the spec's numbers (and of a request's channel gains): beyond them a
+#: number is a typo or an attack, and the arithmetic of the decoders leaves float64.
+MIN_GAIN, MAX_GAIN = 1e-30, 1e30  # channel power gains (linear)
+P_MAX_DBM_RANGE = (-60.0, 60.0)  # 1 nW ... 1 kW
+NOISE_DBM_RANGE = (-200.0, 30.0)
+MAX_BLOCKLENGTH = 10**6  # symbols
+MAX_RATE = 64.0  # bits per symbol
+MAX_ENTRY = 1e6  # |entry| of a plant matrix
+
+Gain = Annotated[float, Field(ge=MIN_GAIN, le=MAX_GAIN)]
+Entry = Annotated[float, Field(ge=-MAX_ENTRY, le=MAX_ENTRY)]
+Matrix = list[list[Entry]]
 
 #: Rows of a transition matrix must sum to 1 within this.
 ROW_SUM_TOLERANCE = 1e-6
@@ -148,19 +162,19 @@ class Radio(_SpecModel):
     Attributes
     ----------
     p_max_dbm : float
-        Transmit power budget per sensor, dBm.
+        Transmit power budget per sensor, dBm, in :data:`P_MAX_DBM_RANGE`.
     noise_dbm : float
-        Background noise power sigma^2, dBm.
+        Background noise power sigma^2, dBm, in :data:`NOISE_DBM_RANGE`.
     blocklength : int
-        Packet length l, symbols (> 0).
+        Packet length l, symbols, 1 ... :data:`MAX_BLOCKLENGTH`.
     rate : float
-        Code rate b/l, bits per symbol (> 0).
+        Code rate b/l, bits per symbol, in (0, :data:`MAX_RATE`].
     """
 
-    p_max_dbm: float = 23.0
-    noise_dbm: float = -60.0
-    blocklength: int = Field(200, gt=0)
-    rate: float = Field(2.0, gt=0)
+    p_max_dbm: float = Field(23.0, ge=P_MAX_DBM_RANGE[0], le=P_MAX_DBM_RANGE[1])
+    noise_dbm: float = Field(-60.0, ge=NOISE_DBM_RANGE[0], le=NOISE_DBM_RANGE[1])
+    blocklength: int = Field(200, gt=0, le=MAX_BLOCKLENGTH)
+    rate: float = Field(2.0, gt=0, le=MAX_RATE)
 
     @property
     def p_max_w(self) -> float:
@@ -208,13 +222,14 @@ class Channel(_SpecModel):
     Attributes
     ----------
     gain_levels : list of H floats
-        Channel *power* gains, strictly increasing and positive (Table II: 1e-8 ... 1e-1).
+        Channel *power* gains, strictly increasing, in [MIN_GAIN, MAX_GAIN] (Table II:
+        1e-8 ... 1e-1).
     transitions : [N][M][H][H] nested lists
         ``transitions[n][m][i][j] = Pr[level j at t+1 | level i at t]`` for sensor n on
         channel m; every row non-negative and summing to 1 within 1e-6.
     """
 
-    gain_levels: list[float]
+    gain_levels: list[Gain]
     transitions: list[list[list[list[float]]]]
 
     def _check(self) -> None:
@@ -305,14 +320,15 @@ class Plant(_SpecModel):
     V : (r, r) nested list
         Measurement noise covariance, symmetric positive definite.
 
-    (A, C) must be detectable, and the steady-state Kalman filter must exist (the DARE that
+    Every entry is at most :data:`MAX_ENTRY` in magnitude. (A, C) must be detectable, and the
+    steady-state Kalman filter must exist (the DARE that
     :func:`core.plant.steady_state_covariance` solves must have a stabilising solution).
     """
 
-    A: list[list[float]]
-    C: list[list[float]]
-    W: list[list[float]]
-    V: list[list[float]]
+    A: Matrix
+    C: Matrix
+    W: Matrix
+    V: Matrix
 
     def _check(self) -> None:
         a, c, w, v = (_matrix(getattr(self, k), k) for k in "ACWV")

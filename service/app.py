@@ -22,8 +22,10 @@ import asyncio
 import contextlib
 import functools
 import logging
+import os
 import secrets
 import shutil
+import sys
 import time
 from enum import Enum
 from pathlib import Path as FilePath
@@ -37,6 +39,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from pydantic import TypeAdapter, ValidationError
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from anyio import CapacityLimiter, to_thread
 from starlette.concurrency import run_in_threadpool
 from starlette.middleware import Middleware
 from starlette.requests import ClientDisconnect
@@ -45,17 +48,17 @@ from starlette.staticfiles import StaticFiles
 from threadpoolctl import threadpool_limits
 
 from core import __version__
-from core.bake import bake, baked_card, baked_id, write_model
+from core.bake import TooManyModels, is_baked, publish, remove_model, staging_folder
 from core.policies import POLICIES
-from core.spec import SystemSpec, error_summary
+from service import bake_job
 from service.errors import ApiError, short
 from service.middleware import (BodyLimitMiddleware, BodyTimeout, BodyTooLarge, Metrics,
                                 MetricsMiddleware, too_large_body)
 from service.registry import LoadedModel, Registry, load_registry
 from service.schemas import (AllocateRequest, AllocateResponse, BakeRequest, BakeResponse,
-                             BatchAllocateRequest, BatchAllocateResponse, ErrorResponse, Health,
-                             ModelDetail, ModelList, ReloadResponse, REF, REQUEST_MODELS,
-                             body_schema, field_path, parse_body)
+                             BatchAllocateRequest, BatchAllocateResponse, DeleteResponse,
+                             ErrorResponse, Health, ModelDetail, ModelList, ReloadResponse, REF,
+                             REQUEST_MODELS, body_schema, field_path, parse_body)
 from service.settings import Settings, get_settings
 
 log = logging.getLogger("service")
@@ -163,9 +166,13 @@ v1 = APIRouter(prefix="/v1")
 
 @root.get("/healthz", response_model=Health, tags=["service"])
 async def healthz(registry: RegistryDep) -> Response:
-    """Liveness: the process serves; how many models it has."""
+    """Liveness: the process serves; how many models it has (``HEAD`` too, for load
+    balancers)."""
     return JSONBytes({"status": "ok", "models_available": len(registry.models),
                       "models_unavailable": len(registry.unavailable)})
+
+
+root.add_api_route("/healthz", healthz, methods=["HEAD"], include_in_schema=False)
 
 
 #: /metrics on its own router: it lists the model ids and their traffic, so it follows the API
@@ -213,7 +220,11 @@ async def _reload(app: FastAPI) -> tuple[Registry, float]:
 
 BAKE_ERRORS = {**AUTH_ERRORS, **POST_ERRORS, **_error(404, "Unknown generalist."),
                **_error(409, "A model of that id exists."), **_error(413, "Body too large."),
-               **_error(422, "Invalid request or system spec (the message names the field).")}
+               **_error(422, "Invalid request or system spec, a system above the bake size "
+                             "settings, or a bake past bake_timeout_s (the message names the "
+                             "field)."),
+               **_error(503, "Every bake slot stayed busy for bake_timeout_s."),
+               **_error(507, "max_models baked models exist: DELETE one first.")}
 
 
 @v1.post("/models", response_model=BakeResponse, status_code=201, responses=BAKE_ERRORS,
@@ -222,42 +233,116 @@ async def bake_model(request: Request, registry: RegistryDep) -> Response:
     """Bake a generalist for a new system: a servable model in seconds, with no training.
 
     Request body: ``BakeRequest`` (``generalist``, ``system``, optional ``id``). The system's
-    constants go into the generalist's graph (``core.bake``); the model folder is written
-    whole or not at all, then the registry reloads. The card is not evaluated here (``python
-    -m training.export --generalist ... --system ...`` evaluates it beside the baselines).
+    constants go into the generalist's graph (``core.bake``), in a child process
+    (``service.bake_job``) with a deadline (setting ``bake_timeout_s``) and size bounds
+    (``bake_max_*``); the model folder appears whole or not at all, then the registry loads
+    it. The card is not evaluated here (``python -m training.export --generalist ...
+    --system ...`` evaluates it beside the baselines).
     """
-    req = parse_body(BakeRequest, await request.body())
-    generalist = registry.generalist(req.generalist)
+    app, settings = request.app, request.app.state.settings
+    body = await request.body()
+    if registry.n_baked() >= settings.max_models:
+        raise _too_many(settings.max_models)
     try:
-        spec = SystemSpec.model_validate(req.system)
-    except ValidationError as err:
-        path, _, message = error_summary(err).partition(": ")
-        raise ApiError(422, f"system.{path}" if message else "system", message or path) from None
-    model_id = req.id or baked_id(generalist.id, spec)
-    if registry.taken(model_id):
-        raise ApiError(409, "id", f"model {model_id!r} already exists")
-    start = time.perf_counter()
+        await asyncio.wait_for(app.state.bake_slots.acquire(), settings.bake_timeout_s)
+    except TimeoutError:
+        raise ApiError(503, "body", f"every bake slot (setting bake_workers = "
+                                    f"{settings.bake_workers}) stayed busy for "
+                                    f"{settings.bake_timeout_s:g} s; retry later",
+                       headers={"Retry-After": "10"}) from None
+    staging = await run_in_threadpool(staging_folder, registry.models_dir, "bake")
     try:
-        await run_in_threadpool(_bake, registry.models_dir, generalist, spec, model_id)
-    except FileExistsError:
-        raise ApiError(409, "id", f"model {model_id!r} already exists") from None
-    bake_s = time.perf_counter() - start
-    registry, reload_s = await _reload(request.app)
+        start = time.perf_counter()
+        model_id = await _bake_in_child(settings, registry, staging, body)
+        bake_s = time.perf_counter() - start
+        try:
+            await run_in_threadpool(functools.partial(publish, staging, model_id,
+                                                      max_baked=settings.max_models))
+        except FileExistsError:
+            raise ApiError(409, "id", f"model {model_id!r} already exists") from None
+        except TooManyModels as exc:
+            raise _too_many(exc.limit) from None
+    finally:
+        app.state.bake_slots.release()
+        await run_in_threadpool(shutil.rmtree, staging, True)  # gone already once published
+    registry, reload_s = await _reload(app)
     if model_id not in registry.models:  # never expected of a fresh bake: say why, remove it
         reason = registry.unavailable.get(model_id, "not loaded")
-        await run_in_threadpool(shutil.rmtree, registry.models_dir / model_id, True)
-        await _reload(request.app)
+        await run_in_threadpool(remove_model, registry.models_dir, model_id)
+        await _reload(app)
         raise ApiError(422, "system", f"the baked model cannot be served: {reason}")
-    log.info("baked %s from %s in %.2f s", model_id, generalist.id, bake_s)
+    log.info("baked %s in %.2f s", model_id, bake_s)
     return JSONBytes({**registry.models[model_id].summary(), "bake_s": bake_s,
                       "reload_s": reload_s}, status_code=201)
 
 
-def _bake(models_dir, generalist, spec: SystemSpec, model_id: str) -> None:
-    card = baked_card(generalist.card, spec, model_id)
-    graph = bake(generalist.graph, spec, generalist.scenario, generalist.mapping)
-    card["baked_from"]["source"] = "POST /v1/models"
-    write_model(models_dir, model_id, graph, orjson.dumps(card, option=orjson.OPT_INDENT_2))
+def _too_many(limit: int) -> ApiError:
+    return ApiError(507, "id", f"{limit} baked models exist (setting max_models): delete one "
+                               "with DELETE /v1/models/{id} first")
+
+
+#: The child's environment: one thread per numerical library (it runs beside the service).
+_CHILD_ENV = {name: "1" for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                     "MKL_NUM_THREADS")}
+
+
+async def _bake_in_child(settings: Settings, registry: Registry, staging, body: bytes) -> str:
+    """Run ``service.bake_job`` on ``body``; the new model's id, its files in ``staging``."""
+    generalists = {k: registry.models_dir / k for k in registry.generalists}
+    stdin = bake_job.job(settings, generalists, staging) + body
+    root = FilePath(__file__).resolve().parents[1]
+    env = {**os.environ, **_CHILD_ENV,
+           "PYTHONPATH": os.pathsep.join(filter(None, [str(root), os.environ.get("PYTHONPATH")]))}
+    child = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "service.bake_job", stdin=asyncio.subprocess.PIPE,
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE, env=env, cwd=root)
+    try:
+        out, err = await asyncio.wait_for(child.communicate(stdin), settings.bake_timeout_s)
+    except TimeoutError:
+        raise ApiError(422, "system", f"the bake did not finish within "
+                                      f"{settings.bake_timeout_s:g} s (setting bake_timeout_s)"
+                       ) from None
+    finally:
+        if child.returncode is None:
+            child.kill()
+            await child.wait()
+    try:
+        result = orjson.loads(out)
+    except orjson.JSONDecodeError:
+        log.error("bake child exited %s: %s", child.returncode, err.decode(errors="replace")[-2000:])
+        raise RuntimeError("the bake's child process failed") from None
+    if "status" in result:
+        raise ApiError(result["status"], result["field"], result["detail"].partition(": ")[2],
+                       errors=result.get("errors"))
+    return result["id"]
+
+
+DELETE_ERRORS = {**MODEL_ERRORS, **_error(403, "A model that was not baked (setting "
+                                               "allow_delete_shipped), or a generalist.")}
+
+
+@v1.delete("/models/{model_id}", response_model=DeleteResponse, responses=DELETE_ERRORS,
+           tags=["models"])
+async def delete_model(model_id: ModelId, request: Request, registry: RegistryDep) -> Response:
+    """Remove a baked model: its folder goes at once, and every worker stops serving it.
+
+    Models that were not baked (shipped or exported) are refused unless the setting
+    ``allow_delete_shipped`` is true; generalists always are.
+    """
+    if model_id in registry.generalists:
+        raise ApiError(403, "model_id", f"{model_id!r} is a generalist: remove its folder by "
+                                        "hand if you mean it")
+    if model_id not in registry.models and model_id not in registry.unavailable:
+        registry.get(model_id)  # the 404 naming the field
+    if not registry.baked(model_id) and not request.app.state.settings.allow_delete_shipped:
+        raise ApiError(403, "model_id", f"{model_id!r} was not baked: deleting shipped models "
+                                        "needs the setting allow_delete_shipped")
+    try:
+        await run_in_threadpool(remove_model, registry.models_dir, model_id)
+    except FileNotFoundError:  # removed by another worker meanwhile
+        raise ApiError(404, "model_id", f"model {model_id!r} does not exist") from None
+    registry, seconds = await _reload(request.app)
+    return JSONBytes({"id": model_id, "deleted": True, "reload_s": seconds})
 
 
 @v1.get("/models/{model_id}", response_model=ModelDetail, tags=["models"], responses={
@@ -300,9 +385,9 @@ async def allocate_batch(model_id: ModelId, request: Request, registry: Registry
 
 async def _allocate(request: Request, model: LoadedModel, policy: str, batch: bool) -> Response:
     if batch:
-        _bound_batch(request.app.state.settings.max_batch, model, await request.body())
-        return await _serve(request, model, policy, _parse_many, _respond_many)
-    return await _serve(request, model, policy, _parse_one, _respond_one)
+        states = _bound_batch(request.app.state.settings, model, await request.body())
+        return await _serve(request, model, policy, _parse_many, _respond_many, states)
+    return await _serve(request, model, policy, _parse_one, _respond_one, 1)
 
 
 # -- the allocate routes, served without FastAPI's per-request dependency solving -------------
@@ -342,29 +427,40 @@ def _add_fast_route(app: FastAPI, path: str, batch: bool) -> None:
     route = app.router.routes[-1]
 
 
-def _bound_batch(limit: int, model: LoadedModel, body: bytes) -> None:
-    """max_batch, checked before the parse (a 4 MB body costs ~1 s of it, then a 422 anyway).
+def _bound_batch(settings: Settings, model: LoadedModel, body: bytes) -> int:
+    """The number of states B of a batch body, bounded by max_batch and max_batch_work before
+    the parse (a 4 MB body costs ~1 s of it, then a 422 anyway).
 
     A valid batch of B states holds ``2 + B (N + 2)`` brackets (one per aoi row, one per csi
     state and row, the two outer lists; one more for a list of slots): counting them, at
     memory speed, gives B exactly. An invalid body that only looks large is a 422 either way.
     """
-    states = (body.count(b"[") - 2) // (model.n_sensors + 2)
-    if states > limit:
-        raise ApiError(422, "aoi", f"at most {limit} states per batch (setting max_batch), got "
-                                   f"{states}")
+    states = max(1, (body.count(b"[") - 2) // (model.n_sensors + 2))
+    if states > settings.max_batch:
+        raise ApiError(422, "aoi", f"at most {settings.max_batch} states per batch (setting "
+                                   f"max_batch), got {states}")
+    size = model.n_sensors * model.n_channels
+    if states * size > settings.max_batch_work:
+        raise ApiError(422, "aoi", f"at most {settings.max_batch_work // size} states per "
+                                   f"batch for model {model.id!r} (setting max_batch_work = "
+                                   f"{settings.max_batch_work} states x N x M), got {states}")
+    return states
 
 
-async def _serve(request: Request, model: LoadedModel, policy: str, parse, respond) -> Response:
-    """Parse, decide, respond: inline for small bodies, in a worker thread for large ones.
+async def _serve(request: Request, model: LoadedModel, policy: str, parse, respond,
+                 states: int) -> Response:
+    """Parse, decide, respond: inline for small requests, in a worker thread of the bounded
+    pool (setting compute_threads) for those of more than offload_work states x N x M.
 
     Inline work never waits: a request whose AoI lies beyond the model's cost table (first
     use of a large AoI) has the table extended in a worker thread first.
     """
     app = request.app
     body = await request.body()
-    if len(body) > app.state.settings.offload_bytes:
-        return await run_in_threadpool(lambda: respond(app, model, policy, parse(app, model, body)))
+    if states * model.n_sensors * model.n_channels > app.state.settings.offload_work:
+        return await to_thread.run_sync(lambda: respond(app, model, policy,
+                                                        parse(app, model, body)),
+                                        limiter=app.state.compute_limiter)
     state = parse(app, model, body)
     tau_max = int(state[1].max()) + 1
     if not model.costs.covers(tau_max):
@@ -431,11 +527,26 @@ def _docs_page(render, title: str, **assets: str):
 
 
 docs.add_api_route("/docs", _docs_page(
-    get_swagger_ui_html, "Swagger UI", swagger_js_url="swagger-ui-bundle.js",
-    swagger_css_url="swagger-ui.css", swagger_favicon_url="favicon.png"))
+    # Swagger UI sends the schema to its public validator unless told not to
+    functools.partial(get_swagger_ui_html, swagger_ui_parameters={"validatorUrl": None}),
+    "Swagger UI", swagger_js_url="swagger-ui-bundle.js", swagger_css_url="swagger-ui.css",
+    swagger_favicon_url="favicon.png"))
 docs.add_api_route("/redoc", _docs_page(
     functools.partial(get_redoc_html, with_google_fonts=False), "ReDoc",
     redoc_js_url="redoc.standalone.js", redoc_favicon_url="favicon.png"))
+
+#: ReDoc's footer loads its maker's logo from a CDN: that one URL, made an empty image.
+REDOC_LOGO = b"https://cdn.redoc.ly/redoc/logo-mini.svg"
+
+
+@functools.cache
+def _redoc_js() -> bytes:
+    return (DOCS_ASSETS / "redoc.standalone.js").read_bytes().replace(REDOC_LOGO, b"data:,")
+
+
+@docs.get(f"{ASSETS_URL}/redoc.standalone.js")
+async def redoc_js() -> Response:
+    return Response(_redoc_js(), media_type="text/javascript")
 
 
 # -- errors ----------------------------------------------------------------------------------
@@ -496,9 +607,29 @@ async def lifespan(app: FastAPI):
             stack.enter_context(threadpool_limits(settings.blas_threads, user_api="blas"))
         app.state.registry = load_registry(settings)
         app.state.reload_lock = asyncio.Lock()
+        app.state.compute_limiter = CapacityLimiter(settings.compute_threads)
+        app.state.bake_slots = asyncio.Semaphore(settings.bake_workers)
         log.info("serving %d models from %s (%d unavailable)", len(app.state.registry.models),
                  settings.models_dir, len(app.state.registry.unavailable))
-        yield
+        watcher = (None if settings.watch_interval_s is None
+                   else asyncio.create_task(_watch(app, settings.watch_interval_s)))
+        try:
+            yield
+        finally:
+            if watcher is not None:
+                watcher.cancel()
+
+
+async def _watch(app: FastAPI, interval: float) -> None:
+    """Reload whatever changed in the models folder: how a bake, a delete or a reload on one
+    worker process reaches the others (each has its own registry)."""
+    while True:
+        await asyncio.sleep(interval)
+        try:
+            if app.state.registry.changed():
+                await _reload(app)
+        except Exception:  # a watcher that dies would leave this worker stale for good
+            log.exception("checking the models folder failed")
 
 
 def create_app(settings: Settings | None = None, *, fast_allocate: bool = True) -> FastAPI:

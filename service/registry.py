@@ -17,7 +17,7 @@ report and the JSON of the GET routes. A request then costs one ``session.run``,
 from __future__ import annotations
 
 import logging
-import re
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +29,7 @@ import orjson
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from core.access import decode
-from core.bake import GENERALIST_INPUTS, KIND
+from core.bake import GENERALIST_INPUTS, KIND, check_model_id, is_baked
 from core.mapping import MAPPINGS, Allocation, check_scenario, to_allocation, virtual_dim
 from core.plant import CostTable
 from core.policies import ACTOR, BASELINES, make_policy
@@ -42,7 +42,9 @@ from service.settings import Settings
 log = logging.getLogger("service.registry")
 
 CARD_FILE, ACTOR_FILE = "card.json", "actor.onnx"
-_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+#: A decision runs in chunks of at most this many states x N x N x M (the size of the SIC
+#: packing's candidate tensors), so that its memory is bounded whatever the batch.
+CHUNK_WORK = 2**18
 
 
 class ModelLoadError(Exception):
@@ -262,7 +264,25 @@ class LoadedModel:
         return self.session.run(self._outputs, feed)[0]
 
     def decide(self, aoi: np.ndarray, csi: np.ndarray, slot, policy: str) -> Decision:
-        """Allocate B slots: aoi (B, N) int64, csi (B, N, M) float64, slot int or (B,) ints."""
+        """Allocate B slots: aoi (B, N) int64, csi (B, N, M) float64, slot int or (B,) ints.
+
+        Computed in chunks of :data:`CHUNK_WORK` (rows are independent: the same numbers as
+        one call), so the memory of a batch is bounded by its chunk, not by B.
+        """
+        n, m = self.n_sensors, self.n_channels
+        rows = max(1, CHUNK_WORK // (n * n * m))
+        if len(aoi) <= rows:
+            return self._decide(aoi, csi, slot, policy)
+        slot = np.broadcast_to(np.asarray(slot), aoi.shape[:1])
+        parts = [self._decide(aoi[i:i + rows], csi[i:i + rows], slot[i:i + rows], policy)
+                 for i in range(0, len(aoi), rows)]
+        channel = [p.allocation.channel for p in parts]
+        allocation = Allocation(None if channel[0] is None else np.concatenate(channel),
+                                np.concatenate([p.allocation.power for p in parts]))
+        return Decision(allocation, np.concatenate([p.failure for p in parts]),
+                        np.concatenate([p.expected_cost for p in parts]))
+
+    def _decide(self, aoi: np.ndarray, csi: np.ndarray, slot, policy: str) -> Decision:
         if policy == ACTOR:
             action = self.actor_action(aoi, csi)
             if not np.isfinite(action).all():  # the model's fault, not the client's: a 500
@@ -360,11 +380,14 @@ class Registry:
     #: Why the last load of a folder failed, where its last good version is still served.
     reload_errors: dict[str, str] = field(default_factory=dict)
     list_json: bytes = field(repr=False, default=b"")  # GET /v1/models, prepared once
+    #: :func:`scan` of the folder as loaded: a folder whose entry is unchanged is not reloaded.
+    fingerprints: dict[str, tuple] = field(repr=False, default_factory=dict)
 
     @classmethod
     def build(cls, models: dict[str, LoadedModel], unavailable: dict[str, str],
               models_dir: Path, generalists: dict[str, Generalist] | None = None,
-              reload_errors: dict[str, str] | None = None) -> Registry:
+              reload_errors: dict[str, str] | None = None,
+              fingerprints: dict[str, tuple] | None = None) -> Registry:
         generalists, reload_errors = generalists or {}, reload_errors or {}
         rows = [{**m.summary(), "reload_error": reload_errors.get(m.id)}
                 for m in models.values()]
@@ -375,7 +398,20 @@ class Registry:
             {**g.summary(), "reload_error": reload_errors.get(k)}
             for k, g in sorted(generalists.items())]}
         return cls(models, unavailable, models_dir, generalists, reload_errors,
-                   orjson.dumps(listing))
+                   orjson.dumps(listing), fingerprints or {})
+
+    def changed(self) -> bool:
+        """Whether the models folder differs from what this registry loaded (a few stat calls
+        per folder: cheap enough to poll)."""
+        return scan(self.models_dir) != self.fingerprints
+
+    def baked(self, model_id: str) -> bool:
+        """Whether ``model_id`` is a served model that a bake wrote."""
+        model = self.models.get(model_id)
+        return model is not None and is_baked(model.card_dict)
+
+    def n_baked(self) -> int:
+        return sum(is_baked(m.card_dict) for m in self.models.values())
 
     def taken(self, model_id: str) -> bool:
         """Whether ``model_id`` names a folder of the registry (served, skipped or generalist)."""
@@ -418,16 +454,18 @@ def load_registry(settings: Settings, previous: Registry | None = None) -> Regis
     models, unavailable, generalists, reload_errors = {}, {}, {}, {}
     if not root.is_dir():
         log.warning("models folder %s does not exist: serving no models", root)
-        folders = []
-    else:
-        folders = sorted(p for p in root.iterdir()
-                         if p.is_dir() and not p.name.startswith((".", "_")))
-    for folder in folders:
+    fingerprints = scan(root)
+    for name, print_ in fingerprints.items():
+        if previous is not None and previous.fingerprints.get(name) == print_:
+            _keep(previous, name, models, generalists, unavailable, reload_errors)
+            continue
+        folder = root / name
         start = time.perf_counter()
         try:
-            if not _ID.match(folder.name):
-                raise ModelLoadError("folder name is not a valid model id "
-                                     "(letters, digits, '.', '_', '-'; at most 128)")
+            try:
+                check_model_id(folder.name)
+            except ValueError as exc:
+                raise ModelLoadError(f"folder name is not a valid model id: {exc}") from None
             card = _read_card(folder)
             if card.get("kind") == KIND:
                 generalists[folder.name] = Generalist.load(folder, card, settings)
@@ -453,7 +491,41 @@ def load_registry(settings: Settings, previous: Registry | None = None) -> Regis
         log.info("model %s loaded (scenario %d, N = %d, M = %d) in %.0f ms", model.id,
                  model.scenario, model.n_sensors, model.n_channels,
                  1e3 * (time.perf_counter() - start))
-    return Registry.build(models, unavailable, root, generalists, reload_errors)
+    return Registry.build(models, unavailable, root, generalists, reload_errors, fingerprints)
+
+
+def scan(root: Path) -> dict[str, tuple]:
+    """Every model folder of ``root`` (names not starting with '.' or '_'), sorted, with what
+    changes when it or its files are replaced: (inode, mtime, size) of each."""
+    try:
+        entries = sorted(os.scandir(root), key=lambda e: e.name)
+    except OSError:
+        return {}
+    out = {}
+    for entry in entries:
+        if entry.name.startswith((".", "_")) or not entry.is_dir():
+            continue
+        out[entry.name] = tuple(_stat_key(os.path.join(entry.path, name))
+                                for name in ("", CARD_FILE, ACTOR_FILE))
+    return out
+
+
+def _stat_key(path: str) -> tuple | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_ino, st.st_mtime_ns, st.st_size
+
+
+def _keep(previous: Registry, name: str, models: dict, generalists: dict, unavailable: dict,
+          reload_errors: dict) -> None:
+    """Carry ``previous``'s entry of the unchanged folder ``name`` over as it was."""
+    for old, new in ((previous.models, models), (previous.generalists, generalists),
+                     (previous.unavailable, unavailable), (previous.reload_errors,
+                                                           reload_errors)):
+        if name in old:
+            new[name] = old[name]
 
 
 def _last_good(previous: Registry | None, name: str, models: dict, generalists: dict) -> bool:

@@ -10,15 +10,17 @@ from __future__ import annotations
 import json
 from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from core.bake import MODEL_ID, check_model_id
 
 from core.plant import MAX_AOI
+# The range of a channel power gain: the actor sees float32, whose normal range this is well
+# inside (a gain of 1e-40 would reach the network as 0).
+from core.spec import MAX_GAIN, MIN_GAIN
 from core.stability import StabilityReport
 from service.errors import ApiError, short
 
-#: Accepted range of a channel power gain: the actor sees float32, whose normal range this is
-#: well inside (a gain of 1e-40 would reach the network as 0).
-MIN_GAIN, MAX_GAIN = 1e-30, 1e30
 MAX_SLOT = 2**62
 
 Aoi = Annotated[int, Field(ge=0, le=MAX_AOI, strict=True)]
@@ -143,14 +145,27 @@ class BakeRequest(_Request):
                             examples=["generalist-s3"])
     system: dict[str, Any] = Field(description="The full system spec (DESIGN, 'The system "
                                    "spec'): radio, channel (gain_levels, transitions), plants.")
-    id: str | None = Field(None, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$",
+    id: str | None = Field(None, pattern=MODEL_ID.pattern,
                            description="Id of the new model (default: '<generalist>-n<N>-m<M>-"
-                           "<8 hex digits of the spec>'). Must not exist yet.")
+                           "<8 hex digits of the spec>'). Must not exist yet; not a route "
+                           "word ('reload') nor a name Windows reserves (CON, NUL, COM1, "
+                           "...), and not ending with '.'.")
+
+    @field_validator("id")
+    @classmethod
+    def _portable(cls, value):
+        return value if value is None else check_model_id(value)
 
 
 class BakeResponse(ModelSummary):
     bake_s: float = Field(description="Time the bake and write took, seconds (reload "
                           "excluded).")
+    reload_s: float = Field(description="Time the registry reload took, seconds.")
+
+
+class DeleteResponse(BaseModel):
+    id: str = Field(description="The model removed.")
+    deleted: Literal[True] = True
     reload_s: float = Field(description="Time the registry reload took, seconds.")
 
 

@@ -25,6 +25,9 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(8 * 1024 * 1024, gt=0, description="Largest request body "
                                 "accepted, bytes; larger ones get 413.")
     max_batch: int = Field(4096, gt=0, description="Most states in one batch request.")
+    max_batch_work: int = Field(2**19, gt=0, description="Most states x N x M in one batch "
+                                "request (the cost of a decision grows with it); larger "
+                                "ones get 422 before they are computed.")
     intra_op_threads: int = Field(1, ge=1, description="onnxruntime intra-op threads per "
                                   "session (1 is fastest for these small actors: scale with "
                                   "worker processes instead).")
@@ -33,10 +36,31 @@ class Settings(BaseSettings):
                                      "while the app runs (None: leave them alone). The "
                                      "matrices of one decision are tiny: more threads only "
                                      "contend.")
-    offload_bytes: int = Field(64 * 1024, ge=0, description="Requests with a body above this "
-                               "many bytes are computed in a worker thread so that the event "
-                               "loop keeps serving; smaller ones run inline (a thread hop costs "
-                               "more than their whole computation).")
+    offload_work: int = Field(4096, ge=0, description="Requests of more than this many "
+                              "states x N x M are parsed and decided in a worker thread so that "
+                              "the event loop keeps serving; smaller ones run inline (a thread "
+                              "hop costs more than their whole computation).")
+    compute_threads: int = Field(2, ge=1, description="Worker threads for the requests above "
+                                 "offload_work (more wait for one; one per core is enough).")
+    bake_timeout_s: float = Field(120.0, gt=0, description="A bake (POST /v1/models) runs in "
+                                  "a child process, killed with a 422 if it has not finished "
+                                  "this many seconds after it started.")
+    bake_workers: int = Field(1, ge=1, description="Bakes at once (each a child process); "
+                              "more wait for a free one, at most bake_timeout_s.")
+    bake_max_sensors: int = Field(100, ge=1, description="Largest N a bake accepts.")
+    bake_max_channels: int = Field(50, ge=1, description="Largest M a bake accepts.")
+    bake_max_levels: int = Field(16, ge=1, description="Largest H (channel gain levels) a "
+                                 "bake accepts.")
+    bake_max_state_dim: int = Field(16, ge=1, description="Largest plant state (and "
+                                    "measurement) dimension a bake accepts.")
+    max_models: int = Field(32, ge=0, description="Most baked models in the models folder "
+                            "(ALLOCATOR_MAX_MODELS); a bake beyond gets 507: DELETE one first.")
+    allow_delete_shipped: bool = Field(False, description="Let DELETE /v1/models/{id} remove "
+                                       "models that were not baked (shipped or exported ones).")
+    watch_interval_s: float | None = Field(0.5, gt=0, description="Each worker checks the "
+                                           "models folder this often and reloads what changed "
+                                           "(a bake, delete or reload on one worker reaches "
+                                           "the others); None: only on reload.")
     header_timeout_s: float = Field(10.0, gt=0, description="python -m service closes a "
                                     "connection whose request headers are not complete this "
                                     "many seconds after it opened or after its last response.")

@@ -9,7 +9,6 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
 
-from core import bake as bake_module  # noqa: E402
 from core.bake import bake, baked_id  # noqa: E402
 from core.features import TAU_CAP, feature_constants  # noqa: E402
 from core.spec import generate  # noqa: E402
@@ -243,20 +242,18 @@ def test_service_bake_rejects_bad_requests(service, edit, status, field):
 
 
 def test_service_bake_leaves_nothing_on_a_crash(models, monkeypatch):
-    real = bake_module.atomic_write_bytes
+    import service.app as service_app
 
-    def crash_on_card(path, data, *args, **kwargs):
-        if path.name == "card.json":
-            raise OSError(28, "No space left on device")
-        return real(path, data, *args, **kwargs)
-    monkeypatch.setattr(bake_module, "atomic_write_bytes", crash_on_card)
+    def crash(staged, *args, **kwargs):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(service_app, "publish", crash)
     app = create_app(Settings(models_dir=models))
     with TestClient(app, raise_server_exceptions=False) as client:
         r = client.post("/v1/models", json={
             "generalist": "generalist-s3", "id": "plant-b",
             "system": generate(4, 2, seed=0).model_dump(mode="json")})
         assert r.status_code == 500 and r.json()["detail"] == "internal error"
-        assert sorted(p.name for p in models.iterdir()) == ["generalist-s3"]  # no temp either
+        assert sorted(p.name for p in models.iterdir()) == ["generalist-s3"]  # no staging either
         assert "plant-b" not in client.get("/v1/models").text
         assert client.get("/healthz").status_code == 200
 

@@ -288,7 +288,7 @@ def test_large_bodies_are_computed_off_the_event_loop_with_the_same_result(one_m
     body = state("s2-n4-m2", np.random.default_rng(8), batch=4)
     results = []
     for offload in (10**9, 0):
-        settings = Settings(models_dir=one_model_dir, offload_bytes=offload)
+        settings = Settings(models_dir=one_model_dir, offload_work=offload)
         with TestClient(create_app(settings)) as c:
             results.append(c.post("/v1/models/s2-n4-m2/allocate/batch", json=body).json())
     assert results[0] == results[1]
