@@ -14,7 +14,8 @@ observation normalisation is inside it, the batch axis is dynamic, the weights a
 (one self-contained file). Before anything is written, onnxruntime is checked against torch on
 random states (max abs difference <= 1e-5) and ``onnx.checker`` (full check) must pass; the
 evaluation of the card is run on the ONNX session itself, i.e. on exactly what is shipped.
-Both files are written atomically (temp file + os.replace).
+The model folder is written whole or not at all (``core.bake.write_model``); an existing id
+is refused unless ``--force``.
 
 A generalist checkpoint (``--generalist`` training) is exported to ``models/generalist-sS``: a
 graph that also takes ``core.features``' constants as inputs, with N and M symbolic. ``--generalist
@@ -37,12 +38,11 @@ from torch import nn
 
 from core import __version__
 from core.cli import user_errors
-from core.bake import KIND, bake, baked_card, baked_id, write_model
+from core.bake import KIND, bake, baked_card, baked_id, check_model_id, write_model
 from core.features import TAU_CAP
-from core.files import atomic_write_bytes
 from core.policies import virtual_action_policy
 from core.spec import SystemSpec
-from training.common import (FORMAT_VERSION, atomic_write_json, generalist_id, is_hard,
+from training.common import (FORMAT_VERSION, generalist_id, is_hard,
                              model_id, recipe_of,
                              set_torch_threads)
 
@@ -201,20 +201,23 @@ def verdict(evaluation: dict) -> str:
 
 def export(checkpoint, models_dir="models", *, slots: int | None = None, seed: int | None = None,
            num_envs: int | None = None, evaluate: bool = True, model_name: str | None = None,
-           baseline_cache=None) -> Path:
+           baseline_cache=None, replace: bool = False) -> Path:
     """Export the PPO actor of ``checkpoint`` to ``models_dir/<id>/``; returns the folder.
 
-    A generalist checkpoint goes to ``models_dir/generalist-sS/`` (:func:`generalist_card`)."""
+    A generalist checkpoint goes to ``models_dir/generalist-sS/`` (:func:`generalist_card`).
+    ``FileExistsError`` (before any evaluation) if that model exists and not ``replace``."""
     from training.ppo import load_actor
     set_torch_threads(1)
     actor, cfg, spec = load_actor(checkpoint)
     if cfg.generalist:
         card = generalist_card(actor, cfg, checkpoint, model_name)
+        _refuse_existing(models_dir, card["id"], replace)
         return write_model(models_dir, card["id"], generalist_onnx_bytes(actor),
-                           _card_bytes(card), replace=True)
+                           _card_bytes(card), replace=replace)
     recipe = recipe_of(cfg)
     mid = model_name or model_id(cfg.scenario, cfg.n_sensors, cfg.n_channels, cfg.mapping,
                                  recipe, is_hard(spec))
+    _refuse_existing(models_dir, mid, replace)
     data = to_onnx_bytes(actor, cfg.n_sensors, cfg.n_channels)
     max_diff = check_onnx(data, actor, spec)
     card = {
@@ -234,11 +237,16 @@ def export(checkpoint, models_dir="models", *, slots: int | None = None, seed: i
     if evaluate:
         card["evaluation"] = evaluation(data, spec, cfg.scenario, cfg.mapping, slots=slots,
                                         seed=seed, num_envs=num_envs, cache=baseline_cache)
-    folder = Path(models_dir) / mid
-    folder.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(folder / "actor.onnx", data)
-    atomic_write_json(folder / "card.json", card)
-    return folder
+    return write_model(models_dir, mid, data, _card_bytes(card), replace=replace)
+
+
+def _refuse_existing(models_dir, model_id: str, replace: bool) -> None:
+    """Fail early (before the evaluation) where :func:`core.bake.write_model` would at the
+    end; the id checked for portability too."""
+    check_model_id(model_id)
+    if not replace and (Path(models_dir) / model_id).exists():
+        raise FileExistsError(f"--id: model {model_id!r} exists in {models_dir}; give --force "
+                              "to replace it")
 
 
 def _actor_summary(actor: nn.Module, cfg) -> dict:
@@ -331,8 +339,9 @@ def read_generalist(source) -> tuple[bytes, dict, nn.Module | None]:
 
 def bake_model(source, system, models_dir="models", *, scenario: int | None = None,
                model_name: str | None = None, evaluate: bool = True, slots: int | None = None,
-               seed: int | None = None, baseline_cache=None) -> Path:
-    """Bake the generalist ``source`` for the spec file ``system`` into ``models_dir/<id>/``."""
+               seed: int | None = None, baseline_cache=None, replace: bool = False) -> Path:
+    """Bake the generalist ``source`` for the spec file ``system`` into ``models_dir/<id>/``
+    (``FileExistsError`` if that model exists and not ``replace``)."""
     set_torch_threads(1)
     t0 = time.perf_counter()
     data, gcard, actor = read_generalist(source)
@@ -342,6 +351,7 @@ def bake_model(source, system, models_dir="models", *, scenario: int | None = No
     spec = SystemSpec.load(system)
     baked = bake(data, spec, gcard["scenario"], gcard["mapping"])
     mid = model_name or baked_id(gcard["id"], spec)
+    _refuse_existing(models_dir, mid, replace)
     card = baked_card(gcard, spec, mid)
     card["baked_from"]["source"] = str(source)
     card["baked_from"]["bake_s"] = round(time.perf_counter() - t0, 3)
@@ -353,7 +363,7 @@ def bake_model(source, system, models_dir="models", *, scenario: int | None = No
     if evaluate:
         card["evaluation"] = evaluation(baked, spec, gcard["scenario"], gcard["mapping"],
                                         slots=slots, seed=seed, cache=baseline_cache)
-    return write_model(models_dir, mid, baked, _card_bytes(card), replace=True)
+    return write_model(models_dir, mid, baked, _card_bytes(card), replace=replace)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -365,6 +375,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--system", help="with --generalist: the system spec JSON to bake for")
     p.add_argument("--models", default="models", help="models folder")
     p.add_argument("--id", dest="model_name", help="model id (default: DESIGN's id)")
+    p.add_argument("--force", action="store_true", help="replace a model of that id (by "
+                   "default an existing id is refused, before training's export step)")
     p.add_argument("--slots", type=int, default=None, help="evaluation slots (10,000)")
     p.add_argument("--eval-seed", type=int, default=None)
     p.add_argument("--no-eval", action="store_true", help="skip the card's evaluation")
@@ -398,7 +410,7 @@ def _export_main(args, train_argv) -> Path:
         checkpoint = str(Path(result["out"]) / "checkpoint.pt")
     folder = export(checkpoint, args.models, slots=args.slots, seed=args.eval_seed,
                     evaluate=not args.no_eval, baseline_cache=args.baseline_cache or None,
-                    model_name=args.model_name)
+                    model_name=args.model_name, replace=args.force)
     card = json.loads((folder / "card.json").read_text())
     print(f"wrote {folder}/actor.onnx and card.json")
     if "evaluation" in card:
@@ -415,7 +427,7 @@ def _bake_main(args, rest) -> Path:
     folder = bake_model(args.generalist, args.system, args.models, scenario=scenario,
                         model_name=args.model_name, evaluate=not args.no_eval,
                         slots=args.slots, seed=args.eval_seed,
-                        baseline_cache=args.baseline_cache or None)
+                        baseline_cache=args.baseline_cache or None, replace=args.force)
     card = json.loads((folder / "card.json").read_text())
     print(f"baked {folder} from {args.generalist} in {card['baked_from']['bake_s']:.2f} s")
     if "evaluation" in card:

@@ -23,6 +23,7 @@ def rows(models_dir="models") -> list[dict]:
         if ev is None:
             continue
         res = ev["results"]
+        training = card.get("training") or {}  # a baked card has baked_from instead
         out.append({
             "id": card["id"], "scale": (card["n_sensors"], card["n_channels"]),
             "scenario": card["scenario"], "mapping": card["mapping"],
@@ -33,10 +34,10 @@ def rows(models_dir="models") -> list[dict]:
             "bound_name": max(ev["lower_bounds"], key=ev["lower_bounds"].get),
             "vs_best": ev["comparison"]["vs_best_baseline"], "best": ev["best_baseline"],
             "slots": ev["slots"], "num_envs": ev["num_envs"], "seed": ev["seed"],
-            "episodes": card["training"].get("episodes"),
+            "episodes": training.get("episodes"),
             "recipe": card.get("recipe", "paper"),
-            "minutes": (card["training"].get("wall_s") or float("nan")) / 60,
-            "selected_update": card["training"].get("selected", {}).get("update"),
+            "minutes": (training.get("wall_s") or float("nan")) / 60,
+            "selected_update": (training.get("selected") or {}).get("update"),
         })
     return out
 

@@ -251,7 +251,7 @@ def _learner(grid: Grid, spec, row, col: Column, scale: float, out: Path) -> dic
         mapping = cfg.mapping
         model = cell_name(model_id(col.scenario, row[0], row[1], mapping, col.recipe,
                                    is_hard(spec)), scale)
-        folder = export(ckpt, out / "models", evaluate=False, model_name=model)
+        folder = export(ckpt, out / "models", evaluate=False, model_name=model, replace=True)
         policy = virtual_action_policy(onnx_mean_fn(folder / "actor.onnx"), spec,
                                        col.scenario, mapping)
     report = _evaluate(grid, spec, col.scenario, {"actor": policy}, mapping)
