@@ -1,19 +1,21 @@
 """The allocation service: ``uvicorn service.app:app`` (DESIGN, "Service API").
 
-Routes: ``GET /healthz``, ``GET /metrics``, ``GET /v1/models``, ``GET /v1/models/{id}``,
-``POST /v1/models/{id}/allocate``, ``POST /v1/models/{id}/allocate/batch`` (both with
+Routes: ``GET /healthz`` (and ``HEAD``), ``GET /metrics``, ``GET /v1/models``, ``GET
+/v1/models/{id}``, ``DELETE /v1/models/{id}`` (a baked model), ``POST
+/v1/models/{id}/allocate``, ``POST /v1/models/{id}/allocate/batch`` (both with
 ``?policy=actor|round_robin|greedy|persistent``), ``POST /v1/models/reload`` and ``POST
-/v1/models`` (bake a generalist for a new system, ``core.bake``). The OpenAPI
-page at ``/docs`` documents every field with its units.
+/v1/models`` (bake a generalist for a new system, ``core.bake``, in a child process:
+``service.bake_job``). The OpenAPI page at ``/docs`` documents every field with its units.
 
 Performance choices (measured, see benchmarks/service_latency.py): routes are ``async def`` and
-compute inline (a decision takes 0.1-1 ms; a threadpool hop alone costs 0.2-0.5 ms), except
-requests with a large body, computed in a worker thread so the event loop keeps serving;
+compute inline (a small decision takes well under a millisecond, less than a threadpool hop),
+except requests above a work threshold (states x N x M, setting ``offload_work``), computed in
+a bounded pool of worker threads so the event loop keeps serving;
 bodies are parsed by pydantic's JSON parser and responses written by orjson from numpy;
 onnxruntime runs one thread per session (scale with ``--workers``); uvicorn's access log is off
-unless ``ALLOCATOR_ACCESS_LOG=true``; the two allocate routes are served by plain Starlette
-routes that do what their FastAPI routes (which document them) would, without FastAPI's
-per-request dependency solving (``_add_fast_route``).
+unless ``ALLOCATOR_ACCESS_LOG=true``; the two allocate routes are FastAPI routes (documented as
+any other) whose handler does their checks itself, without FastAPI's per-request dependency
+solving (:class:`AllocateRoute`).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
+import inspect
 import logging
 import os
 import secrets
@@ -35,6 +38,7 @@ import fastapi_offline
 import numpy as np
 import orjson
 from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request
+from fastapi.routing import APIRoute
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from pydantic import TypeAdapter, ValidationError
@@ -95,8 +99,7 @@ ALLOCATE_ERRORS = {**MODEL_ERRORS, **POST_ERRORS, **_error(413, "Request body to
 async def get_registry(request: Request) -> Registry:
     """The registry of the moment (taken once per request: a reload never changes it mid-way).
 
-    The fast allocate routes (``_add_fast_route``) take ``app.state.registry`` themselves: an
-    override of this dependency reaches them only with ``create_app(fast_allocate=False)``.
+    The allocate routes (:class:`AllocateRoute`) call it, or its override, themselves.
     """
     return request.app.state.registry
 
@@ -359,9 +362,39 @@ ALLOCATE_PATH = "/v1/models/{model_id}/allocate"
 BATCH_PATH = ALLOCATE_PATH + "/batch"
 
 
-@v1.post(ALLOCATE_PATH.removeprefix("/v1"), response_model=AllocateResponse,
-         responses=ALLOCATE_ERRORS, openapi_extra=body_schema(AllocateRequest),
-         dependencies=JSON_BODY, tags=["allocate"])
+class AllocateRoute(APIRoute):
+    """An allocate route: documented by FastAPI like any other (its endpoint's signature and
+    the router's dependencies make its OpenAPI), served by a plain handler that runs the same
+    checks in the same order, with none of FastAPI's per-request dependency solving (what that
+    saves: README, "Service latency"): the query once (:func:`check_single_query_values`),
+    the API key when one is set (:func:`check_api_key`), the Content-Type (:func:`check_json`),
+    the policy, the model (``get_registry`` or its override)."""
+
+    def get_route_handler(self):
+        batch = self.path.endswith("/batch")
+
+        async def handler(request: Request) -> Response:
+            check_single_query_values(request)
+            if request.app.state.settings.api_key is not None:
+                check_api_key(request)
+            check_json(request)
+            policy = _policy_of(request)
+            registry = await _registry_of(request)
+            return await _allocate(request, registry.get(request.path_params["model_id"]),
+                                   policy, batch)
+        return handler
+
+
+async def _registry_of(request: Request) -> Registry:
+    """:func:`get_registry`, or its override (one that takes no parameters), for a handler
+    that does not solve dependencies."""
+    override = request.app.dependency_overrides.get(get_registry)
+    if override is None:
+        return request.app.state.registry
+    value = override()
+    return await value if inspect.isawaitable(value) else value
+
+
 async def allocate(model_id: ModelId, request: Request, registry: RegistryDep,
                    policy: PolicyQuery = PolicyName.actor) -> Response:
     """Allocate one slot: channels and powers, exact failure probabilities, expected cost.
@@ -371,9 +404,6 @@ async def allocate(model_id: ModelId, request: Request, registry: RegistryDep,
     return await _allocate(request, registry.get(model_id), policy.value, batch=False)
 
 
-@v1.post(BATCH_PATH.removeprefix("/v1"), response_model=BatchAllocateResponse,
-         responses=ALLOCATE_ERRORS, openapi_extra=body_schema(BatchAllocateRequest),
-         dependencies=JSON_BODY, tags=["allocate"])
 async def allocate_batch(model_id: ModelId, request: Request, registry: RegistryDep,
                          policy: PolicyQuery = PolicyName.actor) -> Response:
     """Allocate B independent slots in one vectorised call (onnxruntime and core batched).
@@ -383,6 +413,15 @@ async def allocate_batch(model_id: ModelId, request: Request, registry: Registry
     return await _allocate(request, registry.get(model_id), policy.value, batch=True)
 
 
+for _path, _endpoint, _response, _body in (
+        (ALLOCATE_PATH, allocate, AllocateResponse, AllocateRequest),
+        (BATCH_PATH, allocate_batch, BatchAllocateResponse, BatchAllocateRequest)):
+    v1.add_api_route(_path.removeprefix("/v1"), _endpoint, methods=["POST"],
+                     response_model=_response, responses=ALLOCATE_ERRORS,
+                     openapi_extra=body_schema(_body), dependencies=JSON_BODY,
+                     tags=["allocate"], route_class_override=AllocateRoute)
+
+
 async def _allocate(request: Request, model: LoadedModel, policy: str, batch: bool) -> Response:
     if batch:
         states = _bound_batch(request.app.state.settings, model, await request.body())
@@ -390,12 +429,6 @@ async def _allocate(request: Request, model: LoadedModel, policy: str, batch: bo
     return await _serve(request, model, policy, _parse_one, _respond_one, 1)
 
 
-# -- the allocate routes, served without FastAPI's per-request dependency solving -------------
-#: The routes above document the allocate routes (OpenAPI) and define their checks; these plain
-#: Starlette routes, matched before them, serve them: the same checks in FastAPI's order
-#: (query parameters given once, API key, Content-Type, policy, model), the same errors, and
-#: none of FastAPI's per-request dependency solving (what that saves: README, "Service
-#: latency"). tests/test_service.py compares the two byte for byte.
 _POLICY = TypeAdapter(PolicyName)
 
 
@@ -409,22 +442,6 @@ def _policy_of(request: Request) -> str:
     except ValidationError as err:
         raise RequestValidationError([{**e, "loc": ("query", "policy")}
                                       for e in err.errors(include_url=False)]) from None
-
-
-def _add_fast_route(app: FastAPI, path: str, batch: bool) -> None:
-    async def endpoint(request: Request) -> Response:
-        request.scope["route"] = route  # FastAPI sets it for its own routes only (metrics)
-        check_single_query_values(request)
-        if request.app.state.settings.api_key is not None:
-            check_api_key(request)
-        check_json(request)
-        registry: Registry = request.app.state.registry
-        policy = _policy_of(request)
-        return await _allocate(request, registry.get(request.path_params["model_id"]), policy,
-                               batch)
-
-    app.add_route(path, endpoint, methods=["POST"], include_in_schema=False)
-    route = app.router.routes[-1]
 
 
 def _bound_batch(settings: Settings, model: LoadedModel, body: bytes) -> int:
@@ -632,12 +649,8 @@ async def _watch(app: FastAPI, interval: float) -> None:
             log.exception("checking the models folder failed")
 
 
-def create_app(settings: Settings | None = None, *, fast_allocate: bool = True) -> FastAPI:
-    """A new app (own settings, registry and metrics); ``app`` below uses the environment's.
-
-    ``fast_allocate=False`` serves the allocate routes through their FastAPI routes (the
-    reference that tests/test_service.py compares the fast routes with).
-    """
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """A new app (own settings, registry and metrics); ``app`` below uses the environment's."""
     settings = get_settings() if settings is None else settings
     metrics_ = Metrics()
     app = FastAPI(
@@ -660,9 +673,6 @@ def create_app(settings: Settings | None = None, *, fast_allocate: bool = True) 
     )
     app.state.settings = settings
     app.state.metrics = metrics_
-    if fast_allocate:  # first: matched before every other route
-        _add_fast_route(app, ALLOCATE_PATH, batch=False)
-        _add_fast_route(app, BATCH_PATH, batch=True)
     app.include_router(root)
     app.include_router(docs)
     app.mount(ASSETS_URL, StaticFiles(directory=DOCS_ASSETS), name="docs-assets")

@@ -11,6 +11,7 @@ import time
 import numpy as np
 import onnxruntime as ort
 import pytest
+from fastapi.routing import APIRoute, request_response
 from fastapi.testclient import TestClient
 from standin import BAD, GOOD, state
 
@@ -20,7 +21,7 @@ from core.plant import MAX_AOI, CostTable
 from core.policies import BASELINES, make_policy
 from core.spec import SystemSpec
 from core.stability import stability_report
-from service.app import create_app, get_registry
+from service.app import AllocateRoute, create_app, get_registry
 from service.registry import Registry
 from service.schemas import AllocateResponse, BatchAllocateResponse, ModelDetail, ModelList
 from service.settings import Settings
@@ -494,6 +495,8 @@ def test_registry_dependency_can_be_overridden(models_dir):
         empty = Registry.build({}, {"x": "because"}, models_dir)
         app.dependency_overrides[get_registry] = lambda: empty
         assert c.get("/v1/models").json()["models"][0]["reason"] == "because"
+        r = c.post("/v1/models/x/allocate", json={"aoi": [1], "csi": [[1.0]]})
+        assert r.status_code == 404 and "because" in r.json()["detail"]  # it reaches them too
 
 
 # -- metrics ---------------------------------------------------------------------------------
@@ -763,15 +766,24 @@ def _requests_of_every_kind():
     return out
 
 
+def _served_by_fastapi(app):
+    """``app`` with its allocate routes served by FastAPI's own handler (dependencies solved,
+    the endpoint called): the reference that :class:`service.app.AllocateRoute` must match."""
+    for route in app.router.routes:
+        if isinstance(route, AllocateRoute):
+            route.app = request_response(APIRoute.get_route_handler(route))
+    return app
+
+
 @pytest.mark.parametrize("key", [None, "s3cret"])
-def test_fast_allocate_routes_answer_as_the_fastapi_routes(models_dir, key):
+def test_allocate_routes_answer_as_fastapi_would(models_dir, key):
     """Every kind of request, good or bad, keyed or not, gets the same status, headers and
-    body from the fast routes as from the FastAPI routes that document them."""
+    body from the allocate routes' own handler as from FastAPI's handler of the same route."""
     settings = Settings(models_dir=models_dir, api_key=key, max_batch=4)
     auths = [{}] if key is None else [{}, {"Authorization": "Bearer wrong"},
                                       {"Authorization": f"Bearer {key}"}]
     with TestClient(create_app(settings)) as fast, \
-            TestClient(create_app(settings, fast_allocate=False)) as ref:
+            TestClient(_served_by_fastapi(create_app(settings))) as ref:
         for path, query, body, headers in _requests_of_every_kind():
             content = body if isinstance(body, bytes) else json.dumps(body).encode()
             for auth in auths:
