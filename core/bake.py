@@ -21,6 +21,7 @@ import os
 import re
 import shutil
 import tempfile
+import time
 from pathlib import Path
 
 from core.features import CONSTANTS, feature_constants
@@ -155,12 +156,32 @@ def models_lock(models_dir: str | os.PathLike):
         os.close(fd)  # releases the lock
 
 
+#: Prefixes of the hidden folders of a write, a replace and a remove in progress (the
+#: registry skips names starting with '.'); :func:`remove_leftovers` clears those that a
+#: process which died mid-way left behind.
+STAGING, REPLACED, DELETED = ".staging.", ".replaced.", ".deleted."
+
+
 def staging_folder(models_dir: str | os.PathLike, model_id: str) -> Path:
-    """A new hidden folder in ``models_dir`` to write a model into before :func:`publish`
-    (the registry skips names starting with '.')."""
+    """A new hidden folder in ``models_dir`` to write a model into before :func:`publish`."""
     root = Path(models_dir)
     root.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(dir=root, prefix=f".{model_id}."))
+    return Path(tempfile.mkdtemp(dir=root, prefix=f"{STAGING}{model_id}."))
+
+
+def remove_leftovers(models_dir: str | os.PathLike, older_than_s: float) -> list[str]:
+    """Remove the hidden folders of writes, replaces and removes that have not changed for
+    ``older_than_s`` seconds (no live writer takes that long); returns their names."""
+    root = Path(models_dir)
+    if not root.is_dir():
+        return []
+    now, gone = time.time(), []
+    for entry in root.iterdir():
+        if entry.name.startswith((STAGING, REPLACED, DELETED)) and entry.is_dir():
+            if now - entry.stat().st_mtime > older_than_s:
+                shutil.rmtree(entry, ignore_errors=True)
+                gone.append(entry.name)
+    return gone
 
 
 def publish(staged: Path, model_id: str, *, replace: bool = False,
@@ -184,7 +205,7 @@ def publish(staged: Path, model_id: str, *, replace: bool = False,
                        if f.is_dir() and not f.name.startswith(".")) >= max_baked:
                     raise TooManyModels(max_baked)
             if exists:
-                old = Path(tempfile.mkdtemp(dir=root, prefix=f".{model_id}.old."))
+                old = Path(tempfile.mkdtemp(dir=root, prefix=f"{REPLACED}{model_id}."))
                 os.replace(folder, old / model_id)
                 os.replace(staged, folder)
                 shutil.rmtree(old, ignore_errors=True)
@@ -222,7 +243,7 @@ def remove_model(models_dir: str | os.PathLike, model_id: str) -> None:
     with models_lock(root):
         if not folder.is_dir():
             raise FileNotFoundError(f"model {model_id!r} does not exist")
-        gone = Path(tempfile.mkdtemp(dir=root, prefix=f".{model_id}.deleted."))
+        gone = Path(tempfile.mkdtemp(dir=root, prefix=f"{DELETED}{model_id}."))
         os.replace(folder, gone / model_id)
     shutil.rmtree(gone, ignore_errors=True)
 

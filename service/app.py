@@ -52,7 +52,8 @@ from starlette.staticfiles import StaticFiles
 from threadpoolctl import threadpool_limits
 
 from core import __version__
-from core.bake import TooManyModels, is_baked, publish, remove_model, staging_folder
+from core.bake import (TooManyModels, publish, remove_leftovers, remove_model,
+                       staging_folder)
 from core.policies import POLICIES
 from service import bake_job
 from service.errors import ApiError, short
@@ -622,6 +623,8 @@ async def lifespan(app: FastAPI):
     with contextlib.ExitStack() as stack:
         if settings.blas_threads is not None:
             stack.enter_context(threadpool_limits(settings.blas_threads, user_api="blas"))
+        for name in remove_leftovers(settings.models_dir, 2 * settings.bake_timeout_s):
+            log.warning("removed %s, left in the models folder by a process that died", name)
         app.state.registry = load_registry(settings)
         app.state.reload_lock = asyncio.Lock()
         app.state.compute_limiter = CapacityLimiter(settings.compute_threads)

@@ -379,3 +379,13 @@ def test_report_reads_baked_cards(tmp_path):
     (models / "baked-one" / "card.json").write_text(json.dumps(baked))
     text = report.markdown(models)
     assert "| baked-one |" in text and "| s2-n10-m5 |" in text
+
+
+def test_leftovers_of_a_dead_writer_are_removed_at_start_and_live_ones_kept(models):
+    from core.bake import staging_folder
+    old, fresh = staging_folder(models, "dead"), staging_folder(models, "live")
+    os.utime(old, (time.time() - 3600, time.time() - 3600))
+    mine = models / ".my-notes"
+    mine.mkdir()
+    with TestClient(create_app(Settings(models_dir=models, bake_timeout_s=60))):
+        assert not old.exists() and fresh.exists() and mine.exists()
