@@ -52,8 +52,8 @@ from starlette.staticfiles import StaticFiles
 from threadpoolctl import threadpool_limits
 
 from core import __version__
-from core.bake import (TooManyModels, publish, remove_leftovers, remove_model,
-                       staging_folder)
+from core.artifact import (TooManyModels, publish, remove_leftovers, remove_model,
+                           staging_folder)
 from core.policies import POLICIES
 from service import bake_job
 from service.errors import ApiError, short

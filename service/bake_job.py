@@ -17,7 +17,8 @@ from pathlib import Path
 import orjson
 from pydantic import ValidationError
 
-from core.bake import bake, baked_card, baked_id, check_model_id
+from core.artifact import ACTOR_FILE, CARD_FILE, check_model_id
+from core.bake import bake, baked_card, baked_id
 from core.files import atomic_write_bytes
 from core.spec import SystemSpec, error_summary
 from service.errors import ApiError, short
@@ -56,19 +57,18 @@ def run(job: dict, body: bytes) -> dict:
     except ValidationError as err:
         path, _, message = error_summary(err).partition(": ")
         raise ApiError(422, f"system.{path}" if message else "system", message or path) from None
-    card = orjson.loads((Path(folder) / "card.json").read_bytes())
+    card = orjson.loads((Path(folder) / CARD_FILE).read_bytes())
     model_id = req.id or baked_id(card["id"], spec)
     try:
         check_model_id(model_id)
     except ValueError as exc:
         raise ApiError(422, "id", str(exc)) from None
-    graph = bake((Path(folder) / "actor.onnx").read_bytes(), spec, card["scenario"],
+    graph = bake((Path(folder) / ACTOR_FILE).read_bytes(), spec, card["scenario"],
                  card["mapping"])
-    baked = baked_card(card, spec, model_id)
-    baked["baked_from"]["source"] = "POST /v1/models"
+    baked = baked_card(card, spec, model_id, source="POST /v1/models")
     staging = Path(job["staging"])
-    atomic_write_bytes(staging / "actor.onnx", graph)
-    atomic_write_bytes(staging / "card.json", orjson.dumps(baked, option=orjson.OPT_INDENT_2))
+    atomic_write_bytes(staging / ACTOR_FILE, graph)
+    atomic_write_bytes(staging / CARD_FILE, baked.to_json())
     return {"id": model_id}
 
 

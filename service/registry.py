@@ -21,16 +21,17 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
 
 import numpy as np
 import onnxruntime as ort
 import orjson
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import ValidationError
 
 from core.access import decode
-from core.bake import GENERALIST_INPUTS, KIND, check_model_id, is_baked
-from core.mapping import MAPPINGS, Allocation, check_scenario, to_allocation, virtual_dim
+from core.artifact import (ACTOR_FILE, CARD_FILE, KIND, Card, GeneralistCard, check_actor_io,
+                           check_model_id, is_baked, open_session)
+from core.bake import GENERALIST_INPUTS
+from core.mapping import Allocation, check_scenario, to_allocation, virtual_dim
 from core.plant import CostTable
 from core.policies import ACTOR, BASELINES, make_policy
 from core.spec import SystemSpec, error_summary
@@ -41,7 +42,6 @@ from service.settings import Settings
 
 log = logging.getLogger("service.registry")
 
-CARD_FILE, ACTOR_FILE = "card.json", "actor.onnx"
 #: A decision runs in chunks of at most this many states x N x N x M (the size of the SIC
 #: packing's candidate tensors), so that its memory is bounded whatever the batch.
 CHUNK_WORK = 2**18
@@ -49,34 +49,6 @@ CHUNK_WORK = 2**18
 
 class ModelLoadError(Exception):
     """Why a model folder cannot be served (shown in /v1/models and the log)."""
-
-
-class ModelCard(BaseModel):
-    """The fields of card.json the service relies on (DESIGN, "The artifacts in models/")."""
-
-    model_config = ConfigDict(extra="allow")
-
-    id: str
-    scenario: Literal[1, 2, 3]
-    mapping: Literal[MAPPINGS]
-    policy: str | None = None
-    n_sensors: int = Field(ge=1)
-    n_channels: int = Field(ge=1)
-    virtual_dim: int = Field(ge=1)
-    system: dict[str, Any]
-    version: Any = None
-
-
-class GeneralistCard(BaseModel):
-    """The fields of a generalist's card.json the service relies on (``kind: "generalist"``)."""
-
-    model_config = ConfigDict(extra="allow")
-
-    id: str
-    kind: Literal["generalist"]
-    scenario: Literal[1, 2, 3]
-    mapping: Literal["assign", "pack"]
-    version: Any = None
 
 
 @dataclass(frozen=True)
@@ -178,17 +150,10 @@ class LoadedModel:
 
     def _check_actor(self) -> None:
         n, m, d = self.n_sensors, self.n_channels, self.virtual_dim
-        inputs = {i.name: i for i in self.session.get_inputs()}
-        if set(inputs) != {"aoi", "csi"}:
-            raise ModelLoadError(f"{ACTOR_FILE}: inputs must be 'aoi' and 'csi', got "
-                                 f"{sorted(inputs)}")
-        for name, want in (("aoi", ["batch", n]), ("csi", ["batch", n, m])):
-            _check_arg(inputs[name], want, "input")
-        outputs = {o.name: o for o in self.session.get_outputs()}
-        if "action" not in outputs:
-            raise ModelLoadError(f"{ACTOR_FILE}: no output named 'action' (outputs: "
-                                 f"{sorted(outputs)})")
-        _check_arg(outputs["action"], ["batch", d], "output")
+        try:
+            check_actor_io(self.session, n, m, d)
+        except ValueError as exc:
+            raise ModelLoadError(f"{ACTOR_FILE}: {exc}") from None
         self._outputs = ["action"]
         # A dry run on a batch of 2 catches what symbolic shapes hide (a wrong output size, a
         # batch axis that is not one) and warms the session up.
@@ -323,9 +288,9 @@ def _read_card(folder: Path) -> dict:
     return card
 
 
-def _valid_card(card: dict) -> ModelCard:
+def _valid_card(card: dict) -> Card:
     try:
-        return ModelCard.model_validate(card)
+        return Card.model_validate(card)
     except ValidationError as err:
         first = errors_of(err)[0]
         raise ModelLoadError(f"{CARD_FILE}: {first['field']}: {first['message']}") from None
@@ -341,32 +306,12 @@ def _read_spec(system: dict) -> SystemSpec:
 def _open_session(path: Path, settings: Settings) -> ort.InferenceSession:
     if not path.is_file():
         raise ModelLoadError(f"{ACTOR_FILE}: missing")
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = settings.intra_op_threads
-    options.inter_op_num_threads = settings.inter_op_threads
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.log_severity_level = 3  # errors only: a bad file is reported through the registry
     try:
-        return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        return open_session(path, settings.intra_op_threads, settings.inter_op_threads)
     except Exception as exc:
         text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         text = text.replace(str(path), ACTOR_FILE)  # reasons are public: no server paths
         raise ModelLoadError(f"{ACTOR_FILE}: onnxruntime cannot load it ({text[:300]})") from None
-
-
-def _check_arg(arg, want: list, kind: str) -> None:
-    """An ONNX input/output: float32, rank and fixed dims as ``want`` (str = any size)."""
-    if arg.type != "tensor(float)":
-        raise ModelLoadError(f"{ACTOR_FILE}: {kind} {arg.name!r} must be float32, got {arg.type}")
-    shape = arg.shape
-    if len(shape) != len(want):
-        raise ModelLoadError(f"{ACTOR_FILE}: {kind} {arg.name!r} has rank {len(shape)} "
-                             f"({shape}), expected {len(want)} ({want})")
-    for axis, (have, expect) in enumerate(zip(shape, want)):
-        if isinstance(expect, int) and isinstance(have, int) and have != expect:
-            raise ModelLoadError(f"{ACTOR_FILE}: {kind} {arg.name!r} has shape {shape}, "
-                                 f"expected {want} (axis {axis}: {have} != {expect})")
 
 
 @dataclass(frozen=True)

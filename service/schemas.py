@@ -12,7 +12,7 @@ from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from core.bake import MODEL_ID, check_model_id
+from core.artifact import MODEL_ID, check_model_id
 
 from core.plant import MAX_AOI
 # The range of a channel power gain: the actor sees float32, whose normal range this is well

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from core import __version__
+from core.artifact import Card
 from core.mapping import virtual_dim
 from core.spec import generate
 
@@ -77,10 +78,12 @@ def actor_model(n_sensors: int, n_channels: int, out_dim: int, hidden=(16,), see
 def card(model_id: str, scenario: int, spec, mapping: str = "proposed", **extra) -> dict:
     """A card.json dict for ``spec`` (a core.spec.SystemSpec)."""
     n, m = spec.n_sensors, spec.n_channels
-    return {"id": model_id, "scenario": scenario, "mapping": mapping, "policy": "untrained",
-            "n_sensors": n, "n_channels": m, "virtual_dim": virtual_dim(scenario, n, m, mapping),
-            "system": json.loads(spec.to_json()), "training": {"note": "stand-in, untrained"},
-            "evaluation": {}, "version": __version__, **extra}
+    return Card.model_validate({
+        "id": model_id, "scenario": scenario, "mapping": mapping, "policy": "untrained",
+        "n_sensors": n, "n_channels": m, "virtual_dim": virtual_dim(scenario, n, m, mapping),
+        "system": json.loads(spec.to_json()), "training": {"note": "stand-in, untrained"},
+        "evaluation": {}, "version": __version__, **extra}).model_dump(mode="json",
+                                                                        exclude_none=True)
 
 
 def write_model(root, model_id: str, scenario: int, n_sensors: int, n_channels: int, *,

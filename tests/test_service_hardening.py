@@ -19,7 +19,7 @@ from fastapi.testclient import TestClient
 from standin import GOOD, state
 from test_service_uvicorn import _free_port, _serve
 
-from core.bake import check_model_id
+from core.artifact import check_model_id
 from core.plant import MAX_AOI
 from core.spec import SystemSpec, generate
 from service.app import create_app
@@ -382,7 +382,7 @@ def test_report_reads_baked_cards(tmp_path):
 
 
 def test_leftovers_of_a_dead_writer_are_removed_at_start_and_live_ones_kept(models):
-    from core.bake import staging_folder
+    from core.artifact import staging_folder
     old, fresh = staging_folder(models, "dead"), staging_folder(models, "live")
     os.utime(old, (time.time() - 3600, time.time() - 3600))
     mine = models / ".my-notes"

@@ -27,6 +27,7 @@ from core.cli import user_errors
 from core.evaluate import evaluate_policy
 from core.policies import BASELINES, lower_bounds, make_policy, virtual_action_policy
 from core.spec import SystemSpec
+from core.artifact import open_session
 from training.common import atomic_write_json, set_torch_threads
 
 DEFAULT_SLOTS = 10_000
@@ -44,11 +45,7 @@ def torch_mean_fn(actor):
 
 def onnx_mean_fn(path):
     """numpy (aoi, csi) -> virtual action mean, from an exported actor.onnx (onnxruntime)."""
-    import onnxruntime as ort
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
-    opts.inter_op_num_threads = 1
-    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    sess = open_session(path)
 
     def fn(aoi, csi):
         return sess.run(["action"], {"aoi": aoi, "csi": csi})[0]

@@ -38,7 +38,9 @@ from torch import nn
 
 from core import __version__
 from core.cli import user_errors
-from core.bake import KIND, bake, baked_card, baked_id, check_model_id, write_model
+from core.artifact import (ACTOR_FILE, CARD_FILE, KIND, Card, GeneralistCard, check_actor_io,
+                           check_model_id, open_session, write_model)
+from core.bake import bake, baked_card, baked_id
 from core.features import TAU_CAP
 from core.policies import virtual_action_policy
 from core.spec import SystemSpec
@@ -119,23 +121,16 @@ def _onnx_bytes(module: nn.Module, example: tuple, dynamic_shapes: dict) -> byte
 
 
 def check_contract(data: bytes, spec: SystemSpec):
-    """onnx.checker (full) + names/shapes per DESIGN; returns an onnxruntime session."""
+    """onnx.checker (full) + the artifact contract (``core.artifact.check_actor_io``, batch
+    axis symbolic); returns an onnxruntime session."""
     import onnx
-    import onnxruntime as ort
-    model = onnx.load_from_string(data)
-    onnx.checker.check_model(model, full_check=True)
-    n, m = spec.n_sensors, spec.n_channels
-    ins = {i.name: i for i in model.graph.input}
-    outs = [o.name for o in model.graph.output]
-    if sorted(ins) != ["aoi", "csi"] or outs != ["action"]:
-        raise ValueError(f"ONNX names: inputs {sorted(ins)}, outputs {outs}")
-    for name, dims in (("aoi", [n]), ("csi", [n, m])):
-        shape = ins[name].type.tensor_type.shape.dim
-        if not shape[0].dim_param or [d.dim_value for d in shape[1:]] != dims:
-            raise ValueError(f"ONNX input {name}: expected [batch, {dims}], got {shape}")
-        if ins[name].type.tensor_type.elem_type != onnx.TensorProto.FLOAT:
-            raise ValueError(f"ONNX input {name}: expected float32")
-    return ort.InferenceSession(data, providers=["CPUExecutionProvider"])
+    onnx.checker.check_model(onnx.load_from_string(data), full_check=True)
+    session = open_session(data)
+    try:
+        check_actor_io(session, spec.n_sensors, spec.n_channels, None, symbolic_batch=True)
+    except ValueError as exc:
+        raise ValueError(f"ONNX: {exc}") from None
+    return session
 
 
 def check_onnx(data: bytes, actor: nn.Module, spec: SystemSpec, *, batches=(1, 7, 256),
@@ -211,33 +206,30 @@ def export(checkpoint, models_dir="models", *, slots: int | None = None, seed: i
     actor, cfg, spec = load_actor(checkpoint)
     if cfg.generalist:
         card = generalist_card(actor, cfg, checkpoint, model_name)
-        _refuse_existing(models_dir, card["id"], replace)
-        return write_model(models_dir, card["id"], generalist_onnx_bytes(actor),
-                           _card_bytes(card), replace=replace)
+        _refuse_existing(models_dir, card.id, replace)
+        return write_model(models_dir, card.id, generalist_onnx_bytes(actor), card.to_json(),
+                           replace=replace)
     recipe = recipe_of(cfg)
     mid = model_name or model_id(cfg.scenario, cfg.n_sensors, cfg.n_channels, cfg.mapping,
                                  recipe, is_hard(spec))
     _refuse_existing(models_dir, mid, replace)
     data = to_onnx_bytes(actor, cfg.n_sensors, cfg.n_channels)
     max_diff = check_onnx(data, actor, spec)
-    card = {
-        "id": mid, "scenario": cfg.scenario, "mapping": cfg.mapping, "policy": "ppo",
-        "recipe": recipe, "actor": _actor_summary(actor, cfg),
-        "n_sensors": cfg.n_sensors, "n_channels": cfg.n_channels,
-        "virtual_dim": cfg.action_dim,
-        "inputs": {"aoi": ["batch", cfg.n_sensors], "csi": ["batch", cfg.n_sensors, cfg.n_channels]},
-        "outputs": {"action": ["batch", cfg.action_dim]},
-        "system": spec.model_dump(mode="json"),
-        "training": {**_training_summary(cfg, Path(checkpoint).parent),
-                     "selected": getattr(actor, "selected", None)},
-        "onnx": {"opset": OPSET, "max_abs_diff_vs_torch": max_diff, "tolerance": TOLERANCE,
-                 "normalisation": cfg.obs_norm, "torch": torch.__version__},
-        "version": __version__, "format": FORMAT_VERSION,
-    }
+    card = Card(
+        id=mid, scenario=cfg.scenario, mapping=cfg.mapping, policy="ppo", recipe=recipe,
+        actor=_actor_summary(actor, cfg), n_sensors=cfg.n_sensors, n_channels=cfg.n_channels,
+        virtual_dim=cfg.action_dim,
+        inputs={"aoi": ["batch", cfg.n_sensors], "csi": ["batch", cfg.n_sensors, cfg.n_channels]},
+        outputs={"action": ["batch", cfg.action_dim]}, system=spec.model_dump(mode="json"),
+        training={**_training_summary(cfg, Path(checkpoint).parent),
+                  "selected": getattr(actor, "selected", None)},
+        onnx={"opset": OPSET, "max_abs_diff_vs_torch": max_diff, "tolerance": TOLERANCE,
+              "normalisation": cfg.obs_norm, "torch": torch.__version__},
+        version=__version__, format=FORMAT_VERSION)
     if evaluate:
-        card["evaluation"] = evaluation(data, spec, cfg.scenario, cfg.mapping, slots=slots,
-                                        seed=seed, num_envs=num_envs, cache=baseline_cache)
-    return write_model(models_dir, mid, data, _card_bytes(card), replace=replace)
+        card.evaluation = evaluation(data, spec, cfg.scenario, cfg.mapping, slots=slots,
+                                     seed=seed, num_envs=num_envs, cache=baseline_cache)
+    return write_model(models_dir, mid, data, card.to_json(), replace=replace)
 
 
 def _refuse_existing(models_dir, model_id: str, replace: bool) -> None:
@@ -252,10 +244,6 @@ def _refuse_existing(models_dir, model_id: str, replace: bool) -> None:
 def _actor_summary(actor: nn.Module, cfg) -> dict:
     return {"structure": cfg.actor, "expert_start": cfg.expert,
             "parameters": sum(p.numel() for p in actor.parameters())}
-
-
-def _card_bytes(card: dict) -> bytes:
-    return (json.dumps(card, indent=2) + "\n").encode()
 
 
 def evaluation(data: bytes, spec: SystemSpec, scenario: int, mapping: str, *,
@@ -284,7 +272,8 @@ def evaluation(data: bytes, spec: SystemSpec, scenario: int, mapping: str, *,
 # ------------------------------------------------------------------------- generalists
 
 
-def generalist_card(actor: nn.Module, cfg, checkpoint, model_name: str | None = None) -> dict:
+def generalist_card(actor: nn.Module, cfg, checkpoint,
+                    model_name: str | None = None) -> GeneralistCard:
     """The card of a generalist checkpoint's artifact (``kind: "generalist"``, no system).
 
     ``validation``: the held-out drawn systems of the training's periodic evaluation and the
@@ -292,7 +281,7 @@ def generalist_card(actor: nn.Module, cfg, checkpoint, model_name: str | None = 
     from training.generalist import VAL_DRAWS, draw_system
     val = [draw_system(cfg, VAL_DRAWS + k) for k in range(cfg.val_systems)]
     selected = getattr(actor, "selected", None) or {}
-    return {
+    return GeneralistCard.model_validate({
         "id": model_name or generalist_id(cfg.scenario), "kind": KIND,
         "scenario": cfg.scenario, "mapping": cfg.mapping, "policy": "ppo", "recipe": "ours",
         "actor": _actor_summary(actor, cfg),
@@ -313,23 +302,23 @@ def generalist_card(actor: nn.Module, cfg, checkpoint, model_name: str | None = 
             "num_envs": cfg.eval_envs},
         "onnx": {"opset": OPSET, "tolerance": TOLERANCE, "torch": torch.__version__},
         "version": __version__, "format": FORMAT_VERSION,
-    }
+    })
 
 
-def read_generalist(source) -> tuple[bytes, dict, nn.Module | None]:
+def read_generalist(source) -> tuple[bytes, GeneralistCard, nn.Module | None]:
     """(generalist graph bytes, its card, the torch actor or None) of a ``models/generalist-sS``
     folder or of a generalist training checkpoint."""
     path = Path(source)
     if path.is_dir():
         try:
-            card = json.loads((path / "card.json").read_text())
-            data = (path / "actor.onnx").read_bytes()
+            card = json.loads((path / CARD_FILE).read_text())
+            data = (path / ACTOR_FILE).read_bytes()
         except (OSError, json.JSONDecodeError) as exc:
             raise ValueError(f"--generalist: {source} is not a model folder ({exc})") from None
         if card.get("kind") != KIND:
             raise ValueError(f"--generalist: {source} holds a {card.get('kind', 'per-system')} "
                              "model, not a generalist")
-        return data, card, None
+        return data, GeneralistCard.model_validate(card), None
     from training.ppo import load_actor
     actor, cfg, _ = load_actor(path)
     if not cfg.generalist:
@@ -345,25 +334,24 @@ def bake_model(source, system, models_dir="models", *, scenario: int | None = No
     set_torch_threads(1)
     t0 = time.perf_counter()
     data, gcard, actor = read_generalist(source)
-    if scenario is not None and scenario != gcard["scenario"]:
-        raise ValueError(f"--scenario {scenario}: {source} is a scenario-{gcard['scenario']} "
+    if scenario is not None and scenario != gcard.scenario:
+        raise ValueError(f"--scenario {scenario}: {source} is a scenario-{gcard.scenario} "
                          "generalist")
     spec = SystemSpec.load(system)
-    baked = bake(data, spec, gcard["scenario"], gcard["mapping"])
-    mid = model_name or baked_id(gcard["id"], spec)
+    baked = bake(data, spec, gcard.scenario, gcard.mapping)
+    mid = model_name or baked_id(gcard.id, spec)
     _refuse_existing(models_dir, mid, replace)
-    card = baked_card(gcard, spec, mid)
-    card["baked_from"]["source"] = str(source)
-    card["baked_from"]["bake_s"] = round(time.perf_counter() - t0, 3)
+    card = baked_card(gcard.model_dump(), spec, mid, source=str(source))
+    card.baked_from["bake_s"] = round(time.perf_counter() - t0, 3)
     if actor is not None:
         actor.load_system(spec)
-        card["onnx"] = {**card["onnx"], "max_abs_diff_vs_torch": check_onnx(baked, actor, spec)}
+        card.onnx = {**card.onnx, "max_abs_diff_vs_torch": check_onnx(baked, actor, spec)}
     else:
         check_contract(baked, spec)
     if evaluate:
-        card["evaluation"] = evaluation(baked, spec, gcard["scenario"], gcard["mapping"],
+        card.evaluation = evaluation(baked, spec, gcard.scenario, gcard.mapping,
                                         slots=slots, seed=seed, cache=baseline_cache)
-    return write_model(models_dir, mid, baked, _card_bytes(card), replace=replace)
+    return write_model(models_dir, mid, baked, card.to_json(), replace=replace)
 
 
 def build_parser() -> argparse.ArgumentParser:
