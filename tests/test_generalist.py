@@ -21,6 +21,8 @@ from training.common import is_hard  # noqa: E402
 from training.generalist import TRANSITION_MAX_CHANNELS, draw_system  # noqa: E402
 from training.ppo import PPOConfig, load_actor  # noqa: E402
 
+pytestmark = pytest.mark.slow  # trains, runs Ray or starts servers
+
 with warnings.catch_warnings():
     warnings.filterwarnings("ignore", message=".*httpx2.*")
     from fastapi.testclient import TestClient  # noqa: E402

@@ -82,6 +82,7 @@ def _server(models: Path, *args: str, **env: str):
 
 
 # -- item 1: bakes run off the event loop, bounded, with a deadline ----------------------------
+@pytest.mark.slow
 def test_healthz_stays_fast_during_hostile_and_valid_bakes(models):
     gen, port = _server(models)
     next(gen)
@@ -114,6 +115,7 @@ def test_healthz_stays_fast_during_hostile_and_valid_bakes(models):
         next(gen, None)
 
 
+@pytest.mark.slow
 def test_sizes_above_the_settings_are_refused_naming_the_field(models):
     settings = Settings(models_dir=models, bake_max_sensors=5, bake_max_channels=2)
     with TestClient(create_app(settings)) as c:
@@ -125,6 +127,7 @@ def test_sizes_above_the_settings_are_refused_naming_the_field(models):
         assert sorted(p.name for p in models.iterdir()) == ["generalist-s3", "s2-n10-m5"]
 
 
+@pytest.mark.slow
 def test_a_bake_past_its_deadline_is_killed_and_leaves_nothing(models):
     settings = Settings(models_dir=models, bake_timeout_s=0.05)
     with TestClient(create_app(settings)) as c:
@@ -152,6 +155,7 @@ def _states(n: int, m: int, batch: int, seed: int = 0) -> bytes:
                        "csi": (10.0 ** rng.uniform(-8, -1, (batch, n, m))).tolist()}).encode()
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("ss") is None, reason="needs ss (iproute2) to find the pid")
 def test_a_heavy_batch_is_refused_before_it_is_computed_and_memory_returns(tmp_path):
     models = tmp_path / "models"
@@ -216,6 +220,7 @@ def test_every_policy_answers_every_accepted_aoi(models_dir, model_id, policy):
 
 
 # -- item 4: one id, one model -----------------------------------------------------------------
+@pytest.mark.slow
 def test_concurrent_bakes_of_one_id_give_one_201_and_one_409(models):
     gen, port = _server(models)
     next(gen)
@@ -243,6 +248,7 @@ def test_concurrent_bakes_of_one_id_give_one_201_and_one_409(models):
         next(gen, None)
 
 
+@pytest.mark.slow
 def test_the_cli_refuses_an_existing_id_unless_forced(tmp_path):
     from training import export as ex
     models = tmp_path / "models"
@@ -260,6 +266,7 @@ def test_the_cli_refuses_an_existing_id_unless_forced(tmp_path):
 
 
 # -- items 5 and 6: several workers, DELETE, bounds, incremental reloads -----------------------
+@pytest.mark.slow
 def test_two_workers_serve_one_registry_within_a_second(models):
     gen, port = _server(models, "--workers", "2")
     next(gen)
@@ -275,6 +282,7 @@ def test_two_workers_serve_one_registry_within_a_second(models):
         next(gen, None)
 
 
+@pytest.mark.slow
 def test_delete_removes_baked_models_only_and_max_models_bounds_them(models):
     settings = Settings(models_dir=models, max_models=1, watch_interval_s=None)
     with TestClient(create_app(settings)) as c:
@@ -294,6 +302,7 @@ def test_delete_removes_baked_models_only_and_max_models_bounds_them(models):
         assert c.delete("/v1/models/s2-n10-m5").status_code == 200
 
 
+@pytest.mark.slow
 def test_a_bake_reloads_only_what_changed(models):
     with TestClient(create_app(Settings(models_dir=models, watch_interval_s=None))) as c:
         before = c.app.state.registry.models["s2-n10-m5"]
@@ -331,6 +340,7 @@ def test_radio_numbers_have_physical_bounds(field, value):
         SystemSpec.model_validate_json(json.dumps(spec))
 
 
+@pytest.mark.slow
 def test_a_radio_extreme_bake_is_a_422_naming_the_field(models):
     spec = generate(2, 1, seed=0).model_dump(mode="json")
     spec["radio"]["noise_dbm"] = -1e6
@@ -346,6 +356,7 @@ def test_ids_that_cannot_be_served_or_moved_are_refused(bad):
         check_model_id(bad)
 
 
+@pytest.mark.slow
 def test_a_reserved_id_is_a_422_on_bake_and_unavailable_as_a_folder(models):
     shutil.copytree(models / "s2-n10-m5", models / "CON")
     with TestClient(create_app(Settings(models_dir=models))) as c:

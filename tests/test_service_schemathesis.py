@@ -24,6 +24,8 @@ from standin import build_models
 from service.app import create_app
 from service.settings import Settings
 
+pytestmark = pytest.mark.slow  # trains, runs Ray or starts servers
+
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
           response_schema_conformance]
 REAL_MODELS = ["s1-n4-m2", "s2-n4-m2", "s3-n4-m2"]

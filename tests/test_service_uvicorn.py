@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 from standin import state
 
+pytestmark = pytest.mark.slow  # trains, runs Ray or starts servers
+
 REPO = Path(__file__).resolve().parents[1]
 KEY = "load-test-key"
 CLIENTS, SECONDS = 16, 3.0

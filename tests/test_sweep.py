@@ -9,6 +9,8 @@ import pytest
 
 from training import sweep as sw
 
+pytestmark = pytest.mark.slow  # trains, runs Ray or starts servers
+
 ROW = (4, 2)
 
 

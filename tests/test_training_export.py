@@ -103,3 +103,7 @@ def test_verdict_of_a_diverging_actor_is_a_sentence():
     assert "FALLS SHORT" in verdict(ev) and "inf" in verdict(ev)
     ev["results"]["ppo"]["mean"] = 57.3
     assert "within 1%" in verdict(ev)
+    ev["results"]["ppo"]["mean"] = 57.2
+    assert "ties the best baseline (greedy" in verdict(ev) and "-0.00" not in verdict(ev)
+    ev["results"]["ppo"]["mean"] = 50.0
+    assert "beats the best baseline (greedy, 57.200) by 12.59%" in verdict(ev)

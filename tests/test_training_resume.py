@@ -10,6 +10,8 @@ from core.spec import generate  # noqa: E402
 from training import dqn, ppo  # noqa: E402
 from training.common import load_checkpoint  # noqa: E402
 
+pytestmark = pytest.mark.slow  # trains, runs Ray or starts servers
+
 TIMING = {"env_s", "update_s"}
 
 

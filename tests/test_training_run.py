@@ -15,6 +15,8 @@ from training import evaluate as ev  # noqa: E402
 from training import train as tr  # noqa: E402
 from training.export import export  # noqa: E402
 
+pytestmark = pytest.mark.slow  # trains, runs Ray or starts servers
+
 TINY = ["--episodes", "4", "--num-envs", "2", "--set", "episode_length=16",
         "--set", "eval_every=1", "--set", "eval_slots=20", "--set", "eval_envs=1",
         "--no-progress"]

@@ -180,7 +180,9 @@ def verdict(evaluation: dict) -> str:
     ppo, b, rr = (float(res[k]["mean"]) for k in ("ppo", best, "round_robin"))
     bound = max(evaluation["lower_bounds"].values())
     rel = (ppo - b) / b
-    if rel <= 0:
+    if abs(rel) < 5e-5:  # what would print as 0.00%
+        head = f"PPO ties the best baseline ({best}, {b:.3f})"
+    elif rel < 0:
         head = f"PPO beats the best baseline ({best}, {b:.3f}) by {-100 * rel:.2f}%"
     elif rel <= 0.01:
         head = f"PPO is within 1% of the best baseline ({best}, {b:.3f}): +{100 * rel:.2f}%"
