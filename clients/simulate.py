@@ -326,32 +326,41 @@ def _choose_model(client: ServiceClient, model: str | None) -> str:
 
 def _about(model_id: str, scenario: int, names: list[str], seed: int, anchor: float,
            floor: float, bound: float) -> str:
-    from clients.recording import NEAR, POWER_SPAN_DB
+    from clients.recording import DOOMED, POWER_SPAN_DB, POWER_STEP_DB, WINDOW
 
     return (
         f"# Remote estimation: model `{model_id}`, scenario {scenario}\n\n"
-        f"Policies (same seed {seed}, common random numbers): {', '.join(names)}.\n\n"
+        f"Policies (same seed {seed}, common random numbers): {', '.join(names)}. The views "
+        f"compare {names[0]} with the best of the others (the *rival*); the league table "
+        "ranks every policy.\n\n"
         "- **sum MSE**: sum over sensors of Tr(f^tau(P_bar)), the expected squared error of the "
         "remote estimate at the start of the slot (what the policy decides on); "
         "**actual**: |x_hat - x|^2 of the simulated estimate. Their running averages agree up "
         "to noise (the *Check* tab).\n"
         f"- **excess**: sum MSE minus the floor sum_n J_n(1) = {floor:.6g}, the cost when every "
         f"packet gets through; the **bound** ({bound:.6g}) is the best known lower bound on "
-        "the long-run average (the floor itself outside scenario 1). Leaders (within "
-        f"{NEAR:.0%} of the best average) are compared on a linear scale; the log10 view "
-        "holds every policy (rerun has no log axis). Legend names carry each running "
-        "average.\n"
+        "the long-run average (the floor itself outside scenario 1). The other policies are "
+        "hidden in the curves (click the view, then a series, to show one).\n"
+        "- **League table**: gaps to the best are paired over the same slots, so their 95 % "
+        "interval is that of the mean per-slot difference; two policies that allocate "
+        "identically in every slot tie exactly and are named so.\n"
+        f"- **Every packet** (last {WINDOW} slots; scroll to zoom out): one lane per sensor of "
+        f"each of the two; green decoded, orange lost, red lost although sent with a failure "
+        f"probability of {DOOMED:g} or more (a packet that never had a chance); darker is "
+        f"less power, in {POWER_STEP_DB:g} dB steps; a gap is a slot the sensor did not send. "
+        "Hover a cell for its power.\n"
         "- **AoI**: slots since the sensor's last delivered packet (1 = delivered last slot). "
-        "Colours: one per sensor, the same in every view (row n of *Decoded* is sensor n).\n"
+        "Colours: one per sensor, the same in every view (the *Sensors* key, the heatmaps' "
+        "row labels).\n"
         "- **Heatmaps** (rows: sensors, columns: channels): channel power gain in dB; transmit "
-        f"power in dBm, black = off (or {POWER_SPAN_DB:g} dB or more below p_max). The ramp "
-        "under each is its colour scale.\n"
-        "- **States**: the plants are open-loop unstable, so the true state (lines) is drawn in "
-        f"a frame re-anchored to 0 whenever |x| exceeds {anchor:g}; the estimate (crosses) is "
-        "x + (x_hat - x) in the same frame (the error is exact).\n"
-        "- **Decoded / lost**: a dot or a red cross at row n per decoded or lost packet; a "
-        "column of crosses is a slot in which every scheduled packet was lost, logged at "
-        "ERROR level in the decoding log.\n")
+        f"power in dBm in {POWER_STEP_DB:g} dB steps down to {POWER_SPAN_DB:g} dB below p_max, "
+        "black = off. Hover a cell for its value.\n"
+        "- **Estimates**: the plants are open-loop unstable, so the true state (lines) is drawn "
+        f"in a frame re-anchored to 0 whenever |x| exceeds {anchor:g} (the line breaks there); "
+        "the estimates (× the first policy, ○ the rival) are x + (x_hat - x) in the same frame "
+        "(the error is exact).\n"
+        "- **Decoding log**: one line per slot; WARN when a packet is lost, ERROR when every "
+        "scheduled packet of the slot is lost.\n")
 
 
 def run(argv=None, *, console=None) -> int:
