@@ -170,7 +170,7 @@ def scalar_column(values: np.ndarray) -> rr.ComponentColumn:
     What ``rr.Scalars.columns(scalars=values)`` builds, without its per-call Python overhead
     (about 0.2 ms, paid once per entity per flush).
     """
-    values = np.ascontiguousarray(values, dtype=np.float64)
+    values = np.array(values, dtype=np.float64)  # a copy: see Recorder.flush
     rows = values.shape[0]
     width = int(np.prod(values.shape[1:])) if values.ndim > 1 else 1
     descriptor = rr.Scalars.descriptor_scalars()
@@ -605,14 +605,17 @@ class Recorder:
         if b == 0:
             return
         send, n = self.rec.send_columns, self.n
-        index = [rr.TimeColumn("slot", sequence=self._slot[:b])]
+        # send_columns wraps numpy buffers without copying and encodes them later, on
+        # rerun's own thread: every array handed over is a copy, never a view of the
+        # buffers that the next slots overwrite (which lost slots in recordings).
+        index = [rr.TimeColumn("slot", sequence=self._slot[:b].copy())]
 
         def scalars(path, values):
             send(path, indexes=index, columns=[scalar_column(values)])
 
         def image(path, ids):
             send(path, indexes=index,
-                 columns=rr.SegmentationImage.columns(buffer=ids.reshape(b, -1)))
+                 columns=rr.SegmentationImage.columns(buffer=ids.reshape(b, -1).copy()))
 
         scalars("/excess", np.column_stack([self._avg[:b], np.full(b, self.bound)]) - self.floor)
         scalars("/slot_excess", self._sum[:b] - self.floor)
@@ -641,7 +644,7 @@ class Recorder:
                                             np.zeros((t, len(self.labels)))])
         self._history[self.rows_sent:t] = self._sum[:b]
         sums = self._history[:t]
-        send("/league", indexes=[rr.TimeColumn("slot", sequence=self._slot[b - 1:b])],
+        send("/league", indexes=[rr.TimeColumn("slot", sequence=self._slot[b - 1:b].copy())],
              columns=rr.TextDocument.columns(
                  text=[league(self.labels, sums, self._delivered, self._scheduled, self.bound,
                               self._same)], media_type=["text/markdown"]))

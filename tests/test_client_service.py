@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 from standin import write_model
-from traces import expected_entities, rows_per_entity
+from traces import PER_FLUSH, expected_entities, rows_per_entity, slot_rows
 
 from clients import demo
 from clients.simulate import run
@@ -77,8 +77,8 @@ def test_live_run_compares_policies_and_logs_every_slot(service, client_models, 
         # The service's predicted failure probabilities are core.access's on the same allocation.
         assert p["max_failure_probability_mismatch"] < 1e-9
     rows, _ = rows_per_entity(path)
-    assert set(rows) == expected_entities(names, 4)
-    assert set(rows.values()) == {200}
+    assert set(rows) == expected_entities(names, 4) | PER_FLUSH
+    assert set(slot_rows(rows).values()) == {200}
 
 
 def test_same_seed_gives_identical_traces_through_the_service(service, capsys):
@@ -241,4 +241,4 @@ def test_demo_end_to_end(client_models, tmp_path, capsys):
     assert f"rerun {out}" in stdout and "greedy" in stdout and "persistent" in stdout
     assert "service stopped" in stderr
     rows, _ = rows_per_entity(out)
-    assert set(rows.values()) == {40}
+    assert set(slot_rows(rows).values()) == {40}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import rerun as rr
-from traces import expected_entities, rows_per_entity
+from traces import PER_FLUSH, expected_entities, rows_per_entity, slot_rows
 
 from clients import recording
 from clients.simulate import simulate, summarize
@@ -165,24 +165,22 @@ def test_recording_holds_every_entity_one_row_per_slot(spec, tmp_path):
     finally:
         rr.set_strict_mode(False)
     rows, static = rows_per_entity(path)
-    assert set(rows) == expected_entities(names, 4)
-    assert set(rows.values()) == {130}
-    assert {"/about", "/csi", "/aoi/round_robin"} <= static
-    # The tensor columns carry the right shapes and values.
+    assert set(rows) == expected_entities(names, 4) | PER_FLUSH
+    assert set(slot_rows(rows).values()) == {130} and rows["/league"] == 3  # one per flush
+    assert {"/about", "/csi", "/csi/image", "/aoi/round_robin"} <= static
+    # The image columns carry the right shapes and values: gain level indices, sensor-major.
     from rerun.chunk import RrdReader
 
     first = World.from_spec(spec, 3, n_policies=2, seed=2).csi
+    levels = np.abs(np.log(first)[..., None] - np.log(spec.gain_levels_array)).argmin(-1)
+    ids = {}
     for chunk in RrdReader(str(path)).store().stream():
-        if chunk.entity_path == "/csi" and not chunk.is_static:
+        if chunk.entity_path == "/csi/image" and not chunk.is_static:
             batch = chunk.to_record_batch()
-            slots = batch.column("slot").to_pylist()
-            data = batch.column("Tensor:data").to_pylist()
-            if 0 in slots:
-                tensor = data[slots.index(0)][0]
-                assert tensor["shape"] == [4, 2] and tensor["names"] == ["sensor", "channel"]
-                values = np.array(tensor["buffer"][1] if isinstance(tensor["buffer"], tuple)
-                                  else tensor["buffer"], dtype=np.float32)
-                np.testing.assert_allclose(values, 10 * np.log10(first).ravel(), rtol=1e-6)
+            ids.update(zip(batch.column("slot").to_pylist(),
+                           batch.column("SegmentationImage:buffer").to_pylist()))
+    assert len(ids) == 130
+    np.testing.assert_array_equal(ids[0][0], levels.ravel())
     summary = summarize(res, model="local")
     assert [p["name"] for p in summary["policies"]] == names
     assert summary["slots"] == 130 and summary["policies"][0]["latency_ms"] is None

@@ -1,5 +1,6 @@
-"""The rerun trace read back from its .rrd: the entities, styles and blueprint that make the
-policy comparison readable (issue 12). In-process, no service, no viewer."""
+"""The rerun trace read back from its .rrd: the league table, the comparison views, the styles
+and the blueprint that make the policy comparison readable in seconds (issues 12 and 21).
+In-process, no service, no viewer."""
 
 from __future__ import annotations
 
@@ -19,8 +20,12 @@ pytestmark = pytest.mark.usefixtures("one_blas_thread")
 
 SLOTS, N, M = 150, 4, 2
 BASELINES = ["greedy", "round_robin", "persistent"]
+# greedy is the primary; "twin" plays the greedy again, so it is the best other policy and
+# allocates identically in every slot: the tie the views must name.
+NAMES = BASELINES + ["twin", "mute"]
 MINMAX = 5  # rerun.components.AggregationPolicy.MinMax
 FOLLOWING, COLLAPSED = 3, 2  # PlayState.Following, PanelState.Collapsed
+TABS = 1  # ContainerKind.Tabs
 
 
 def mute(aoi, csi, slot):
@@ -31,25 +36,24 @@ def mute(aoi, csi, slot):
 @pytest.fixture(scope="module")
 def trace(tmp_path_factory):
     spec = generate(N, M, seed=0)
-    names = BASELINES + ["mute"]
     policies = [LocalPolicy(x, make_policy(x, spec, 3)) for x in BASELINES]
-    policies.append(LocalPolicy("mute", mute))
+    policies += [LocalPolicy("twin", make_policy("greedy", spec, 3)), LocalPolicy("mute", mute)]
     world = World.from_spec(spec, 3, n_policies=len(policies), seed=1)
     floor = world.costs.floor()
     bound = max(lower_bounds(spec, 3, world.costs).values())
     path = tmp_path_factory.mktemp("trace") / "trace.rrd"
     rr.set_strict_mode(True)
     try:
-        recorder = recording.Recorder(recording.open_recording("save", str(path)), names, N, M,
+        recorder = recording.Recorder(recording.open_recording("save", str(path)), NAMES, N, M,
                                       world.state_dims, spec.gain_levels_array,
                                       spec.radio.p_max_w, floor, bound, flush_every=64)
         res = simulate(world, policies, SLOTS, recorder)
         recorder.close()
     finally:
         rr.set_strict_mode(False)
-    return dict(path=str(path), names=names, res=res, floor=floor, bound=bound,
-                p_max=spec.radio.p_max_w, static=_static(path), rows=_rows(path),
-                views=_views(path))
+    return dict(path=str(path), res=res, floor=floor, bound=bound, spec=spec,
+                first_csi=World.from_spec(spec, 3, seed=1).csi, p_max=spec.radio.p_max_w,
+                static=_static(path), rows=_rows(path), views=_views(path))
 
 
 def _static(path) -> dict:
@@ -79,30 +83,159 @@ def _rows(path) -> dict:
 
 
 def _views(path) -> dict:
-    """The last blueprint: view name -> origin, overrides (entity -> visible_series), and
-    the time panel's settings under "time_panel"."""
+    """The last blueprint: "views" (view name -> class, origin, contents queries),
+    "overrides" ((view name, entity) -> visible_series), "tabs" (the display names of each
+    tab container's children) and "time_panel" (its settings)."""
     reader = RrdReader(str(path))
-    views, overrides, panel = {}, {}, {}
+    fields: dict = {}
     for chunk in reader.stream(store=reader.blueprints()[-1]):
         batch, entity = chunk.to_record_batch(), chunk.entity_path
-        names = batch.schema.names
-        if "ViewBlueprint:display_name" in names:
-            for name, origin in zip(batch.column("ViewBlueprint:display_name").to_pylist(),
-                                    batch.column("ViewBlueprint:space_origin").to_pylist()):
-                views.setdefault(name[0], []).append((entity, origin[0]))
-        if "SeriesLines:visible_series" in names:
+        for name in batch.schema.names:
+            if ":" in name:
+                fields.setdefault(entity, {})[name] = batch.column(name)[-1].as_py()
+
+    def name_of(path):
+        return (fields.get("/" + path, {}).get("ViewBlueprint:display_name")
+                or fields.get("/" + path, {}).get("ContainerBlueprint:display_name") or [None])[0]
+
+    views, overrides, tabs = {}, {}, []
+    for entity, comps in fields.items():
+        if "ViewBlueprint:class_identifier" in comps:
+            views[comps["ViewBlueprint:display_name"][0]] = dict(
+                kind=comps["ViewBlueprint:class_identifier"][0],
+                origin=comps["ViewBlueprint:space_origin"][0],
+                query=fields.get(f"{entity}/ViewContents", {}).get("ViewContents:query"))
+        if "SeriesLines:visible_series" in comps:
             view, target = entity.split("/ViewContents/overrides/")
-            overrides[(view, "/" + target.split("/visualizers/")[0])] = \
-                batch.column("SeriesLines:visible_series")[-1].as_py()
-        if entity == "/time_panel":
-            panel.update({n: batch.column(n)[-1].as_py()[0] for n in names if ":" in n})
-    return dict(views=views, overrides=overrides, panel=panel)
+            overrides[(name_of(view.lstrip("/")), "/" + target.split("/visualizers/")[0])] = \
+                comps["SeriesLines:visible_series"]
+        if comps.get("ContainerBlueprint:container_kind") == [TABS]:
+            tabs.append([name_of(c) for c in comps["ContainerBlueprint:contents"]])
+    return dict(views=views, overrides=overrides, tabs=tabs, panel=fields["/time_panel"])
 
 
-def _override(trace, name_start: str, entity: str):
-    [(view, _)] = [v for name, vs in trace["views"]["views"].items()
-                   if name.startswith(name_start) for v in vs]
-    return trace["views"]["overrides"][(view, entity)]
+def _view(trace, name_start: str) -> tuple[str, dict]:
+    [(name, view)] = [(k, v) for k, v in trace["views"]["views"].items()
+                      if k.startswith(name_start)]
+    return name, view
+
+
+def _averages(res) -> np.ndarray:
+    return res.sum_mse.mean(0)
+
+
+# ---------------------------------------------------------------------- the league table
+def test_league_table_names_the_winner_the_tie_and_the_margin(trace):
+    res, avg = trace["res"], _averages(trace["res"])
+    texts = [x[0] for x in trace["rows"]["/league"]["TextDocument:text"]]
+    assert len(texts) == 3  # one per flush: 64 + 64 + 22 slots, updated as the run goes
+    lines = texts[-1].splitlines()
+    assert avg[0] == avg[3] and avg.argmin() == 0  # greedy and its twin lead, exactly equal
+    assert lines[0] == f"## greedy and twin tie: {avg[0]:.6g} each"
+    words = lines[2]
+    assert words.startswith("greedy and twin allocate identically in every slot; ")
+    mute_gap = 100 * (avg[4] / avg[0] - 1)
+    assert mute_gap >= 100  # losing every packet: printed without decimals
+    assert f"mute is {mute_gap:.0f} % worse ({avg[4]:.4g} vs {avg[0]:.4g})" in words
+    rows = [x for x in lines if x.startswith("| ") and not x.startswith("| policy")]
+    assert [r.split()[1] for r in rows] == [NAMES[i] for i in np.argsort(avg, kind="stable")]
+    cells = {r.split()[1]: [c.strip() for c in r.strip("|").split("|")] for r in rows}
+    assert cells["greedy"][0] == "greedy (blue)" and cells["twin"][3] == "tie"
+    assert cells["mute"][1] == f"{avg[4]:.6g}" and cells["mute"][5] == "0.0 %"
+    rate = res.delivered[0].sum() / res.scheduled[0].sum()
+    assert cells["greedy"][5] == f"{100 * rate:.1f} %"
+    assert cells["greedy"][4] == f"+{100 * (avg[0] / trace['bound'] - 1):.1f} %"
+
+
+def _slots(t=400):
+    """A per-slot sum MSE series near the paper system's floor."""
+    return 39.69 + np.random.default_rng(0).exponential(1.0, t)
+
+
+def test_league_margins_are_paired_over_the_same_slots():
+    base = _slots()
+    noise = np.random.default_rng(1).normal(0.0, 5.0, len(base))
+    noise -= noise.mean()  # noisy is 0.01 worse on average, far inside its interval
+    sums = np.column_stack([base * 1.255, base, base * 1.85, base + 0.01 + noise])
+    same = np.eye(4, dtype=bool)
+    text = recording.league(["ppo", "greedy", "round_robin", "noisy"], sums,
+                            np.array([77, 100, 90, 100]), np.array([100, 100, 100, 100]),
+                            39.0, same)
+    lines = text.splitlines()
+    assert lines[0].startswith(f"## greedy is best: {base.mean():.6g} ± ")
+    assert f"ppo is 25.5 % worse ({1.255 * base.mean():.4g} vs {base.mean():.4g})" in lines[2]
+    assert "round_robin is 85.0 % worse" in lines[2]
+    assert "noisy is" in lines[2] and "(within noise)" in lines[2].split("noisy is")[1]
+    rows = {r.split()[1]: r for r in lines if r.startswith("| ") and "policy" not in r}
+    # ppo is 1.255 x greedy slot by slot: the paired interval is that of 0.255 x greedy.
+    paired = recording._half(0.255 * base) / base.mean()
+    assert f"+25.5 % ± {recording._pct(paired)}" in rows["ppo"] and "77.0 %" in rows["ppo"]
+
+
+def test_league_calls_identical_policies_a_tie_and_a_copy_of_a_loser_identical():
+    base = _slots()
+    sums = np.column_stack([base, base, 2 * base, 2 * base])
+    same = np.eye(4, dtype=bool) | np.array([[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1],
+                                             [0, 0, 1, 0]], dtype=bool)
+    text = recording.league(["ppo", "greedy", "a", "b"], sums, np.ones(4), np.ones(4), 39.0,
+                            same)
+    assert text.startswith(f"## ppo and greedy tie: {base.mean():.6g} each")
+    assert "a is 100 % worse" in text and "b is identical to a in every slot" in text
+
+
+# ---------------------------------------------------------------------- the comparison views
+def test_the_primary_and_the_best_other_policy_side_by_side(trace):
+    name, lanes = _view(trace, "Every packet")
+    assert lanes["kind"] == "StateTimeline" and lanes["origin"] == "/outcome"
+    assert lanes["query"] == ["+ /outcome/greedy", "+ /outcome/twin"]
+    assert "greedy above twin" in name  # the view sorts lanes by path: the title says so
+    name, _ = _view(trace, "Running avg sum MSE")
+    assert "greedy (blue), wide, = twin (pink) in every slot" in name
+    pair = [True, False, False, True, False]  # greedy and twin; the others hidden, listed
+    overrides = trace["views"]["overrides"]
+    assert overrides[(name, "/excess")] == pair + [True]
+    assert overrides[(_view(trace, "Sum MSE")[0], "/slot_excess")] == pair
+    states = {v["origin"]: v["query"] for v in trace["views"]["views"].values()
+              if v["origin"].startswith("/state/")}
+    assert states == {f"/state/s{n}": [f"+ /state/s{n}/true", f"+ /state/s{n}/greedy",
+                                       f"+ /state/s{n}/twin"] for n in range(N)}
+
+
+def test_outcome_lanes_hold_every_packet_by_outcome_and_power(trace):
+    res, rows, static = trace["res"], trace["rows"], trace["static"]
+    last = len(recording.power_steps(trace["p_max"])) - 1
+    mute = rows["/outcome/mute"]["StateChange:state"]
+    assert mute == [[f"doomed{last}"] * N] * SLOTS  # 1 nW: the lowest step, lost for sure
+    for k, p in enumerate(NAMES):
+        states = np.array(rows[f"/outcome/{p}"]["StateChange:state"])
+        assert states.shape == (SLOTS, N)
+        sent = states != ""
+        ok = np.char.startswith(states.astype(str), "ok")
+        np.testing.assert_array_equal(sent.sum(0), res.scheduled[k])
+        np.testing.assert_array_equal(ok.sum(0), res.delivered[k])
+    config = static["/outcome/greedy"]
+    values, labels = config["StateConfiguration:values"], config["StateConfiguration:labels"]
+    assert len(values) == len(labels) == len(config["StateConfiguration:colors"])
+    assert labels[values.index("ok0")] == f"ok {10 * np.log10(trace['p_max'] * 1e3):.0f} dBm"
+    assert labels[values.index(f"doomed{last}")].startswith(f"lost, p_fail ≥ {recording.DOOMED:g}")
+
+
+def test_heatmaps_are_labelled_classes_with_a_value_on_hover(trace):
+    static, rows, spec = trace["static"], trace["rows"], trace["spec"]
+    gains = spec.gain_levels_array
+    levels = np.abs(np.log(trace["first_csi"])[..., None] - np.log(gains)).argmin(-1)
+    np.testing.assert_array_equal(rows["/csi/image"]["SegmentationImage:buffer"][0][0],
+                                  levels.ravel())
+    [classes] = static["/csi"]["AnnotationContext:context"]
+    assert [c["class_description"]["info"]["label"] for c in classes] == \
+        [f"{10 * np.log10(g):.0f} dB" for g in gains]
+    steps = recording.power_steps(trace["p_max"])
+    power = rows["/allocation/mute/image"]["SegmentationImage:buffer"]
+    assert {v for slot in power for v in slot[0]} == {len(steps)}  # 1 nW: the lowest class
+    info = {c["class_id"]: c["class_description"]["info"]["label"]
+            for c in static["/allocation/mute"]["AnnotationContext:context"][0]}
+    assert info[0] == "off" and info[len(steps)] == f"≤ {steps[-1]:.0f} dBm"
+    assert static["/csi/rows"]["Points2D:labels"] == [f"s{n}" for n in range(N)]
 
 
 def test_excess_over_the_floor_and_the_bound_per_policy(trace):
@@ -111,37 +244,18 @@ def test_excess_over_the_floor_and_the_bound_per_policy(trace):
     excess = np.array(trace["rows"]["/excess"]["Scalars:scalars"])
     np.testing.assert_allclose(excess[:, :-1], avg - floor, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(excess[:, -1], bound - floor)
-    logs = np.array(trace["rows"]["/excess_log10"]["Scalars:scalars"], dtype=float)
-    positive = excess > 1e-9 * floor
-    np.testing.assert_allclose(logs[positive], np.log10(excess[positive]))
-    assert np.isnan(logs[~positive]).all()
     slot = np.array(trace["rows"]["/slot_excess"]["Scalars:scalars"])
     np.testing.assert_allclose(slot, res.sum_mse - floor)
-    # One entity per comparison, the series in the run's order (the legend's order), each
-    # name carrying the final running average; the bound last.
-    for entity in ("/excess", "/excess_log10"):
-        names = trace["static"][entity]["SeriesLines:names"]
-        assert [x.split()[0] for x in names] == trace["names"] + ["bound"]
-        assert names[0] == f"greedy {avg[-1, 0]:.6g}"
-
-
-def test_far_policies_leave_the_linear_views_and_stay_in_the_log_view(trace):
-    res = trace["res"]
-    near = recording.near_policies(res.sum_mse.mean(0))
-    assert near[0] and not near[-1]  # greedy leads; the mute policy is far behind
-    assert _override(trace, "Leaders vs bound", "/excess") == near + [True]
-    assert _override(trace, "Sum MSE − floor in each slot", "/slot_excess") == near
-    bound_drawn = trace["bound"] > trace["floor"]
-    assert _override(trace, "log10(avg sum MSE", "/excess_log10") == [True] * 4 + [bound_drawn]
+    # One entity per comparison, the series in the run's order, the bound last.
+    assert trace["static"]["/excess"]["SeriesLines:names"] == NAMES + ["bound"]
 
 
 def test_sparse_series_are_points_dense_ones_lines_with_minmax(trace):
     static = trace["static"]
-    sparse = [f"/{m}/{p}" for m in ("failure_probability", "delivered", "lost")
-              for p in trace["names"]]
-    sparse += [f"/state/s{n}/{p}" for n in range(N) for p in trace["names"]]
-    dense = [f"/{m}/{p}" for m in ("aoi", "mse", "sq_error") for p in trace["names"]]
-    dense += ["/excess", "/excess_log10", "/slot_excess"] + [f"/state/s{n}/true" for n in range(N)]
+    sparse = [f"/failure_probability/{p}" for p in NAMES]
+    sparse += [f"/state/s{n}/{p}" for n in range(N) for p in NAMES]
+    dense = [f"/{m}/{p}" for m in ("aoi", "mse", "sq_error") for p in NAMES]
+    dense += ["/excess", "/slot_excess"] + [f"/state/s{n}/true" for n in range(N)]
     for entity in sparse:
         comps = static[entity]
         assert "SeriesPoints:markers" in comps or "SeriesPoints:colors" in comps, entity
@@ -158,14 +272,16 @@ def _rgba(color) -> int:
     return int.from_bytes(bytes([*color, 255]), "big")
 
 
-def test_one_colour_per_sensor_in_every_view(trace):
+def test_one_colour_per_sensor_in_every_view_and_a_key(trace):
     static, expected = trace["static"], [_rgba(c) for c in recording.sensor_colors(N)]
-    for p in trace["names"]:
+    for p in NAMES:
         for entity, kind in [(f"/aoi/{p}", "Lines"), (f"/mse/{p}", "Lines"),
-                             (f"/sq_error/{p}", "Lines"), (f"/failure_probability/{p}", "Points"),
-                             (f"/delivered/{p}", "Points")]:
+                             (f"/sq_error/{p}", "Lines"), (f"/failure_probability/{p}", "Points")]:
             assert static[entity][f"Series{kind}:colors"] == expected, entity
     assert [static[f"/state/s{n}/true"]["SeriesLines:colors"][0] for n in range(N)] == expected
+    assert static["/key"]["Points2D:colors"] == expected
+    assert static["/key"]["Points2D:labels"] == [f"sensor {n}" for n in range(N)]
+    assert static["/csi/rows"]["Points2D:colors"] == expected
 
 
 @pytest.mark.parametrize("n, gap", [(10, 60), (20, 25), (50, 5)])
@@ -175,39 +291,23 @@ def test_sensor_palette_keeps_sensors_apart(n, gap):
     assert distance[np.triu_indices(n, 1)].min() > gap
 
 
-def test_joint_losses_are_marked_and_logged(trace):
+def test_joint_losses_are_logged(trace):
     rows = trace["rows"]
     levels = [x[0] for x in rows["/events/mute"]["TextLog:level"]]
     texts = [x[0] for x in rows["/events/mute"]["TextLog:text"]]
     assert levels == ["ERROR"] * SLOTS
     assert texts[5].startswith(f"slot 5: ALL {N} scheduled packets lost")
-    lost = np.array(rows["/lost/mute"]["Scalars:scalars"], dtype=float)
-    np.testing.assert_array_equal(lost, np.tile(np.arange(N), (SLOTS, 1)))
     assert ["ERROR"] not in rows["/events/greedy"]["TextLog:level"]
-    assert trace["static"]["/lost/mute"]["SeriesPoints:markers"] == [4] * N  # crosses
 
 
-def test_heatmaps_in_db_with_a_colour_scale(trace):
-    static, rows = trace["static"], trace["rows"]
-    hi = 10 * np.log10(trace["p_max"] * 1e3)
-    lo = hi - recording.POWER_SPAN_DB
-    for p in trace["names"]:
-        np.testing.assert_allclose(static[f"/allocation/{p}"]["Tensor:value_range"], [[lo, hi]])
-    [ramp] = static["/legend/allocation"]["Tensor:data"]
-    assert ramp["shape"] == [1, recording.RAMP]
-    mute_power = rows["/allocation/mute"]["Tensor:data"][0][0]
-    values = np.array(mute_power["buffer"][1] if isinstance(mute_power["buffer"], tuple)
-                      else mute_power["buffer"])
-    np.testing.assert_allclose(values, lo, rtol=1e-6)  # 1 nW: below the scale, drawn as off
-    assert "/legend/csi" in static
-
-
-def test_blueprint_follows_the_end_and_shows_every_state(trace):
+def test_blueprint_opens_on_the_league_and_follows_the_end(trace):
     views, panel = trace["views"]["views"], trace["views"]["panel"]
-    assert panel["TimePanelBlueprint:play_state"] == FOLLOWING
-    assert panel["TimePanelBlueprint:state"] == COLLAPSED
-    states = {origin for name, vs in views.items() for _, origin in vs
-              if origin.startswith("/state/")}
-    assert states == {f"/state/s{n}" for n in range(N)}
-    for p in trace["names"]:
-        assert (f"/allocation/{p}" in {o for vs in views.values() for _, o in vs})
+    assert panel["TimePanelBlueprint:play_state"] == [FOLLOWING]
+    assert panel["TimePanelBlueprint:state"] == [COLLAPSED]
+    assert views["League table: who wins, by how much"]["origin"] == "/league"
+    # Six tabs beside the lanes (they fit at 1366 px), the per-policy views grouped in one.
+    assert ["Per sensor", "Channels & power", "Estimates", "Each policy",
+            "Check: trace (thick) vs actual (thin)", "About"] in trace["views"]["tabs"]
+    assert NAMES in trace["views"]["tabs"]
+    origins = {v["origin"] for v in views.values()}
+    assert {f"/allocation/{p}" for p in NAMES} | {"/csi", "/key"} <= origins
