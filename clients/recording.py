@@ -207,8 +207,9 @@ def league(labels: list[str], sum_mse: np.ndarray, delivered: np.ndarray,
     sum_mse : (T, K) sum MSE of each slot.
     delivered, scheduled : (K,) packets decoded and sent so far.
     bound : the best known lower bound on the average sum MSE.
-    same : (K, K) bool, policies j and k allocated identically in every slot so far (on common
-        random numbers they then have the same trace).
+    same : (K, K) bool, policies j and k sent and delivered the same packets in every slot so
+        far (on common random numbers they then have the same trace, whatever small
+        differences of power their allocations had).
 
     Gaps to the best are paired over the same slots, so their interval is that of the mean of
     the per-slot differences, much narrower than the two separate intervals.
@@ -233,7 +234,7 @@ def league(labels: list[str], sum_mse: np.ndarray, delivered: np.ndarray,
     names = [labels[i] for i in tied]
     if len(tied) > 1:
         head = f"## {' and '.join(names)} tie: {value(best)} each"
-        words = [f"{' and '.join(names)} allocate identically in every slot"]
+        words = [f"{' and '.join(names)} deliver the same packets in every slot"]
     else:
         half = _half(sum_mse[:, best])
         head = f"## {labels[best]} is best: {value(best)}" + (f" ± {half:.2g}" if half is not None else "")
@@ -242,7 +243,8 @@ def league(labels: list[str], sum_mse: np.ndarray, delivered: np.ndarray,
         if i in tied:
             continue
         if first_same[i] != i:
-            words.append(f"{labels[i]} is identical to {labels[first_same[i]]} in every slot")
+            words.append(f"{labels[i]} delivers the same packets as {labels[first_same[i]]} "
+                         "in every slot")
         elif not np.isfinite(avg[i]):
             words.append(f"{labels[i]} diverges")
         else:
@@ -279,15 +281,17 @@ def blueprint(labels: list[str], n_sensors: int, floor: float,
     """The default layout: who wins and by how much on the left, why on the right.
 
     ``labels[0]`` is the run's primary policy (the actor in ``make demo``) and ``rival`` the
-    index of the best other policy (None: there is none); ``identical``: the two allocated
-    identically in every slot, which the titles say, since their lines then coincide.
+    index of the best other policy (None: there is none); ``identical``: the two sent and
+    delivered the same packets in every slot, which the titles say, since their lines then
+    coincide.
 
     Left: the league table (:func:`league`); the running average sum MSE minus the floor
     sum_n J_n(1) of the two and the bound, linear; the same per slot. The other policies stay
     in the league table and, hidden, in the series lists (click to show).
 
-    Right: every packet of the two, one lane per sensor, over the last ``WINDOW`` slots (green
-    decoded, orange lost, red lost with p_fail >= ``DOOMED``; darker: less power); then tabs:
+    Right: every packet of the two side by side, one lane per sensor, over the last ``WINDOW``
+    slots (green decoded, orange lost, red lost with p_fail >= ``DOOMED``; darker: less
+    power); then tabs:
     the two's AoI, MSE and failure probability per sensor beside a sensor colour key; channel
     gains and every policy's powers now; the two's state estimates; each policy's views and
     decoding log; the check of the covariance trace against the simulated squared error; About.
@@ -317,12 +321,16 @@ def blueprint(labels: list[str], n_sensors: int, floor: float,
            overrides=only("/slot_excess", shown), plot_legend=hidden),
         row_shares=[4, 3, 2],
     )
-    sensors = f"sensors 0–{n_sensors - 1} top down" if n_sensors > 1 else "sensor 0"
-    lanes = rrb.StateTimelineView(  # the view sorts its lanes by entity path
-        origin="/outcome", contents=[f"+ /outcome/{labels[i]}" for i in pair], time_view=window,
-        name=f"Every packet, last {WINDOW} slots: "
-             f"{' above '.join(sorted(labels[i] for i in pair))}, {sensors}; green decoded, orange lost, red lost at p_fail ≥ {DOOMED:g}, "
-             "darker = less power; gap: not sent")
+    # One view per policy, side by side: a view sorts its lanes by entity path, and two
+    # stacked blocks of N lanes do not fit the height of a laptop screen.
+    titles = [f"{labels[0]}: packets; green ok, orange lost, red lost at p_fail ≥ {DOOMED:g}"]
+    if rival is not None:
+        titles.append(f"{labels[rival]}: the same {WINDOW} slots" + (
+            f", the same packets as {labels[0]}" if identical else
+            f"; rows: sensors 0–{n_sensors - 1}; darker: less power; gap: not sent"))
+    lanes = rrb.Horizontal(*[rrb.StateTimelineView(origin=f"/outcome/{labels[i]}", name=title,
+                                                   time_view=window)
+                             for i, title in zip(pair, titles)])
 
     def sensor_views(p):
         return [ts(origin=f"/aoi/{p}", name=f"{p}: AoI τ (slots) per sensor",
@@ -359,13 +367,13 @@ def blueprint(labels: list[str], n_sensors: int, floor: float,
                              "ERROR: every packet of the slot lost)"),
         name=p) for p in labels], name="Each policy")
     check = ts(origin="/", contents=["+ /avg_sum_mse", "+ /avg_sum_sq_error"],
-               name="Check: trace (thick) vs actual (thin)",
+               name="Check: trace vs actual",
                overrides={**only("/avg_sum_mse", shown), **only("/avg_sum_sq_error", shown)},
                plot_legend=hidden)
     detail = rrb.Tabs(per_sensor, channels, states, each, check,
                       rrb.TextDocumentView(origin="/about", name="About"))
     return rrb.Blueprint(
-        rrb.Horizontal(left, rrb.Vertical(lanes, detail, row_shares=[1, 1]),
+        rrb.Horizontal(left, rrb.Vertical(lanes, detail, row_shares=[4, 5]),
                        column_shares=[2, 3]),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
@@ -588,8 +596,8 @@ class Recorder:
         self._est[i] = record.estimate
         self._delivered += record.delivered.sum(-1)
         self._scheduled += record.scheduled.sum(-1)
-        flat = record.power.reshape(len(self.labels), -1)
-        self._same &= (flat[:, None] == flat[None]).all(-1)
+        packets = np.concatenate([record.scheduled, record.delivered], -1)
+        self._same &= (packets[:, None] == packets[None]).all(-1)
         for k in range(len(self.labels)):
             text, level = _event_line(record, k)
             self._text[k].append(text)
@@ -656,8 +664,8 @@ class Recorder:
         self._rows = 0
 
     def _layout(self, sums: np.ndarray) -> tuple[int | None, bool]:
-        """(the best policy other than the primary, whether it allocated like the primary in
-        every slot)."""
+        """(the best policy other than the primary, whether it delivered the primary's packets
+        in every slot)."""
         if len(self.labels) == 1:
             return None, False
         with np.errstate(invalid="ignore", over="ignore"):

@@ -21,7 +21,7 @@ pytestmark = pytest.mark.usefixtures("one_blas_thread")
 SLOTS, N, M = 150, 4, 2
 BASELINES = ["greedy", "round_robin", "persistent"]
 # greedy is the primary; "twin" plays the greedy again, so it is the best other policy and
-# allocates identically in every slot: the tie the views must name.
+# delivers the same packets in every slot: the tie the views must name.
 NAMES = BASELINES + ["twin", "mute"]
 MINMAX = 5  # rerun.components.AggregationPolicy.MinMax
 FOLLOWING, COLLAPSED = 3, 2  # PlayState.Following, PanelState.Collapsed
@@ -133,7 +133,7 @@ def test_league_table_names_the_winner_the_tie_and_the_margin(trace):
     assert avg[0] == avg[3] and avg.argmin() == 0  # greedy and its twin lead, exactly equal
     assert lines[0] == f"## greedy and twin tie: {avg[0]:.6g} each"
     words = lines[2]
-    assert words.startswith("greedy and twin allocate identically in every slot; ")
+    assert words.startswith("greedy and twin deliver the same packets in every slot; ")
     mute_gap = 100 * (avg[4] / avg[0] - 1)
     assert mute_gap >= 100  # losing every packet: printed without decimals
     assert f"mute is {mute_gap:.0f} % worse ({avg[4]:.4g} vs {avg[0]:.4g})" in words
@@ -172,7 +172,7 @@ def test_league_margins_are_paired_over_the_same_slots():
     assert f"+25.5 % ± {recording._pct(paired)}" in rows["ppo"] and "77.0 %" in rows["ppo"]
 
 
-def test_league_calls_identical_policies_a_tie_and_a_copy_of_a_loser_identical():
+def test_league_calls_policies_with_the_same_packets_a_tie_and_names_a_loser_s_copy():
     base = _slots()
     sums = np.column_stack([base, base, 2 * base, 2 * base])
     same = np.eye(4, dtype=bool) | np.array([[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1],
@@ -180,15 +180,16 @@ def test_league_calls_identical_policies_a_tie_and_a_copy_of_a_loser_identical()
     text = recording.league(["ppo", "greedy", "a", "b"], sums, np.ones(4), np.ones(4), 39.0,
                             same)
     assert text.startswith(f"## ppo and greedy tie: {base.mean():.6g} each")
-    assert "a is 100 % worse" in text and "b is identical to a in every slot" in text
+    assert "a is 100 % worse" in text and "b delivers the same packets as a in every slot" in text
 
 
 # ---------------------------------------------------------------------- the comparison views
 def test_the_primary_and_the_best_other_policy_side_by_side(trace):
-    name, lanes = _view(trace, "Every packet")
-    assert lanes["kind"] == "StateTimeline" and lanes["origin"] == "/outcome"
-    assert lanes["query"] == ["+ /outcome/greedy", "+ /outcome/twin"]
-    assert "greedy above twin" in name  # the view sorts lanes by path: the title says so
+    lanes = [(k, v["origin"]) for k, v in trace["views"]["views"].items()
+             if v["kind"] == "StateTimeline"]
+    assert [origin for _, origin in lanes] == ["/outcome/greedy", "/outcome/twin"]
+    assert lanes[0][0].startswith("greedy: packets; green ok")
+    assert lanes[1][0] == f"twin: the same {recording.WINDOW} slots, the same packets as greedy"
     name, _ = _view(trace, "Running avg sum MSE")
     assert "greedy (blue), wide, = twin (pink) in every slot" in name
     pair = [True, False, False, True, False]  # greedy and twin; the others hidden, listed
@@ -307,7 +308,7 @@ def test_blueprint_opens_on_the_league_and_follows_the_end(trace):
     assert views["League table: who wins, by how much"]["origin"] == "/league"
     # Six tabs beside the lanes (they fit at 1366 px), the per-policy views grouped in one.
     assert ["Per sensor", "Channels & power", "Estimates", "Each policy",
-            "Check: trace (thick) vs actual (thin)", "About"] in trace["views"]["tabs"]
+            "Check: trace vs actual", "About"] in trace["views"]["tabs"]
     assert NAMES in trace["views"]["tabs"]
     origins = {v["origin"] for v in views.values()}
     assert {f"/allocation/{p}" for p in NAMES} | {"/csi", "/key"} <= origins
