@@ -237,7 +237,8 @@ def league(labels: list[str], sum_mse: np.ndarray, delivered: np.ndarray,
         words = [f"{' and '.join(names)} deliver the same packets in every slot"]
     else:
         half = _half(sum_mse[:, best])
-        head = f"## {labels[best]} is best: {value(best)}" + (f" ± {half:.2g}" if half is not None else "")
+        head = f"## {labels[best]} is best: {value(best)}" + (
+            "" if half is None else f" ± {half:.2g}")
         words = []
     for i in order:
         if i in tied:
@@ -286,15 +287,15 @@ def blueprint(labels: list[str], n_sensors: int, floor: float,
     coincide.
 
     Left: the league table (:func:`league`); the running average sum MSE minus the floor
-    sum_n J_n(1) of the two and the bound, linear; the same per slot. The other policies stay
-    in the league table and, hidden, in the series lists (click to show).
+    sum_n J_n(1) of the two and the bound, linear; the same per slot. The other policies are
+    in the league table (their series are logged, hidden here).
 
     Right: every packet of the two side by side, one lane per sensor, over the last ``WINDOW``
     slots (green decoded, orange lost, red lost with p_fail >= ``DOOMED``; darker: less
-    power); then tabs:
-    the two's AoI, MSE and failure probability per sensor beside a sensor colour key; channel
-    gains and every policy's powers now; the two's state estimates; each policy's views and
-    decoding log; the check of the covariance trace against the simulated squared error; About.
+    power); then tabs: the two's AoI, MSE and failure probability per sensor beside a sensor
+    colour key; channel gains and every policy's powers now; the two's state estimates; each
+    policy's views and decoding log; the check of the covariance trace against the simulated
+    squared error; About.
     The time panel is collapsed and follows the last slot, so a finished recording opens on its
     final state.
     """
@@ -457,8 +458,8 @@ class Recorder:
         most 512), so that a flush costs about one ``send_columns`` call per slot.
 
     The league table is logged at every flush. The blueprint is sent at the first flush and
-    again whenever the best policy other than the primary changes, or stops allocating like
-    the primary, so the comparison follows the data (in a live viewer this resets the
+    again whenever the best policy other than the primary changes, or stops delivering the
+    primary's packets, so the comparison follows the data (in a live viewer this resets the
     layout, rarely).
     """
 
