@@ -341,11 +341,13 @@ def blueprint(labels: list[str], n_sensors: int, floor: float,
                 ts(origin=f"/failure_probability/{p}", name=f"{p}: failure probability per "
                    "packet", plot_legend=hidden, axis_x=window)]
 
-    key = rrb.Spatial2DView(origin="/key", name="Sensors", visual_bounds=rrb.VisualBounds2D(
-        x_range=[-1.2, 1.2], y_range=[-0.7, n_sensors - 0.3]))
+    def key():
+        return rrb.Spatial2DView(origin="/key", name="Sensors", visual_bounds=rrb.VisualBounds2D(
+            x_range=[-1.2, 1.2], y_range=[-0.7, n_sensors - 0.3]))
+
     per_sensor = rrb.Horizontal(
         rrb.Grid(*[v for i in pair for v in sensor_views(labels[i])], grid_columns=3),
-        key, column_shares=[9, 1], name="Per sensor")
+        key(), column_shares=[9, 1], name="Per sensor")
     channels = rrb.Horizontal(
         rrb.Spatial2DView(origin="/csi", name="gain dB"),
         *[rrb.Spatial2DView(origin=f"/allocation/{p}", name=f"{p} dBm")
@@ -362,7 +364,7 @@ def blueprint(labels: list[str], n_sensors: int, floor: float,
                           rrb.encodings.TextLogColumn("LogLevel"),
                           rrb.encodings.TextLogColumn("Body")])
     each = rrb.Tabs(*[rrb.Vertical(
-        rrb.Horizontal(*sensor_views(p)),
+        rrb.Horizontal(*sensor_views(p), key(), column_shares=[3, 3, 3, 1]),
         rrb.TextLogView(origin=f"/events/{p}", columns=log_columns,
                         name=f"{p}: decoding log, a line per slot (WARN: a packet lost; "
                              "ERROR: every packet of the slot lost)"),

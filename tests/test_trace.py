@@ -84,8 +84,9 @@ def _rows(path) -> dict:
 
 def _views(path) -> dict:
     """The last blueprint: "views" (view name -> class, origin, contents queries),
-    "overrides" ((view name, entity) -> visible_series), "tabs" (the display names of each
-    tab container's children) and "time_panel" (its settings)."""
+    "overrides" ((view name, entity) -> visible_series), "containers" (kind and the display
+    names of the children, in order), "tabs" (those of the tab containers), "panel" (the time panel's settings) and "raw" (blueprint
+    entity -> component -> value)."""
     reader = RrdReader(str(path))
     fields: dict = {}
     for chunk in reader.stream(store=reader.blueprints()[-1]):
@@ -98,7 +99,7 @@ def _views(path) -> dict:
         return (fields.get("/" + path, {}).get("ViewBlueprint:display_name")
                 or fields.get("/" + path, {}).get("ContainerBlueprint:display_name") or [None])[0]
 
-    views, overrides, tabs = {}, {}, []
+    views, overrides, containers = {}, {}, []
     for entity, comps in fields.items():
         if "ViewBlueprint:class_identifier" in comps:
             views[comps["ViewBlueprint:display_name"][0]] = dict(
@@ -109,9 +110,12 @@ def _views(path) -> dict:
             view, target = entity.split("/ViewContents/overrides/")
             overrides[(name_of(view.lstrip("/")), "/" + target.split("/visualizers/")[0])] = \
                 comps["SeriesLines:visible_series"]
-        if comps.get("ContainerBlueprint:container_kind") == [TABS]:
-            tabs.append([name_of(c) for c in comps["ContainerBlueprint:contents"]])
-    return dict(views=views, overrides=overrides, tabs=tabs, panel=fields["/time_panel"])
+        if "ContainerBlueprint:container_kind" in comps:
+            containers.append((comps["ContainerBlueprint:container_kind"][0],
+                               [name_of(c) for c in comps["ContainerBlueprint:contents"]]))
+    return dict(views=views, overrides=overrides, containers=containers,
+                tabs=[names for kind, names in containers if kind == TABS],
+                panel=fields["/time_panel"], raw=fields)
 
 
 def _view(trace, name_start: str) -> tuple[str, dict]:
@@ -185,11 +189,12 @@ def test_league_calls_policies_with_the_same_packets_a_tie_and_names_a_loser_s_c
 
 # ---------------------------------------------------------------------- the comparison views
 def test_the_primary_and_the_best_other_policy_side_by_side(trace):
-    lanes = [(k, v["origin"]) for k, v in trace["views"]["views"].items()
-             if v["kind"] == "StateTimeline"]
-    assert [origin for _, origin in lanes] == ["/outcome/greedy", "/outcome/twin"]
-    assert lanes[0][0].startswith("greedy: packets; green ok")
-    assert lanes[1][0] == f"twin: the same {recording.WINDOW} slots, the same packets as greedy"
+    views = trace["views"]["views"]
+    [lanes] = [names for _, names in trace["views"]["containers"]
+               if all(views.get(x, {}).get("kind") == "StateTimeline" for x in names)]
+    assert [views[x]["origin"] for x in lanes] == ["/outcome/greedy", "/outcome/twin"]
+    assert lanes[0].startswith("greedy: packets; green ok")
+    assert lanes[1] == f"twin: the same {recording.WINDOW} slots, the same packets as greedy"
     name, _ = _view(trace, "Running avg sum MSE")
     assert "greedy (blue), wide, = twin (pink) in every slot" in name
     pair = [True, False, False, True, False]  # greedy and twin; the others hidden, listed
@@ -218,7 +223,8 @@ def test_outcome_lanes_hold_every_packet_by_outcome_and_power(trace):
     values, labels = config["StateConfiguration:values"], config["StateConfiguration:labels"]
     assert len(values) == len(labels) == len(config["StateConfiguration:colors"])
     assert labels[values.index("ok0")] == f"ok {10 * np.log10(trace['p_max'] * 1e3):.0f} dBm"
-    assert labels[values.index(f"doomed{last}")].startswith(f"lost, p_fail ≥ {recording.DOOMED:g}")
+    doomed = labels[values.index(f"doomed{last}")]
+    assert doomed.startswith(f"lost, p_fail ≥ {recording.DOOMED:g}")
 
 
 def test_heatmaps_are_labelled_classes_with_a_value_on_hover(trace):
@@ -312,3 +318,7 @@ def test_blueprint_opens_on_the_league_and_follows_the_end(trace):
     assert NAMES in trace["views"]["tabs"]
     origins = {v["origin"] for v in views.values()}
     assert {f"/allocation/{p}" for p in NAMES} | {"/csi", "/key"} <= origins
+    # A sensor key beside the per-sensor views of the two, and in each policy's tab.
+    keys = [e for e, c in trace["views"]["raw"].items()
+            if c.get("ViewBlueprint:space_origin") == ["/key"]]
+    assert len(keys) == 1 + len(NAMES)
