@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test test-fast demo bench clean
+.PHONY: setup test test-fast docs demo bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,6 +21,9 @@ test: $(STAMP)
 test-fast: $(STAMP)  # everything but the tests marked slow (training, Ray, servers)
 	$(PY) -m pytest tests -m "not slow"
 
+docs: $(STAMP)  # the docs site, from docs/ into site/ (any broken link fails it)
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet
+
 demo: $(STAMP)
 	$(PY) -m clients.demo --model s3-n10-m5
 
@@ -28,4 +31,4 @@ bench: $(STAMP)
 	$(PY) benchmarks/env_throughput.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) .pytest_cache site

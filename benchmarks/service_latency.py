@@ -1,4 +1,4 @@
-"""Latency and throughput of the allocation service (issue 4), beside its floors.
+"""Latency and throughput of the allocation service, beside its floors.
 
 Starts ``python -m service`` (uvicorn, one worker, no access log) on a free loopback port and
 measures, for every model:

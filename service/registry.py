@@ -27,13 +27,11 @@ import onnxruntime as ort
 import orjson
 from pydantic import ValidationError
 
-from core.access import decode
 from core.artifact import (ACTOR_FILE, CARD_FILE, KIND, Card, GeneralistCard, check_actor_io,
                            check_model_id, is_baked, open_session)
 from core.bake import GENERALIST_INPUTS
-from core.mapping import Allocation, check_scenario, to_allocation, virtual_dim
-from core.plant import CostTable
-from core.policies import ACTOR, BASELINES, make_policy
+from core.decision import Decider, Decision, NonFiniteAction, UnavailablePolicy
+from core.mapping import check_scenario, virtual_dim
 from core.spec import SystemSpec, error_summary
 from core.stability import stability_report
 from service.errors import ApiError, short
@@ -42,9 +40,6 @@ from service.settings import Settings
 
 log = logging.getLogger("service.registry")
 
-#: A decision runs in chunks of at most this many states x N x N x M (the size of the SIC
-#: packing's candidate tensors), so that its memory is bounded whatever the batch.
-CHUNK_WORK = 2**18
 
 
 class ModelLoadError(Exception):
@@ -85,17 +80,9 @@ class Generalist:
                 "version": self.card.get("version")}
 
 
-@dataclass(frozen=True)
-class Decision:
-    """Allocations of a batch of B states, with exact failure probabilities and costs."""
-
-    allocation: Allocation  # channel (B, N) or None; power (B, N) or (B, N, M), watts
-    failure: np.ndarray  # (B, N)
-    expected_cost: np.ndarray  # (B,)
-
-
-class LoadedModel:
-    """One servable model: its card, spec, onnxruntime session and precomputed tables."""
+class LoadedModel(Decider):
+    """One servable model: its card, spec, onnxruntime session and precomputed tables; its
+    decisions are :class:`core.decision.Decider`'s, with errors as HTTP errors."""
 
     def __init__(self, folder: Path, settings: Settings, card: dict | None = None):
         self.id = folder.name
@@ -106,19 +93,11 @@ class LoadedModel:
         self.n_sensors, self.n_channels = self.spec.n_sensors, self.spec.n_channels
         self.virtual_dim = self.card.virtual_dim
         self._check_card()
-        self.radio = self.spec.radio
-        self.p_max_w = self.radio.p_max_w
-        self.session = _open_session(folder / ACTOR_FILE, settings)
+        # The cost table J[n, tau] grows itself thread-safely, and the routes have it grown in
+        # a worker thread before an inline lookup would need it (see service.app._serve).
+        super().__init__(_open_session(folder / ACTOR_FILE, settings), self.spec,
+                         self.scenario, self.mapping)
         self._check_actor()
-        # J[n, tau]; CostTable grows itself thread-safely, and the routes have it grown in a
-        # worker thread before an inline lookup would need it (see service.app._serve).
-        self.costs = CostTable(self.spec.plant_matrices())
-        self.baselines, self.baseline_errors = {}, {}
-        for name in BASELINES:
-            try:
-                self.baselines[name] = make_policy(name, self.spec, self.scenario, self.costs)
-            except Exception as exc:  # a baseline that cannot be built is just not offered
-                self.baseline_errors[name] = f"{type(exc).__name__}: {exc}"
         try:
             self.stability, self.stability_error = stability_report(self.spec), None
         except Exception as exc:  # e.g. too many channel states: the model is still servable
@@ -154,7 +133,6 @@ class LoadedModel:
             check_actor_io(self.session, n, m, d)
         except ValueError as exc:
             raise ModelLoadError(f"{ACTOR_FILE}: {exc}") from None
-        self._outputs = ["action"]
         # A dry run on a batch of 2 catches what symbolic shapes hide (a wrong output size, a
         # batch axis that is not one) and warms the session up.
         level = float(np.median(self.spec.gain_levels_array))
@@ -214,54 +192,16 @@ class LoadedModel:
                 raise ApiError(422, f"csi{at}[{i}]", f"expected M = {m} gains (one per channel "
                                                      f"of model {self.id!r}), got {len(row)}")
 
-    def policy(self, name: str):
-        """The baseline ``name`` or a 422 naming the ``policy`` field."""
-        try:
-            return self.baselines[name]
-        except KeyError:
-            reason = self.baseline_errors.get(name, "unknown policy")
-            raise ApiError(422, "policy", f"{name!r} is not available for model {self.id!r}: "
-                                          f"{reason}") from None
-
-    def actor_action(self, aoi: np.ndarray, csi: np.ndarray) -> np.ndarray:
-        """The actor's mean virtual action (B, D) float32 for aoi (B, N), csi (B, N, M)."""
-        feed = {"aoi": aoi.astype(np.float32), "csi": csi.astype(np.float32)}
-        return self.session.run(self._outputs, feed)[0]
-
     def decide(self, aoi: np.ndarray, csi: np.ndarray, slot, policy: str) -> Decision:
-        """Allocate B slots: aoi (B, N) int64, csi (B, N, M) float64, slot int or (B,) ints.
-
-        Computed in chunks of :data:`CHUNK_WORK` (rows are independent: the same numbers as
-        one call), so the memory of a batch is bounded by its chunk, not by B.
-        """
-        n, m = self.n_sensors, self.n_channels
-        rows = max(1, CHUNK_WORK // (n * n * m))
-        if len(aoi) <= rows:
-            return self._decide(aoi, csi, slot, policy)
-        slot = np.broadcast_to(np.asarray(slot), aoi.shape[:1])
-        parts = [self._decide(aoi[i:i + rows], csi[i:i + rows], slot[i:i + rows], policy)
-                 for i in range(0, len(aoi), rows)]
-        channel = [p.allocation.channel for p in parts]
-        allocation = Allocation(None if channel[0] is None else np.concatenate(channel),
-                                np.concatenate([p.allocation.power for p in parts]))
-        return Decision(allocation, np.concatenate([p.failure for p in parts]),
-                        np.concatenate([p.expected_cost for p in parts]))
-
-    def _decide(self, aoi: np.ndarray, csi: np.ndarray, slot, policy: str) -> Decision:
-        if policy == ACTOR:
-            action = self.actor_action(aoi, csi)
-            if not np.isfinite(action).all():  # the model's fault, not the client's: a 500
-                raise ApiError(500, "model", f"the actor of {self.id!r} returned non-finite "
-                                             "actions for this state")
-            allocation = to_allocation(self.scenario, action, self.n_sensors, self.n_channels,
-                                       self.p_max_w, self.mapping, csi=csi, radio=self.radio)
-        else:
-            allocation = self.policy(policy)(aoi, csi, slot)
-        failure = allocation.failure  # where the mapping or policy computed it already
-        if failure is None:
-            failure = decode(self.scenario, csi, allocation, self.radio).failure()
-        expected = self.costs.expected_next(aoi, failure)
-        return Decision(allocation, failure, expected)
+        """:meth:`core.decision.Decider.decide`; an unavailable baseline is a 422 naming the
+        ``policy`` field, a non-finite action a 500 (the model's fault, not the client's)."""
+        try:
+            return super().decide(aoi, csi, slot, policy)
+        except UnavailablePolicy as exc:
+            raise ApiError(422, "policy", f"{policy!r} is not available for model "
+                                          f"{self.id!r}: {exc}") from None
+        except NonFiniteAction as exc:
+            raise ApiError(500, "model", f"the actor of {self.id!r}: {exc}") from None
 
     def summary(self) -> dict:
         return {"id": self.id, "available": True, "reason": None, "scenario": self.scenario,

@@ -576,7 +576,7 @@ def test_one_version_from_the_package_metadata(client):
     assert client.get("/openapi.json").json()["info"]["version"] == core.__version__
 
 
-# -- hostile input (issue 11) ----------------------------------------------------------------
+# -- hostile input ----------------------------------------------------------------------------
 POSTS = [("/v1/models/s2-n4-m2/allocate", _good), ("/v1/models/s2-n4-m2/allocate/batch",
          lambda: state("s2-n4-m2", np.random.default_rng(1), batch=2)),
          ("/v1/models/reload", dict), ("/v1/models", lambda: {"generalist": "none", "system": {}})]

@@ -183,14 +183,14 @@ def test_chunked_decisions_equal_one_call(models_dir):
         model = c.app.state.registry.get("s3pack-n5-m3")
         body = state("s3pack-n5-m3", np.random.default_rng(3), batch=7)
         aoi, csi = np.array(body["aoi"]), np.array(body["csi"])
-        import service.registry as registry_module
+        import core.decision
         whole = model.decide(aoi, csi, 0, "greedy")
-        old = registry_module.CHUNK_WORK
-        registry_module.CHUNK_WORK = 5 * 5 * 3 * 2  # two states a chunk
+        old = core.decision.CHUNK_WORK
+        core.decision.CHUNK_WORK = 5 * 5 * 3 * 2  # two states a chunk
         try:
             chunked = model.decide(aoi, csi, 0, "greedy")
         finally:
-            registry_module.CHUNK_WORK = old
+            core.decision.CHUNK_WORK = old
         np.testing.assert_array_equal(whole.allocation.power, chunked.allocation.power)
         np.testing.assert_array_equal(whole.failure, chunked.failure)
         np.testing.assert_array_equal(whole.expected_cost, chunked.expected_cost)

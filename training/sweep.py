@@ -47,7 +47,9 @@ from pathlib import Path
 
 import numpy as np
 
+from core.artifact import ACTOR_FILE, CARD_FILE, Card, open_session
 from core.cli import user_errors
+from core.decision import Decider
 from core.files import atomic_write_bytes
 from core.spec import SystemSpec, generate
 from training.common import atomic_write_json, is_hard, model_id, paper_episodes, read_jsonl
@@ -445,13 +447,14 @@ def table3_csv(grid: Grid, cells: dict) -> str:
 def decision_times(folder, states: int = 60, seed: int = 0) -> dict:
     """Median ms per slot (batch 1) of a model folder's onnxruntime call (``onnx``), of the
     service's whole decision with the actor (``actor``: actor, mapping, failure
-    probabilities, expected cost) and with the greedy (``greedy``), on the same random states,
-    interleaved so that load drifts hit all alike."""
-    from service.registry import LoadedModel
-    from service.settings import Settings
+    probabilities, expected cost: ``core.decision``, as the service decides) and with the
+    greedy (``greedy``), on the same random states, interleaved so that load drifts hit all
+    alike."""
     folder = Path(folder)
-    model = LoadedModel(folder, Settings(models_dir=folder.parent))
-    spec, rng = model.spec, np.random.default_rng(seed)
+    card = Card.model_validate_json((folder / CARD_FILE).read_bytes())
+    spec = SystemSpec.model_validate(card.system)
+    model = Decider(open_session(folder / ACTOR_FILE), spec, card.scenario, card.mapping)
+    rng = np.random.default_rng(seed)
     n, m, levels = spec.n_sensors, spec.n_channels, spec.gain_levels_array
     aoi = rng.integers(1, 5, (states, 1, n))
     csi = levels[rng.integers(0, levels.size, (states, 1, n, m))]
