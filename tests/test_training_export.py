@@ -107,3 +107,12 @@ def test_verdict_of_a_diverging_actor_is_a_sentence():
     assert "ties the best baseline (greedy" in verdict(ev) and "-0.00" not in verdict(ev)
     ev["results"]["ppo"]["mean"] = 50.0
     assert "beats the best baseline (greedy, 57.200) by 12.59%" in verdict(ev)
+
+
+def test_a_clean_export_warns_nothing(exported):
+    spec, cfg, actor, _ = exported
+    import warnings
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        to_onnx_bytes(actor, spec.n_sensors, spec.n_channels)
+    assert [str(w.message) for w in seen] == []

@@ -30,6 +30,7 @@ import json
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -108,8 +109,15 @@ def generalist_onnx_bytes(actor: nn.Module) -> bytes:
         "gain_norm": None, "radio": None})
 
 
+#: What torch's exporter says of every export of these graphs, none of it actionable: the
+#: batch axis (and N) named twice in the dynamic shapes, and its own deprecated pytree use.
+_EXPORT_NOISE = (r"# The axis name: \w+ will not be used", r".*LeafSpec.* is deprecated")
+
+
 def _onnx_bytes(module: nn.Module, example: tuple, dynamic_shapes: dict) -> bytes:
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        for message in _EXPORT_NOISE:
+            warnings.filterwarnings("ignore", message=message)
         path = Path(tmp) / "actor.onnx"
         torch.onnx.export(module, example, str(path), input_names=list(dynamic_shapes),
                           output_names=["action"], opset_version=OPSET, dynamo=True,
