@@ -315,6 +315,28 @@ class RemotePolicy:
         return allocation
 
 
+#: The model ``make demo`` drives: the clients' default where the service serves it.
+DEFAULT_MODEL = "s3-n10-m5"
+
+
+def choose_model(models: list[dict], wanted: str | None) -> str:
+    """The model to drive among ``GET /v1/models``' rows: ``wanted`` if given, else
+    :data:`DEFAULT_MODEL` if served, else the only usable model; otherwise a ClientError
+    that lists them (a silent pick among many would drive a model nobody chose)."""
+    if wanted:
+        return wanted
+    usable = sorted(str(m["id"]) for m in models if m.get("available", True) and m.get("id"))
+    if DEFAULT_MODEL in usable:
+        return DEFAULT_MODEL
+    if len(usable) == 1:
+        return usable[0]
+    if not usable:
+        raise ClientError("the service serves no usable model", EXIT_REJECTED)
+    shown = ", ".join(usable[:12]) + (", ..." if len(usable) > 12 else "")
+    raise ClientError(f"--model: the service serves {len(usable)} models and not the default "
+                      f"{DEFAULT_MODEL}; give one of: {shown}", EXIT_ERROR)
+
+
 def check_card(card: dict, model_id: str):
     """The model's scenario and validated :class:`core.spec.SystemSpec` from its card.
 

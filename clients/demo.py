@@ -24,7 +24,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from clients.api import EXIT_ERROR, EXIT_INTERRUPTED, EXIT_REJECTED, EXIT_UNREACHABLE
+from clients.api import (DEFAULT_MODEL, EXIT_ERROR, EXIT_INTERRUPTED, EXIT_UNREACHABLE,
+                         ClientError)
 from core.policies import BASELINES
 
 REPO = Path(__file__).resolve().parents[1]
@@ -120,7 +121,8 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m clients.demo", description=__doc__.split("\n")[0])
     p.add_argument("--models", type=Path, default=DEFAULT_MODELS,
                    help="models folder to serve (default: the repo's models/)")
-    p.add_argument("--model", help="model id to run (default: a PPO model, else the first)")
+    p.add_argument("--model", help=f"model id to run (default: {DEFAULT_MODEL} where served, "
+                   "else the only model served)")
     p.add_argument("--slots", type=int, default=2000, help="slots to simulate (default 2000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--compare", default=COMPARE, help=f"baselines (default {COMPARE})")
@@ -129,20 +131,16 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _pick_model(url: str) -> str | None:
-    """A PPO model if one is served, else the first available model (by id)."""
-    from clients.api import ServiceClient
+def _pick_model(url: str, wanted: str | None) -> str:
+    """:func:`clients.api.choose_model` among the served models (the unavailable ones noted)."""
+    from clients.api import ServiceClient, choose_model
 
     with ServiceClient(url, retries=2) as client:
         models = client.models()
     for m in models:
         if not m.get("available"):
             print(f"note: model {m.get('id')} is unavailable: {m.get('reason')}", file=sys.stderr)
-    usable = [m for m in models if m.get("available")]
-    if not usable:
-        return None
-    ppo = [m for m in usable if str(m.get("policy", "")).lower() == "ppo"]
-    return str(sorted(ppo or usable, key=lambda m: m["id"])[0]["id"])
+    return choose_model(models, wanted)
 
 
 def _sigterm(signum, frame):  # make `kill` behave like Ctrl-C: finally blocks run
@@ -163,11 +161,11 @@ def main(argv=None) -> int:
         print(f"starting the allocation service on {models} ...", file=sys.stderr)
         with Service(models) as service:
             service.wait_healthy()
-            model = args.model or _pick_model(service.url)
-            if model is None:
-                print(f"error: the service loaded no usable model from {models}",
-                      file=sys.stderr)
-                return EXIT_REJECTED
+            try:
+                model = _pick_model(service.url, args.model)
+            except ClientError as exc:
+                print(f"error: {exc} (models folder {models})", file=sys.stderr)
+                return exc.code
             print(f"service up at {service.url}; simulating model {model} for {args.slots} "
                   f"slots against {args.compare} ...", file=sys.stderr)
             argv = ["--url", service.url, "--model", model, "--slots", str(args.slots),

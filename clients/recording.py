@@ -504,7 +504,7 @@ class Recorder:
         self._static(about)
 
     def _static(self, about: str) -> None:
-        log, n, m = self.rec.log, self.n, self.m
+        log, n = self.rec.log, self.n
         sensors = [f"sensor {i}" for i in range(n)]
         colors = sensor_colors(n)
         values, texts, state_colors = outcome_states(self.p_max)

@@ -42,8 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.api import (EXIT_ERROR, EXIT_INTERRUPTED, EXIT_REJECTED, ClientError, RemotePolicy,
-                         ServiceClient, check_card)
+from clients.api import (DEFAULT_MODEL, EXIT_ERROR, EXIT_INTERRUPTED, ClientError, RemotePolicy,
+                         ServiceClient, check_card, choose_model)
 from clients.world import World
 from core.evaluate import CI_BATCHES, batch_means_half_width
 from core.policies import ACTOR, BASELINES, lower_bounds
@@ -270,7 +270,8 @@ def _parser() -> argparse.ArgumentParser:
                     "service, slot by slot; compare policies on the same randomness; log the "
                     "run to rerun.")
     p.add_argument("--url", default=DEFAULT_URL, help=f"service base URL (default {DEFAULT_URL})")
-    p.add_argument("--model", help="model id (default: the first available model)")
+    p.add_argument("--model", help=f"model id (default: {DEFAULT_MODEL}, the demo's, where "
+                   "served, else the only model served)")
     p.add_argument("--policy", default=ACTOR,
                    help=f"policy to run: {ACTOR} (the model's trained policy, default) or a "
                         f"baseline: {', '.join(BASELINES)}")
@@ -312,16 +313,6 @@ def _policy_names(primary: str, compare: str) -> list[str]:
         if name not in out:
             out.append(name)
     return out
-
-
-def _choose_model(client: ServiceClient, model: str | None) -> str:
-    if model:
-        return model
-    models = client.models()
-    usable = [m for m in models if m.get("available", True) is not False and m.get("id")]
-    if not usable:
-        raise ClientError(f"the service at {client.url} serves no usable model", EXIT_REJECTED)
-    return str(usable[0]["id"])
 
 
 def _about(model_id: str, scenario: int, names: list[str], seed: int, anchor: float,
@@ -380,7 +371,7 @@ def _run(args: argparse.Namespace, console=None) -> int:
         with ServiceClient(args.url, retries=args.retries, timeout=args.timeout,
                            api_key=args.api_key) as client:
             client.health()
-            model_id = _choose_model(client, args.model)
+            model_id = choose_model(client.models(), args.model)
             card = client.card(model_id)
             scenario, spec = check_card(card, model_id)
             policies = _remote_policies(names, card, client, model_id, scenario, spec)

@@ -242,3 +242,13 @@ def test_demo_end_to_end(client_models, tmp_path, capsys):
     assert "service stopped" in stderr
     rows, _ = rows_per_entity(out)
     assert set(slot_rows(rows).values()) == {40}
+
+
+def test_the_default_model_is_the_demos_and_never_a_silent_pick():
+    from clients.api import DEFAULT_MODEL, ClientError, choose_model
+    rows = [{"id": "hard-s1-n10-m5", "available": True}, {"id": DEFAULT_MODEL, "available": True}]
+    assert choose_model(rows, None) == DEFAULT_MODEL
+    assert choose_model(rows, "hard-s1-n10-m5") == "hard-s1-n10-m5"
+    assert choose_model(rows[:1], None) == "hard-s1-n10-m5"  # the only one served
+    with pytest.raises(ClientError, match="give one of: a, b"):
+        choose_model([{"id": "b"}, {"id": "a"}, {"id": "c", "available": False}], None)
