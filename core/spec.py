@@ -63,7 +63,6 @@ MAX_BLOCKLENGTH = 10**6  # symbols
 MAX_RATE = 64.0  # bits per symbol
 MAX_ENTRY = 1e6  # |entry| of a plant matrix
 
-Gain = Annotated[float, Field(ge=MIN_GAIN, le=MAX_GAIN)]
 Entry = Annotated[float, Field(ge=-MAX_ENTRY, le=MAX_ENTRY)]
 Matrix = list[list[Entry]]
 
@@ -200,6 +199,11 @@ def _check_gain_levels(gains, path: str = "gain_levels") -> np.ndarray:
     if np.any(g <= 0):
         i = int(np.flatnonzero(g <= 0)[0])
         raise _spec_error(f"{path}.{i}", f"power gains must be positive, got {float(g[i])!r}")
+    outside = (g < MIN_GAIN) | (g > MAX_GAIN)
+    if np.any(outside):
+        i = int(np.flatnonzero(outside)[0])
+        raise _spec_error(f"{path}.{i}", f"power gains must be in [{MIN_GAIN:g}, {MAX_GAIN:g}], "
+                                         f"got {float(g[i])!r}")
     steps = np.diff(g)
     if np.any(steps <= 0):
         i = int(np.flatnonzero(steps <= 0)[0]) + 1
@@ -229,7 +233,7 @@ class Channel(_SpecModel):
         channel m; every row non-negative and summing to 1 within 1e-6.
     """
 
-    gain_levels: list[Gain]
+    gain_levels: list[float]
     transitions: list[list[list[list[float]]]]
 
     def _check(self) -> None:

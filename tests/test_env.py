@@ -153,16 +153,16 @@ def test_registered_env_works_bare_and_with_the_system_as_keywords(spec, tmp_pat
         gym.make(ENV_ID, spec=spec, sensors=6)
 
 
-def test_the_readme_stable_baselines3_example_runs():
-    """The first python block of the README's Gymnasium section, as a user would run it."""
+def test_the_docs_stable_baselines3_example_runs():
+    """The first python block of the docs' Gymnasium section, as a user would run it."""
     import re
     from pathlib import Path
 
-    readme = (Path(__file__).parents[1] / "README.md").read_text()
-    section = readme[readme.index("### As a Gymnasium environment"):]
+    page = (Path(__file__).parents[1] / "docs" / "training.md").read_text()
+    section = page[page.index("## As a Gymnasium environment"):]
     code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
     assert "PPO(" in code and "learn(" in code
     namespace: dict = {}
-    exec(compile(code, "README.md", "exec"), namespace)
+    exec(compile(code, "docs/training.md", "exec"), namespace)
     assert namespace["model"].num_timesteps >= 256
     assert namespace["reward"] == pytest.approx(-namespace["info"]["cost"])
