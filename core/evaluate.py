@@ -17,6 +17,9 @@ from core.env import RemoteEstimationVectorEnv, split_observation
 CI_BATCHES = 20
 
 
+PROGRESS_EVERY = 100  # slots between two calls of evaluate_policy's progress callback
+
+
 def batch_means_half_width(x, batches: int = CI_BATCHES) -> float:
     """Half width of a 95 % Student-t interval for the mean of ``x``, over batch means.
 
@@ -64,19 +67,25 @@ class EvalResult:
 
 def evaluate_policy(spec, scenario: int, policy, slots: int = 10_000, seed: int = 0,
                     num_envs: int = 1, mapping: str = "proposed",
-                    batches: int = CI_BATCHES) -> EvalResult:
+                    batches: int = CI_BATCHES, progress=None) -> EvalResult:
     """Run ``policy(aoi, csi, slot) -> Allocation`` for ``slots`` slots; average the sum cost.
 
     The cost of step t is the sum MSE of slot t + 1, the first slot the decision changes.
+    ``progress``: called with the number of slots just done, every :data:`PROGRESS_EVERY`
+    slots and at the end (e.g. a progress bar's ``update``).
     """
     env = RemoteEstimationVectorEnv(spec, scenario, num_envs, mapping, episode_length=None)
     obs, _ = env.reset(seed=seed)
     n, m = spec.n_sensors, spec.n_channels
     cost = np.empty((slots, num_envs))
+    reported = 0
     for t in range(slots):
         aoi, csi = split_observation(obs, n, m)
         obs, _, _, _, info = env.step_allocation(policy(aoi, csi, t))
         cost[t] = info["cost"]
+        if progress is not None and ((t + 1) % PROGRESS_EVERY == 0 or t + 1 == slots):
+            progress(t + 1 - reported)
+            reported = t + 1
     mean = float(cost.mean())
     half = batch_means_half_width(cost, batches)
     return EvalResult(mean, (mean - half, mean + half), slots, num_envs, seed,

@@ -5,7 +5,9 @@ import pytest
 from scipy import stats
 
 from clients.simulate import _mean_ci
-from core.evaluate import batch_means_half_width
+from core.evaluate import batch_means_half_width, evaluate_policy
+from core.policies import make_policy
+from core.spec import generate
 
 
 def _by_hand(x, batches):
@@ -35,3 +37,10 @@ def test_the_client_reports_the_same_interval_and_none_for_short_runs():
     assert _mean_ci(x[:39]) == (pytest.approx(x[:39].mean()), None)
     x[7] = np.inf
     assert _mean_ci(x)[1] is None
+
+
+def test_progress_counts_every_slot_once():
+    spec = generate(3, 2, seed=0)
+    calls = []
+    evaluate_policy(spec, 1, make_policy("round_robin", spec, 1), slots=250, progress=calls.append)
+    assert calls == [100, 100, 50]

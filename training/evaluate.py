@@ -22,12 +22,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+from core.artifact import open_session
 from core.cli import user_errors
 from core.evaluate import evaluate_policy
 from core.policies import BASELINES, lower_bounds, make_policy, virtual_action_policy
 from core.spec import SystemSpec
-from core.artifact import open_session
 from training.common import atomic_write_json, set_torch_threads
 
 DEFAULT_SLOTS = 10_000
@@ -62,7 +63,7 @@ def _cache_key(spec: SystemSpec, scenario: int, name: str, slots: int, seed: int
 def evaluate_all(spec: SystemSpec, scenario: int, learned: dict | None = None, *,
                  mapping: str = "proposed", slots: int = DEFAULT_SLOTS,
                  seed: int = DEFAULT_SEED, num_envs: int = DEFAULT_NUM_ENVS,
-                 baselines=BASELINES, cache=None) -> dict:
+                 baselines=BASELINES, cache=None, progress: bool = False) -> dict:
     """Evaluate learned policies and the baselines on the same seeds.
 
     Parameters
@@ -73,6 +74,7 @@ def evaluate_all(spec: SystemSpec, scenario: int, learned: dict | None = None, *
     cache : optional JSON file of baseline results keyed by (system hash, scenario, policy,
         slots, seed, num_envs): a baseline is deterministic given these, so e.g. the
         Scenario-2 proposed and naive cards share one greedy run (slow at (20,10)).
+    progress : a progress bar over every slot to run (on a terminal), with its time left.
 
     Returns
     -------
@@ -87,19 +89,26 @@ def evaluate_all(spec: SystemSpec, scenario: int, learned: dict | None = None, *
     store = {}
     if cache is not None and Path(cache).exists():
         store = json.loads(Path(cache).read_text())
+    keys = {name: _cache_key(spec, scenario, name, slots, seed, num_envs) for name in policies}
+    todo = [name for name in policies if not (name in baselines and keys[name] in store)]
+    bar = tqdm(total=slots * len(todo), unit="slot", desc="evaluating", leave=False,
+               disable=None if progress else True)
     for name, policy in policies.items():
-        key = _cache_key(spec, scenario, name, slots, seed, num_envs)
-        if name in baselines and key in store:
+        key = keys[name]
+        if name not in todo:
             results[name] = dict(store[key], cached=True)
             continue
         t0 = time.perf_counter()
-        r = evaluate_policy(spec, scenario, policy, slots=slots, seed=seed, num_envs=num_envs)
+        bar.set_postfix_str(name)
+        r = evaluate_policy(spec, scenario, policy, slots=slots, seed=seed, num_envs=num_envs,
+                            progress=bar.update)
         results[name] = {"mean": r.mean, "ci95": list(r.ci95),
                          "wall_s": round(time.perf_counter() - t0, 2)}
         if cache is not None and name in baselines:
             fresh = json.loads(Path(cache).read_text()) if Path(cache).exists() else {}
             fresh[key] = _json_safe(results[name])
             atomic_write_json(cache, fresh)
+    bar.close()
     bounds = lower_bounds(spec, scenario)
     best_name = min(baselines, key=lambda k: results[k]["mean"]) if baselines else None
     out = {"scenario": scenario, "mapping": mapping, "slots": slots, "seed": seed,
@@ -205,7 +214,8 @@ def _main(args) -> dict:
     if spec is None or scenario is None:
         raise SystemExit("give --checkpoint/--onnx/--dqn, or --system with --scenario")
     report = evaluate_all(spec, scenario, learned, mapping=mapping, slots=args.slots,
-                          seed=args.seed, num_envs=args.num_envs, cache=args.baseline_cache)
+                          seed=args.seed, num_envs=args.num_envs, cache=args.baseline_cache,
+                          progress=True)
     print(format_table(report))
     if args.out:
         atomic_write_json(args.out, report)

@@ -270,7 +270,7 @@ def evaluation(data: bytes, spec: SystemSpec, scenario: int, mapping: str, *,
         report = ev.evaluate_all(
             spec, scenario, {"ppo": policy}, mapping=mapping,
             slots=slots or ev.DEFAULT_SLOTS, seed=ev.DEFAULT_SEED if seed is None else seed,
-            num_envs=num_envs or ev.DEFAULT_NUM_ENVS, cache=cache)
+            num_envs=num_envs or ev.DEFAULT_NUM_ENVS, cache=cache, progress=True)
     return {"slots": report["slots"], "seed": report["seed"], "num_envs": report["num_envs"],
             "results": {k: {"mean": v["mean"], "ci95": v["ci95"]}
                         for k, v in report["results"].items()},
