@@ -4,7 +4,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from training.ppo import gae, transform_reward  # noqa: E402
+from training.common import transform_reward  # noqa: E402
+from training.ppo import gae  # noqa: E402
 
 
 def t(x):

@@ -198,6 +198,27 @@ def load_or_generate(system: str | None, n_sensors: int, n_channels: int,
     return generate(n_sensors, n_channels, seed=system_seed)
 
 
+def transform_reward(cost: np.ndarray, mode: str, floor: float) -> np.ndarray:
+    """Training reward from the (positive) sum cost ``cost`` (any shape), by ``mode``:
+    ``"none"`` minus the cost, ``"floor"`` in units of the floor ``sum_n J_n(1)``, ``"log"``
+    minus the log of the cost over the floor (at most 0)."""
+    if mode == "none":
+        return -cost
+    if mode == "floor":
+        return -cost / floor
+    return -np.log(np.maximum(cost / floor, 1.0))
+
+
+def load_run(checkpoint_path, algo: str, config_cls):
+    """(checkpoint dict, its config, its system spec) of a checkpoint of ``algo``; ValueError
+    if it is another algorithm's."""
+    ckpt = load_checkpoint(checkpoint_path)
+    if ckpt.get("algo") != algo:
+        raise ValueError(f"{checkpoint_path}: not a {algo.upper()} checkpoint "
+                         f"(algo={ckpt.get('algo')!r})")
+    return ckpt, config_cls.from_dict(ckpt["config"]), SystemSpec.from_json(ckpt["system"])
+
+
 def rollout_seed(seed: int, update: int, num_envs: int) -> int:
     """Env seed of rollout ``update``: env rows get ``seed_row = this + i`` (core.env), so
     disjoint blocks of ``num_envs`` per update keep every episode's streams distinct, and a

@@ -26,10 +26,10 @@ from core.env import RemoteEstimationVectorEnv
 from core.mapping import Allocation
 from core.plant import CostTable
 from core.spec import SystemSpec
-from training.common import (ConfigDict, ObsNorm, hidden_sizes, load_checkpoint, mlp,
-                             paper_episodes, rollout_seed, set_torch_threads, split_obs)
-from training.ppo import transform_reward
+from training.common import (ConfigDict, ObsNorm, hidden_sizes, load_run, mlp, paper_episodes,
+                             rollout_seed, set_torch_threads, split_obs, transform_reward)
 from training.runner import Run
+from training.runner import train as runner_train
 
 MAX_ACTIONS = 200_000
 
@@ -141,7 +141,7 @@ class DQN:
 
     name = "dqn"
 
-    def __init__(self, cfg: DQNConfig, spec: SystemSpec, run: Run):
+    def __init__(self, cfg: DQNConfig, spec: SystemSpec, run: Run, progress: bool = False):
         self.cfg, self.spec = cfg, spec
         set_torch_threads(cfg.torch_threads)
         torch.manual_seed(cfg.seed)
@@ -178,6 +178,9 @@ class DQN:
                 "opt": self.opt.state_dict(), "rng": self.rng.bit_generator.state,
                 "torch_rng": torch.get_rng_state(), "buffer": self.buffer,
                 "state": dict(self.state)}
+
+    def describe(self) -> str:
+        return f"dqn s1 ({self.cfg.n_sensors},{self.cfg.n_channels})"
 
     def postfix(self, record: dict) -> dict:
         return {"avg_sum_mse": f"{record['avg_sum_mse']:.2f}", "eps": f"{record['epsilon']:.3f}"}
@@ -237,24 +240,15 @@ class DQN:
                 "epsilon": state["eps"], "update_s": time.perf_counter() - tu}
 
 
-def train(cfg: DQNConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
-          stop_after: int | None = None, progress: bool = True,
-          time_budget_s: float | None = None) -> dict:
-    """Train the DQN benchmark; same run folder, resume contract and runner as PPO."""
-    run = Run(out_dir, "dqn", cfg, spec, resume, time_budget_s)
-    algo = DQN(run.cfg, run.spec, run)
-    cfg = run.cfg
-    return run.learn(algo, checkpoint_every=cfg.checkpoint_every, stop_after=stop_after,
-                     progress=progress, desc=f"dqn s1 ({cfg.n_sensors},{cfg.n_channels})")
+def train(cfg: DQNConfig, spec: SystemSpec, out_dir, **options) -> dict:
+    """Train the DQN benchmark: :func:`training.runner.train`, the same run folder, resume
+    contract and runner as PPO."""
+    return runner_train(DQN, cfg, spec, out_dir, **options)
 
 
 def load_dqn_policy(checkpoint_path):
     """(policy(aoi, csi, slot) -> Allocation, spec) acting greedily on the trained Q network."""
-    ckpt = load_checkpoint(checkpoint_path)
-    if ckpt.get("algo") != "dqn":
-        raise ValueError(f"{checkpoint_path}: not a DQN checkpoint")
-    cfg = DQNConfig.from_dict(ckpt["config"])
-    spec = SystemSpec.from_json(ckpt["system"])
+    ckpt, cfg, spec = load_run(checkpoint_path, DQN.name, DQNConfig)
     q = QNetwork(cfg, spec.gain_levels_array)
     q.load_state_dict(ckpt["q"])
     q.eval()

@@ -36,10 +36,11 @@ from core.plant import CostTable
 from core.policies import BASELINES, make_policy, virtual_action_policy
 from core.spec import SystemSpec
 from training.actors import FlatFeatures, PairActor, PairCritic
-from training.common import (ConfigDict, ObsNorm, hidden_sizes, load_checkpoint, mlp,
-                             paper_episodes, rollout_seed, set_torch_threads, split_obs)
+from training.common import (ConfigDict, ObsNorm, hidden_sizes, load_run, mlp, paper_episodes,
+                             rollout_seed, set_torch_threads, split_obs, transform_reward)
 from training.expert import clone, expert_targets
 from training.runner import Run
+from training.runner import train as runner_train
 
 REWARD_SCALES = ("none", "floor", "log")
 ACTORS = ("mlp", "features", "pairs")
@@ -306,18 +307,6 @@ def gae(rewards, values, next_values, cuts, gamma: float, lam: float) -> torch.T
     return adv
 
 
-def transform_reward(cost: np.ndarray, mode: str, floor: float) -> np.ndarray:
-    """Training reward from the (positive) sum cost: see PPOConfig.reward_scale."""
-    if mode == "none":
-        return -cost
-    if mode == "floor":
-        return -cost / floor
-    return -np.log(np.maximum(cost / floor, 1.0))
-
-
-# ------------------------------------------------------------------------------ training
-
-
 class PPO:
     """PPO as a :class:`training.runner.Algorithm`: set-up (and the expert start) in the
     constructor, one rollout + learning phase per :meth:`update`."""
@@ -393,6 +382,11 @@ class PPO:
         return {"best": self.best, "start": self.start, "actor": self.actor.state_dict(),
                 "critic": self.critic.state_dict(), "actor_opt": self.actor_opt.state_dict(),
                 "critic_opt": self.critic_opt.state_dict(), "generator": self.gen.get_state()}
+
+    def describe(self) -> str:
+        cfg = self.cfg
+        return f"ppo s{cfg.scenario} {cfg.mapping} " + (
+            "generalist" if cfg.generalist else f"({cfg.n_sensors},{cfg.n_channels})")
 
     def postfix(self, record: dict) -> dict:
         return {"avg_sum_mse": f"{np.mean(self.window):.2f}", "kl": f"{record['approx_kl']:.4f}",
@@ -563,35 +557,11 @@ class PPO:
         return record
 
 
-def train(cfg: PPOConfig, spec: SystemSpec, out_dir, *, resume: bool = False,
-          stop_after: int | None = None, progress: bool = True,
-          time_budget_s: float | None = None, algorithm: type | None = None) -> dict:
-    """Train PPO; write ``config.json``, ``system.json``, ``metrics.jsonl``, ``checkpoint.pt``.
-
-    Parameters
-    ----------
-    cfg : PPOConfig (finalized here)
-    spec : core.spec.SystemSpec; on resume the run folder's own spec is used.
-    out_dir : run folder.
-    resume : continue from ``out_dir/checkpoint.pt`` exactly where it was written.
-    stop_after : stop (as if killed, after a checkpoint) once this many updates are done.
-    progress : show a tqdm bar with the running average sum MSE.
-    time_budget_s : stop cleanly (checkpoint, best actor kept) after the first update that
-        ends past this many seconds of this call (expert start included).
-    algorithm : the Algorithm class (default :class:`PPO`; ``training.generalist.Generalist``).
-
-    Returns
-    -------
-    dict with the final update count, the last metrics record and why it stopped
-    (:meth:`training.runner.Run.learn`).
-    """
-    run = Run(out_dir, "ppo", cfg, spec, resume, time_budget_s)
-    algo = (algorithm or PPO)(run.cfg, run.spec, run, progress)
-    cfg = run.cfg
-    desc = f"ppo s{cfg.scenario} {cfg.mapping} " + (
-        "generalist" if cfg.generalist else f"({cfg.n_sensors},{cfg.n_channels})")
-    return run.learn(algo, checkpoint_every=cfg.checkpoint_every, stop_after=stop_after,
-                     progress=progress, desc=desc)
+def train(cfg: PPOConfig, spec: SystemSpec, out_dir, *, algorithm: type | None = None,
+          **options) -> dict:
+    """Train PPO (or ``algorithm``, e.g. ``training.generalist.Generalist``):
+    :func:`training.runner.train` with its options."""
+    return runner_train(algorithm or PPO, cfg, spec, out_dir, **options)
 
 
 def load_actor(checkpoint_path, which: str = "best") -> tuple[Actor, PPOConfig, SystemSpec]:
@@ -600,11 +570,7 @@ def load_actor(checkpoint_path, which: str = "best") -> tuple[Actor, PPOConfig, 
     ``which="best"``: the actor of the best periodic deterministic evaluation (falls back to
     the last one when there was none); ``"last"``: the final parameters.
     """
-    ckpt = load_checkpoint(checkpoint_path)
-    if ckpt.get("algo") != "ppo":
-        raise ValueError(f"{checkpoint_path}: not a PPO checkpoint (algo={ckpt.get('algo')!r})")
-    cfg = PPOConfig.from_dict(ckpt["config"])
-    spec = SystemSpec.from_json(ckpt["system"])
+    ckpt, cfg, spec = load_run(checkpoint_path, PPO.name, PPOConfig)
     actor = make_actor(cfg, spec)
     best = ckpt.get("best") or {}
     state = best.get("actor") if which == "best" and best.get("actor") is not None else ckpt["actor"]

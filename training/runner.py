@@ -12,6 +12,7 @@ An algorithm supplies its own state and one update::
         def postfix(self, record: dict) -> dict      # progress-bar fields
         def finish(self) -> dict | None              # once, when the run ends (last update
                                                      # or time budget): a last log record
+        def describe(self) -> str                    # the progress bar's label
 
 Its constructor does the set-up, including any start phase (the expert start of
 ``training.expert``), and loads ``state_dict`` from a checkpoint on resume.
@@ -37,6 +38,34 @@ class Algorithm(Protocol):
     def postfix(self, record: dict) -> dict: ...
 
     def finish(self) -> dict | None: ...
+
+    def describe(self) -> str: ...
+
+
+def train(algorithm, cfg, spec, out_dir, *, resume: bool = False, stop_after: int | None = None,
+          progress: bool = True, time_budget_s: float | None = None) -> dict:
+    """Train ``algorithm`` (an :class:`Algorithm` class, built as ``algorithm(cfg, spec, run,
+    progress)``); write ``config.json``, ``system.json``, ``metrics.jsonl``, ``checkpoint.pt``.
+
+    Parameters
+    ----------
+    cfg : its config (finalized here); spec : core.spec.SystemSpec (on resume the run
+        folder's own config and spec are used); out_dir : the run folder.
+    resume : continue from ``out_dir/checkpoint.pt`` exactly where it was written.
+    stop_after : stop (as if killed, after a checkpoint) once this many updates are done.
+    progress : show a tqdm bar with the algorithm's running figures.
+    time_budget_s : stop cleanly (checkpoint, best actor kept) after the first update that
+        ends past this many seconds of this call (any start phase included).
+
+    Returns
+    -------
+    dict with the final update count, the last metrics record and why it stopped
+    (:meth:`Run.learn`).
+    """
+    run = Run(out_dir, algorithm.name, cfg, spec, resume, time_budget_s)
+    algo = algorithm(run.cfg, run.spec, run, progress)
+    return run.learn(algo, checkpoint_every=run.cfg.checkpoint_every, stop_after=stop_after,
+                     progress=progress, desc=algo.describe())
 
 
 class Run:
