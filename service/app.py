@@ -25,10 +25,8 @@ import contextlib
 import functools
 import inspect
 import logging
-import os
 import secrets
 import shutil
-import sys
 import time
 from enum import Enum
 from pathlib import Path as FilePath
@@ -56,6 +54,7 @@ from core.artifact import (TooManyModels, publish, remove_leftovers, remove_mode
                            staging_folder)
 from core.policies import POLICIES
 from service import bake_job
+from service.bakery import BakeBusy, Bakery, BakeTimeout
 from service.errors import ApiError, short
 from service.middleware import (BodyLimitMiddleware, BodyTimeout, BodyTooLarge, Metrics,
                                 MetricsMiddleware, too_large_body)
@@ -237,27 +236,20 @@ async def bake_model(request: Request, registry: RegistryDep) -> Response:
     """Bake a generalist for a new system: a servable model in seconds, with no training.
 
     Request body: ``BakeRequest`` (``generalist``, ``system``, optional ``id``). The system's
-    constants go into the generalist's graph (``core.bake``), in a child process
-    (``service.bake_job``) with a deadline (setting ``bake_timeout_s``) and size bounds
-    (``bake_max_*``); the model folder appears whole or not at all, then the registry loads
-    it. The card is not evaluated here (``python -m training.export --generalist ...
+    constants go into the generalist's graph (``core.bake``), in a bake worker process
+    (``service.bakery``, reused between bakes) with a deadline (setting ``bake_timeout_s``)
+    and size bounds (``bake_max_*``); the model folder appears whole or not at all, then the
+    registry loads it. The card is not evaluated here (``python -m training.export --generalist ...
     --system ...`` evaluates it beside the baselines).
     """
     app, settings = request.app, request.app.state.settings
     body = await request.body()
     if registry.n_baked() >= settings.max_models:
         raise _too_many(settings.max_models)
-    try:
-        await asyncio.wait_for(app.state.bake_slots.acquire(), settings.bake_timeout_s)
-    except TimeoutError:
-        raise ApiError(503, "body", f"every bake slot (setting bake_workers = "
-                                    f"{settings.bake_workers}) stayed busy for "
-                                    f"{settings.bake_timeout_s:g} s; retry later",
-                       headers={"Retry-After": "10"}) from None
     staging = await run_in_threadpool(staging_folder, registry.models_dir, "bake")
     try:
         start = time.perf_counter()
-        model_id = await _bake_in_child(settings, registry, staging, body)
+        model_id = await _bake_in_child(app, registry, staging, body)
         bake_s = time.perf_counter() - start
         try:
             await run_in_threadpool(functools.partial(publish, staging, model_id,
@@ -267,7 +259,6 @@ async def bake_model(request: Request, registry: RegistryDep) -> Response:
         except TooManyModels as exc:
             raise _too_many(exc.limit) from None
     finally:
-        app.state.bake_slots.release()
         await run_in_threadpool(shutil.rmtree, staging, True)  # gone already once published
     registry, reload_s = await _reload(app)
     if model_id not in registry.models:  # never expected of a fresh bake: say why, remove it
@@ -285,36 +276,21 @@ def _too_many(limit: int) -> ApiError:
                                "with DELETE /v1/models/{id} first")
 
 
-#: The child's environment: one thread per numerical library (it runs beside the service).
-_CHILD_ENV = {name: "1" for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
-                                     "MKL_NUM_THREADS")}
-
-
-async def _bake_in_child(settings: Settings, registry: Registry, staging, body: bytes) -> str:
-    """Run ``service.bake_job`` on ``body``; the new model's id, its files in ``staging``."""
+async def _bake_in_child(app: FastAPI, registry: Registry, staging, body: bytes) -> str:
+    """Bake ``body`` in a bake worker; the new model's id, its files in ``staging``."""
+    settings = app.state.settings
     generalists = {k: registry.models_dir / k for k in registry.generalists}
-    stdin = bake_job.job(settings, generalists, staging) + body
-    root = FilePath(__file__).resolve().parents[1]
-    env = {**os.environ, **_CHILD_ENV,
-           "PYTHONPATH": os.pathsep.join(filter(None, [str(root), os.environ.get("PYTHONPATH")]))}
-    child = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "service.bake_job", stdin=asyncio.subprocess.PIPE,
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE, env=env, cwd=root)
     try:
-        out, err = await asyncio.wait_for(child.communicate(stdin), settings.bake_timeout_s)
-    except TimeoutError:
+        result = await app.state.bakery.bake(bake_job.job(settings, generalists, staging) + body)
+    except BakeBusy:
+        raise ApiError(503, "body", f"every bake worker (setting bake_workers = "
+                                    f"{settings.bake_workers}) stayed busy for "
+                                    f"{settings.bake_timeout_s:g} s; retry later",
+                       headers={"Retry-After": "10"}) from None
+    except BakeTimeout:
         raise ApiError(422, "system", f"the bake did not finish within "
                                       f"{settings.bake_timeout_s:g} s (setting bake_timeout_s)"
                        ) from None
-    finally:
-        if child.returncode is None:
-            child.kill()
-            await child.wait()
-    try:
-        result = orjson.loads(out)
-    except orjson.JSONDecodeError:
-        log.error("bake child exited %s: %s", child.returncode, err.decode(errors="replace")[-2000:])
-        raise RuntimeError("the bake's child process failed") from None
     if "status" in result:
         raise ApiError(result["status"], result["field"], result["detail"].partition(": ")[2],
                        errors=result.get("errors"))
@@ -628,7 +604,7 @@ async def lifespan(app: FastAPI):
         app.state.registry = load_registry(settings)
         app.state.reload_lock = asyncio.Lock()
         app.state.compute_limiter = CapacityLimiter(settings.compute_threads)
-        app.state.bake_slots = asyncio.Semaphore(settings.bake_workers)
+        app.state.bakery = Bakery(settings.bake_workers, settings.bake_timeout_s)
         log.info("serving %d models from %s (%d unavailable)", len(app.state.registry.models),
                  settings.models_dir, len(app.state.registry.unavailable))
         watcher = (None if settings.watch_interval_s is None
@@ -638,6 +614,7 @@ async def lifespan(app: FastAPI):
         finally:
             if watcher is not None:
                 watcher.cancel()
+            await app.state.bakery.close()
 
 
 async def _watch(app: FastAPI, interval: float) -> None:

@@ -1,11 +1,11 @@
-"""One bake of ``POST /v1/models``, in a child process: ``python -m service.bake_job``.
+"""The bakes of ``POST /v1/models``, in a child process: ``python -m service.bake_job``.
 
-The service runs every bake here, so that no spec however costly to validate, and no bake
-however slow, holds its event loop, and so that a bake past its deadline can be killed
-(``service.app``). Standard input: one line of JSON (the job, :func:`job`), then the request
-body as sent. Standard output: one JSON object, ``{"id": ...}`` once the model's files are
-in the job's staging folder (the service then publishes it), or ``{"status": ..., "detail":
-..., "field": ...}``, the error response to send.
+The service runs every bake here (:mod:`service.bakery`), so that no spec however costly to
+validate, and no bake however slow, holds its event loop, and so that a bake past its deadline
+can be killed. Each message in (framed as ``service.bakery`` says): one line of JSON (the job,
+:func:`job`), then the request body as sent. Each answer: one JSON object, ``{"id": ...}`` once
+the model's files are in the job's staging folder (the service then publishes it), or
+``{"status": ..., "detail": ..., "field": ...}``, the error response to send.
 """
 
 from __future__ import annotations
@@ -109,12 +109,19 @@ def _len(obj) -> int | None:
 
 def main() -> None:
     os.nice(10)  # a bake competes with the serving process for the cores
-    head, _, body = sys.stdin.buffer.read().partition(b"\n")
-    try:
-        result = run(orjson.loads(head), body)
-    except ApiError as exc:
-        result = {"status": exc.status, **exc.body()}
-    sys.stdout.buffer.write(orjson.dumps(result))
+    # The answers get the real standard output; anything a library prints goes to stderr.
+    answers = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
+    requests = sys.stdin.buffer
+    while len(head := requests.read(8)) == 8:
+        job_line, _, body = requests.read(int.from_bytes(head, "big")).partition(b"\n")
+        try:
+            result = run(orjson.loads(job_line), body)
+        except ApiError as exc:
+            result = {"status": exc.status, **exc.body()}
+        out = orjson.dumps(result)
+        answers.write(len(out).to_bytes(8, "big") + out)
+        answers.flush()
 
 
 if __name__ == "__main__":

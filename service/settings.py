@@ -43,10 +43,11 @@ class Settings(BaseSettings):
     compute_threads: int = Field(2, ge=1, description="Worker threads for the requests above "
                                  "offload_work (more wait for one; one per core is enough).")
     bake_timeout_s: float = Field(120.0, gt=0, description="A bake (POST /v1/models) runs in "
-                                  "a child process, killed with a 422 if it has not finished "
-                                  "this many seconds after it started.")
-    bake_workers: int = Field(1, ge=1, description="Bakes at once (each a child process); "
-                              "more wait for a free one, at most bake_timeout_s.")
+                                  "a worker process, killed with a 422 if it has not finished "
+                                  "this many seconds after it was asked.")
+    bake_workers: int = Field(1, ge=1, description="Bakes at once (each in a worker process, "
+                              "started at the first bake and kept); more wait for a free one, "
+                              "at most bake_timeout_s.")
     bake_max_sensors: int = Field(100, ge=1, description="Largest N a bake accepts.")
     bake_max_channels: int = Field(50, ge=1, description="Largest M a bake accepts.")
     bake_max_levels: int = Field(16, ge=1, description="Largest H (channel gain levels) a "

@@ -134,6 +134,20 @@ def test_a_bake_past_its_deadline_is_killed_and_leaves_nothing(models):
         r = c.post("/v1/models", json=_bake_body(generate(4, 2, seed=0), "late"))
         assert r.status_code == 422 and "bake_timeout_s" in r.json()["detail"]
         assert sorted(p.name for p in models.iterdir()) == ["generalist-s3", "s2-n10-m5"]
+        assert c.app.state.bakery.pids == []  # killed, not kept
+
+
+@pytest.mark.slow
+def test_bake_workers_are_reused_and_replaced_after_a_kill(models):
+    with TestClient(create_app(Settings(models_dir=models, watch_interval_s=None))) as c:
+        bakery = c.app.state.bakery
+        assert c.post("/v1/models", json=_bake_body(generate(4, 2, seed=0), "one")).status_code == 201
+        first = bakery.pids
+        r = c.post("/v1/models", json=_bake_body(generate(4, 2, seed=1), "two"))
+        assert r.status_code == 201 and bakery.pids == first  # the same child baked both
+        os.kill(first[0], 9)  # a worker that died between bakes is replaced
+        assert c.post("/v1/models", json=_bake_body(generate(4, 2, seed=2), "three")).status_code == 201
+        assert len(bakery.pids) == 1 and bakery.pids != first
 
 
 # -- item 2: memory and work per request are bounded ----------------------------------------
