@@ -1,0 +1,583 @@
+"""The exact optimum of a small system, and the exact cost of any policy on the same MDP.
+
+The average-cost MDP of DESIGN, with the AoI capped at ``K`` slots:
+
+- **State** ``(tau, levels)``: AoI ``tau_n`` in 1..K of every sensor (``tau' = 1`` after a
+  delivery, else ``min(tau + 1, K)``) and the level index of every (sensor, channel) Markov
+  chain. Index layout: ``V[g, t]`` with ``g`` the C-order ravel of the (N, M) levels over
+  ``(H,) * (N M)`` (sensor-major) and ``t`` the ravel of ``tau - 1`` over ``(K,) * N``: G = H^(NM)
+  channel states, T = K^N AoI states.
+- **Cost** of a state: ``sum_n J_n(tau_n)`` (:class:`core.plant.CostTable`), the slot's cost
+  before the decision. ``core.evaluate`` charges the next slot's cost instead: the same
+  long-run average.
+- **Actions**: Scenario 1 every assignment of exactly min(M, N) sensors to distinct channels
+  (DESIGN); Scenarios 2 and 3 per sensor off or one (channel, power level ``p_max / 2^k``,
+  k < ``levels``), the greedy's own set (``core.packing``), so (1 + M levels)^N actions. In
+  Scenario 3 this is the action set the greedy and ``pack`` use (one channel per sensor), not
+  every power split: the optimum is over that set.
+- **Decoding**: the exact joint law of the delivered set from ``core.access``. A chain delivers
+  a prefix of its decoding order, and with one shared uniform per chain sensor n is delivered
+  iff ``u >= f_n`` (its marginal failure probability, increasing along the chain), so
+  ``P(exactly S) = max(0, min_{n in chain, not in S} f_n - max_{n in chain and S} f_n)`` per
+  chain (min over nothing 1, max over nothing 0), times over the independent chains
+  (:func:`delivery_law`). Outcome ``o`` in 0..2^N-1 delivers sensor n iff bit n of ``o`` is set.
+- **Channels**: independent pairs, so ``E[V(tau', g') | g]`` is V contracted with each pair's
+  transition matrix along that pair's axis (:meth:`CappedMDP.expect`).
+
+:meth:`CappedMDP.solve` runs relative value iteration in the modified-policy-iteration form
+(each minimisation over actions followed by ``eval_sweeps`` cheap sweeps of its policy), damped
+``V <- (V + T V) / 2`` (aperiodicity) and normalised at the reference state (g = 0, tau = 1).
+The average cost is bracketed by ``min`` and ``max`` of ``T V - V`` (Odoni's bounds, valid for
+any V); it stops when they meet within ``tol`` (relative). :meth:`CappedMDP.evaluate` does the
+same for a given policy (any ``core.policies``-style callable, time-periodic ones such as round
+robin through a phase added to the state). Policies see the CSI as float32, as in the
+simulator's observation; decoding uses the exact gains.
+
+The cap: a policy that sees ``min(tau, K)``, evaluated on the MDP capped at ``K' > K``, costs
+at least as much as on the one capped at K (the costs only rise), and the optimum at K' lies
+between the optimum at K and the cost there of the K-optimal policy. :meth:`CappedMDP.raised`
+measures that change (:func:`cap_change`); DESIGN's check is that it stays below 1e-4.
+
+CLI::
+
+    python -m core.optimal --system sys.json --scenario 2 [--levels 4] [--aoi-cap 30]
+        [--model ID] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from core.access import decode
+from core.mapping import Allocation, check_scenario, single_channel
+from core.packing import POWER_LEVELS
+from core.plant import CostTable
+
+#: Largest number of states (G T, times the period of a periodic policy) this module enumerates.
+MAX_STATES = 20_000_000
+#: Largest states x actions x outcomes of one minimisation sweep (work and memory grow with it).
+MAX_WORK = 20_000_000_000
+#: Largest outcome law of a given policy held in memory (states x outcomes, float64 entries).
+MAX_LAW = 60_000_000
+#: Relative change the raised cap may make (DESIGN: raising K changes the result by < 1e-4).
+CAP_TOLERANCE = 1e-4
+#: Array entries per chunk of channel states in a sweep (memory of the temporaries).
+CHUNK = 1 << 22
+
+
+def delivery_law(failure: np.ndarray, chain: np.ndarray) -> np.ndarray:
+    """Exact law of the delivered set of one slot.
+
+    Parameters
+    ----------
+    failure : (..., N) float
+        Marginal failure probability of each sensor's packet (``Decoding.failure()``; 1 if
+        not scheduled).
+    chain : (..., N) int
+        Decoding chain of each sensor (``Decoding.chain``); chains are independent, and within
+        one the failures are nested (a sensor is delivered only if every one decoded before it
+        is).
+
+    Returns
+    -------
+    (..., 2^N) float: ``[..., o]`` is the probability that exactly the sensors of bit mask
+    ``o`` are delivered (bit n = sensor n); sums to 1.
+    """
+    failure = np.asarray(failure, dtype=np.float64)
+    chain = np.broadcast_to(np.asarray(chain), failure.shape)
+    n = failure.shape[-1]
+    member = ((np.arange(2**n)[:, None] >> np.arange(n)) & 1).astype(bool)  # (O, N)
+    f = failure[..., None, :]
+    law = np.ones((*failure.shape[:-1], 2**n))
+    for c in np.unique(chain):
+        in_c = (chain == c)[..., None, :]
+        top_in = np.where(in_c & member, f, 0.0).max(-1)
+        low_out = np.where(in_c & ~member, f, 1.0).min(-1)
+        law *= np.maximum(low_out - top_in, 0.0)
+    return law
+
+
+def round_robin_period(n_sensors: int, n_channels: int) -> int:
+    """Period in slots of ``core.policies`` round robin (min(M, N) sensors a slot, cyclic)."""
+    return n_sensors // math.gcd(n_sensors, min(n_sensors, n_channels))
+
+
+@dataclass(frozen=True)
+class Solution:
+    """The result of :meth:`CappedMDP.solve` or :meth:`CappedMDP.evaluate`.
+
+    Attributes
+    ----------
+    cost : float
+        Average sum cost per slot (midpoint of ``bounds``).
+    bounds : (float, float)
+        Odoni's bounds on it at the last sweep (relative width <= the solve's ``tol``).
+    value : (P, G, T) float
+        Relative value function (0 at phase 0, g = 0, tau = 1); P = 1 but for periodic policies.
+    policy : (G, T) int or None
+        The optimal action of each state, an index into :meth:`CappedMDP.actions`
+        (``solve`` only).
+    sweeps : int
+        Bellman sweeps done (minimisations and policy sweeps together).
+    seconds : float
+        Wall time of the iteration (without building the policy's law).
+    aoi_cap : int
+        K of the MDP it was computed on.
+    """
+
+    cost: float
+    bounds: tuple[float, float]
+    value: np.ndarray
+    policy: np.ndarray | None
+    sweeps: int
+    seconds: float
+    aoi_cap: int
+
+
+class _NullBar:
+    """Progress bar that shows nothing (the interface of ``tqdm`` this module uses)."""
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def update(self, n=1):
+        pass
+
+    def set_postfix_str(self, s):
+        pass
+
+    def close(self):
+        pass
+
+
+class CappedMDP:
+    """The MDP of a system and scenario with AoI capped at ``aoi_cap`` (module docstring).
+
+    Parameters
+    ----------
+    spec : core.spec.SystemSpec
+    scenario : 1, 2 or 3
+    aoi_cap : int >= 2
+        K, the largest AoI kept in the state.
+    levels : int >= 1
+        Scenarios 2, 3: power levels ``p_max / 2^k``, k < levels (the greedy's: 4).
+    costs : CostTable, optional (shared with the policies to evaluate).
+
+    Raises ``ValueError`` naming ``MAX_STATES`` or ``MAX_WORK`` when the system is too large.
+    """
+
+    def __init__(self, spec, scenario: int, aoi_cap: int = 30, levels: int = POWER_LEVELS,
+                 costs: CostTable | None = None):
+        check_scenario(scenario)
+        if aoi_cap < 2:
+            raise ValueError(f"aoi_cap: must be >= 2, got {aoi_cap}")
+        if levels < 1:
+            raise ValueError(f"levels: must be >= 1, got {levels}")
+        self.spec, self.scenario, self.aoi_cap, self.levels = spec, scenario, aoi_cap, levels
+        n, m, h = spec.n_sensors, spec.n_channels, spec.n_levels
+        self.n_sensors, self.n_channels, self.n_levels = n, m, h
+        self.n_channel_states, self.n_aoi_states = h ** (n * m), aoi_cap**n
+        self.n_outcomes = 2**n
+        self.n_actions = (math.comb(n, min(n, m)) * math.perm(m, min(n, m)) if scenario == 1
+                          else (1 + m * levels) ** n)
+        states = self.n_channel_states * self.n_aoi_states
+        if states > MAX_STATES:
+            raise ValueError(
+                f"system: too large to enumerate: K^N x H^(NM) = {aoi_cap}^{n} x {h}^{n * m} = "
+                f"{states:,} states, above MAX_STATES = {MAX_STATES:,} (lower the AoI cap or "
+                "use a smaller system)")
+        work = states * self.n_actions * self.n_outcomes
+        if work > MAX_WORK:
+            raise ValueError(
+                f"system: too large to enumerate: {states:,} states x {self.n_actions:,} "
+                f"actions x {self.n_outcomes} outcomes = {work:,}, above MAX_WORK = "
+                f"{MAX_WORK:,} (lower the AoI cap or the power levels, or use a smaller system)")
+        self.costs = CostTable(spec.plant_matrices()) if costs is None else costs
+        tau = np.stack(np.unravel_index(np.arange(self.n_aoi_states), (aoi_cap,) * n), -1) + 1
+        self.aoi = tau  # (T, N) ints in 1..K
+        self.cost = self.costs(tau).sum(-1)  # (T,)
+        delivered = ((np.arange(self.n_outcomes)[:, None] >> np.arange(n)) & 1).astype(bool)
+        nxt = np.where(delivered[:, None, :], 1, np.minimum(tau + 1, aoi_cap))  # (O, T, N)
+        self.next = np.ravel_multi_index(tuple(np.moveaxis(nxt - 1, -1, 0)), (aoi_cap,) * n)
+        self.next_t = np.ascontiguousarray(self.next.T)  # (T, O)
+        grid = np.unravel_index(np.arange(self.n_channel_states), (h,) * (n * m))
+        self.level_grid = np.stack(grid, -1).reshape(-1, n, m)  # (G, N, M)
+        self.gains = spec.gain_levels_array[self.level_grid]  # (G, N, M) exact
+        self.csi = self.gains.astype(np.float32).astype(np.float64)  # as policies observe it
+        self.pair_transitions = spec.transitions_array.reshape(n * m, h, h)
+        rows = max(1, CHUNK // (self.n_aoi_states * max(self.n_outcomes, self.n_actions)))
+        self._chunks = [slice(i, i + rows) for i in range(0, self.n_channel_states, rows)]
+        self._actions = None
+        self._action_laws = None
+
+    # ---- the model ------------------------------------------------------------------------
+
+    def actions(self) -> Allocation:
+        """The action set as one Allocation with batch shape (A,) (module docstring)."""
+        if self._actions is None:
+            self._actions = self._enumerate_actions()
+        return self._actions
+
+    def _enumerate_actions(self) -> Allocation:
+        n, m, p_max = self.n_sensors, self.n_channels, self.spec.radio.p_max_w
+        if self.scenario == 1:
+            k = min(n, m)
+            channel = np.array([c for c in itertools.product(range(-1, m), repeat=n)
+                                if sum(x >= 0 for x in c) == k
+                                and len({x for x in c if x >= 0}) == k], dtype=np.int64)
+            return single_channel(1, channel, np.where(channel >= 0, p_max, 0.0), m)
+        choices = [(-1, 0.0)] + [(c, p_max / 2.0**k) for c in range(m) for k in range(self.levels)]
+        combo = np.array(list(itertools.product(range(len(choices)), repeat=n)))  # (A, N)
+        channel = np.array([c for c, _ in choices], dtype=np.int64)[combo]
+        power = np.array([p for _, p in choices])[combo]
+        return single_channel(self.scenario, channel, power, m)
+
+    def outcome_law(self, gains: np.ndarray, allocation: Allocation) -> np.ndarray:
+        """(B, 2^N) law of the delivered set of ``allocation`` (batch B) at ``gains`` (B, N, M)."""
+        decoding = decode(self.scenario, gains, allocation, self.spec.radio)
+        return delivery_law(decoding.failure(), decoding.chain)
+
+    def action_laws(self) -> np.ndarray:
+        """(G, A, 2^N) outcome law of every action in every channel state."""
+        if self._action_laws is None:
+            acts = self.actions()
+            a, g = self.n_actions, self.n_channel_states
+            out = np.empty((g, a, self.n_outcomes))
+            for rows in self._chunks:
+                gi = np.arange(g)[rows]
+                idx = np.arange(a)
+                both = acts[np.tile(idx, gi.size)]
+                gains = np.repeat(self.gains[gi], a, axis=0)
+                out[rows] = self.outcome_law(gains, both).reshape(gi.size, a, -1)
+            self._action_laws = out
+        return self._action_laws
+
+    def expect(self, v: np.ndarray) -> np.ndarray:
+        """``E[v(tau, g') | g]`` for ``v`` (..., G, T): one contraction per (sensor, channel)."""
+        lead = v.ndim - 2
+        x = v.reshape(*v.shape[:-2], *(self.n_levels,) * len(self.pair_transitions), -1)
+        for i, p in enumerate(self.pair_transitions):
+            x = np.moveaxis(np.tensordot(p, x, axes=([1], [lead + i])), 0, lead + i)
+        return x.reshape(v.shape)
+
+    def state_index(self, aoi, csi) -> tuple[np.ndarray, np.ndarray]:
+        """(g, t) indices (B,) of observations ``aoi`` (B, N) ints and ``csi`` (B, N, M) gains
+        (the nearest gain level in log scale; AoI capped to 1..K)."""
+        log_levels = np.log(self.spec.gain_levels_array)
+        csi = np.asarray(csi, dtype=np.float64)
+        level = np.abs(np.log(csi)[..., None] - log_levels).argmin(-1)
+        g = np.ravel_multi_index(tuple(level.reshape(len(level), -1).T),
+                                 (self.n_levels,) * (self.n_sensors * self.n_channels))
+        tau = np.clip(np.asarray(aoi, dtype=np.int64), 1, self.aoi_cap) - 1
+        return g, np.ravel_multi_index(tuple(tau.T), (self.aoi_cap,) * self.n_sensors)
+
+    # ---- iteration ------------------------------------------------------------------------
+
+    def _policy_backup(self, v, law_of):
+        """``T_pi v`` (P, G, T) for the policy whose law of phase p at channel states ``rows``
+        is ``law_of(p, rows)`` (rows, T, 2^N); the next phase is p + 1 mod P."""
+        w = self.expect(v)
+        out = np.empty_like(v)
+        phases = len(v)
+        for p in range(phases):
+            nxt = w[(p + 1) % phases]
+            for rows in self._chunks:
+                out[p, rows] = self.cost + np.einsum(
+                    "gto,gto->gt", law_of(p, rows), nxt[rows][:, self.next_t])
+        return out
+
+    def _min_backup(self, v):
+        """``T v`` (G, T) and the minimising action (G, T) for ``v`` (G, T)."""
+        laws = self.action_laws()
+        w = self.expect(v)
+        out = np.empty_like(v)
+        best = np.empty(v.shape, dtype=np.int32)
+        for rows in self._chunks:
+            q = laws[rows] @ w[rows][:, self.next]  # (g, A, T)
+            best[rows] = q.argmin(1)
+            out[rows] = self.cost + np.take_along_axis(q, best[rows][:, None], 1)[:, 0]
+        return out, best
+
+    def _table_law(self, table, aoi_index=None):
+        """``law_of`` for an action table (G, T'); ``aoi_index`` (T,) maps this MDP's AoI
+        states to the table's (None: the same)."""
+        laws = self.action_laws()
+
+        def law_of(p, rows):
+            acts = table[rows] if aoi_index is None else table[rows][:, aoi_index]
+            return laws[rows][np.arange(acts.shape[0])[:, None], acts]
+        return law_of
+
+    @staticmethod
+    def _bounds(tv, v):
+        diff = tv - v
+        return float(diff.min()), float(diff.max())
+
+    @staticmethod
+    def _damped(v, tv):
+        v = 0.5 * (v + tv)
+        return v - v.reshape(-1)[0]
+
+    def solve(self, tol: float = 1e-7, eval_sweeps: int = 10, max_sweeps: int = 10_000,
+              progress=_NullBar) -> Solution:
+        """Optimal average cost, relative value function and policy (module docstring).
+
+        ``tol``: relative width of the bounds to stop at; ``eval_sweeps``: policy sweeps after
+        each minimisation; ``progress``: a ``tqdm``-like factory (one tick per minimisation).
+        """
+        start = time.perf_counter()
+        v = np.zeros((1, self.n_channel_states, self.n_aoi_states))
+        bar = progress(desc="optimum", unit="sweep")
+        sweeps = 0
+        try:
+            while True:
+                tv, table = self._min_backup(v[0])
+                sweeps += 1
+                lo, hi = self._bounds(tv, v[0])
+                bar.update()
+                bar.set_postfix_str(f"cost in [{lo:.6g}, {hi:.6g}]")
+                if hi - lo <= tol * abs(hi + lo) / 2:
+                    break
+                if sweeps >= max_sweeps:
+                    raise RuntimeError(f"max_sweeps: no convergence in {max_sweeps} sweeps")
+                v = self._damped(v, tv[None])
+                law_of = self._table_law(table)
+                for _ in range(eval_sweeps):
+                    v = self._damped(v, self._policy_backup(v, law_of))
+                sweeps += eval_sweeps
+        finally:
+            bar.close()
+        return Solution((lo + hi) / 2, (lo, hi), v, table, sweeps,
+                        time.perf_counter() - start, self.aoi_cap)
+
+    def _iterate(self, law_of, phases, tol, max_sweeps, progress, desc) -> Solution:
+        start = time.perf_counter()
+        v = np.zeros((phases, self.n_channel_states, self.n_aoi_states))
+        bar = progress(desc=desc, unit="sweep")
+        try:
+            for sweep in range(1, max_sweeps + 1):
+                tv = self._policy_backup(v, law_of)
+                lo, hi = self._bounds(tv, v)
+                bar.update()
+                bar.set_postfix_str(f"cost in [{lo:.6g}, {hi:.6g}]")
+                if hi - lo <= tol * abs(hi + lo) / 2:
+                    return Solution((lo + hi) / 2, (lo, hi), v, None, sweep,
+                                    time.perf_counter() - start, self.aoi_cap)
+                v = self._damped(v, tv)
+        finally:
+            bar.close()
+        raise RuntimeError(f"max_sweeps: no convergence in {max_sweeps} sweeps")
+
+    def policy_law(self, policy, period: int = 1, progress=_NullBar) -> np.ndarray:
+        """(P, G, T, 2^N) outcome law of ``policy(aoi, csi, slot) -> Allocation`` in every
+        state, phase p calling it with ``slot = p`` (P = ``period``)."""
+        size = period * self.n_channel_states * self.n_aoi_states * self.n_outcomes
+        if period * self.n_channel_states * self.n_aoi_states > MAX_STATES or size > MAX_LAW:
+            raise ValueError(f"system: a policy's law has {size:,} entries, above MAX_LAW = "
+                             f"{MAX_LAW:,} (or its states exceed MAX_STATES = {MAX_STATES:,})")
+        t = self.n_aoi_states
+        out = np.empty((period, self.n_channel_states, t, self.n_outcomes))
+        bar = progress(desc="policy", unit="state", total=period * self.n_channel_states * t)
+        try:
+            for p in range(period):
+                for rows in self._chunks:
+                    gi = np.arange(self.n_channel_states)[rows]
+                    aoi = np.tile(self.aoi, (gi.size, 1))
+                    csi = np.repeat(self.csi[gi], t, axis=0)
+                    allocation = policy(aoi, csi, p)
+                    law = self.outcome_law(np.repeat(self.gains[gi], t, axis=0), allocation)
+                    out[p, rows] = law.reshape(gi.size, t, -1)
+                    bar.update(gi.size * t)
+        finally:
+            bar.close()
+        return out
+
+    def evaluate(self, policy=None, period: int = 1, *, law=None, tol: float = 1e-7,
+                 max_sweeps: int = 10_000, progress=_NullBar) -> Solution:
+        """Exact average cost of ``policy`` (a ``core.policies``-style callable; periodic in
+        the slot with ``period``), or of a precomputed ``law`` (P, G, T, 2^N) of
+        :meth:`policy_law`."""
+        if law is None:
+            law = self.policy_law(policy, period, progress)
+        return self._iterate(lambda p, rows: law[p, rows], len(law), tol, max_sweeps,
+                             progress, "evaluate")
+
+    def evaluate_table(self, table, tol: float = 1e-7, max_sweeps: int = 10_000,
+                       progress=_NullBar) -> Solution:
+        """Exact average cost of the stationary policy ``table`` (G, T) of action indices."""
+        return self._iterate(self._table_law(table), 1, tol, max_sweeps, progress, "evaluate")
+
+    # ---- the cap ----------------------------------------------------------------------------
+
+    def raised(self, by: int = 10) -> CappedMDP:
+        """The same MDP with the AoI capped at ``aoi_cap + by`` (shared cost table)."""
+        return CappedMDP(self.spec, self.scenario, self.aoi_cap + by, self.levels, self.costs)
+
+    def clip_index(self, other: CappedMDP) -> np.ndarray:
+        """(T of ``other``,) index of each of its AoI states with AoI capped at this K."""
+        tau = np.minimum(other.aoi, self.aoi_cap) - 1
+        return np.ravel_multi_index(tuple(tau.T), (self.aoi_cap,) * self.n_sensors)
+
+    def table_policy(self, table):
+        """The stationary policy of an action table (G, T) as ``policy(aoi, csi, slot)``
+        (observations mapped by :meth:`state_index`), e.g. to simulate the optimum."""
+        acts = self.actions()
+
+        def policy(aoi, csi, slot=0) -> Allocation:
+            return acts[table[self.state_index(aoi, csi)]]
+        return policy
+
+
+def cap_change(mdp: CappedMDP, result: Solution, *, law=None, by: int = 10,
+               tol: float = 1e-7, progress=_NullBar) -> float:
+    """Relative change of ``result`` when the AoI cap is raised by ``by``.
+
+    The policy of ``result`` (its table for a solve, else ``law`` (P, G, T, 2^N), the law the
+    evaluation used) is kept, seeing AoI capped at K, and evaluated on the MDP capped at
+    K + ``by``: ``(cost there - result.cost) / result.cost``, >= 0 up to ``tol``. For a
+    solve it bounds the change of the optimum itself (module docstring).
+    """
+    big = mdp.raised(by)
+    clip = mdp.clip_index(big)
+    big._action_laws = mdp._action_laws  # channel states and actions are the same
+    if result.policy is not None:
+        law_of = big._table_law(result.policy, clip)
+        phases = 1
+    else:
+        law_of, phases = (lambda p, rows: law[p, rows][:, clip]), len(law)
+    raised = big._iterate(law_of, phases, tol, 10_000, progress, f"K = {big.aoi_cap}")
+    return (raised.cost - result.cost) / result.cost
+
+
+# ---- CLI -------------------------------------------------------------------------------------
+
+
+def _bar_factory(enabled: bool):
+    """``tqdm`` on stderr where it is installed (the training and client extras) and wanted."""
+    if not enabled:
+        return _NullBar
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return _NullBar
+    return lambda **kw: tqdm(file=sys.stderr, leave=False, **kw)
+
+
+def _model_policy(model_id: str, models_dir: str, spec, scenario: int):
+    """The policy of ``models_dir/model_id`` (``actor.onnx`` via onnxruntime, its card's
+    mapping), checked against ``spec`` and ``scenario``."""
+    from core.policies import virtual_action_policy
+
+    folder = Path(models_dir) / model_id
+    card = json.loads((folder / "card.json").read_text())
+    if card.get("scenario") != scenario:
+        raise ValueError(f"--model: {model_id} is for scenario {card.get('scenario')}, "
+                         f"not --scenario {scenario}")
+    if (card.get("n_sensors"), card.get("n_channels")) != (spec.n_sensors, spec.n_channels):
+        raise ValueError(f"--model: {model_id} is for (N, M) = ({card.get('n_sensors')}, "
+                         f"{card.get('n_channels')}), the system is ({spec.n_sensors}, "
+                         f"{spec.n_channels})")
+    import onnxruntime as ort  # only here: core's own dependencies are numpy and scipy
+
+    session = ort.InferenceSession(str(folder / "actor.onnx"), providers=["CPUExecutionProvider"])
+
+    def actor(aoi, csi):
+        return session.run(["action"], {"aoi": aoi, "csi": csi})[0]
+    return virtual_action_policy(actor, spec, scenario, card.get("mapping", "proposed"))
+
+
+def run(spec, scenario: int, *, levels: int = POWER_LEVELS, aoi_cap: int = 30,
+        raise_cap: int = 10, policies: dict | None = None, tol: float = 1e-7,
+        progress=_NullBar) -> dict:
+    """The optimum and the exact cost of the greedy (and of ``policies``, name -> stationary
+    policy), with their cap checks; the CLI's report as a dict."""
+    from core.policies import make_policy
+
+    mdp = CappedMDP(spec, scenario, aoi_cap, levels)
+    report = {"scenario": scenario, "n_sensors": spec.n_sensors, "n_channels": spec.n_channels,
+              "aoi_cap": aoi_cap, "levels": levels, "states": mdp.n_channel_states *
+              mdp.n_aoi_states, "actions": mdp.n_actions}
+    opt = mdp.solve(tol=tol, progress=progress)
+    report |= {"optimal": opt.cost, "optimal_seconds": round(opt.seconds, 3)}
+    checks = {}
+    if raise_cap:
+        checks["optimal"] = cap_change(mdp, opt, by=raise_cap, tol=tol, progress=progress)
+    named = {"greedy": make_policy("greedy", spec, scenario, mdp.costs), **(policies or {})}
+    for name, policy in named.items():
+        start = time.perf_counter()
+        law = mdp.policy_law(policy, progress=progress)
+        result = mdp.evaluate(law=law, tol=tol, progress=progress)
+        report[name] = result.cost
+        report[f"{name}_ratio"] = result.cost / opt.cost
+        report[f"{name}_seconds"] = round(time.perf_counter() - start, 3)
+        if raise_cap:
+            checks[name] = cap_change(mdp, result, law=law, by=raise_cap, tol=tol,
+                                      progress=progress)
+    report["ratio"] = report["greedy_ratio"]
+    if raise_cap:
+        report["cap_check"] = {"raised_to": aoi_cap + raise_cap, "relative_change": checks,
+                               "ok": bool(max(abs(c) for c in checks.values()) < CAP_TOLERANCE)}
+    return report
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m core.optimal",
+        description="The exact average-cost optimum of a small system (relative value "
+                    "iteration, AoI capped at K), the greedy's exact cost on the same MDP and "
+                    "their ratio.")
+    p.add_argument("--system", required=True, help="system spec JSON (core.generate -o)")
+    p.add_argument("--scenario", type=int, required=True, choices=(1, 2, 3))
+    p.add_argument("--levels", type=int, default=POWER_LEVELS,
+                   help=f"power levels p_max/2^k, k < LEVELS (default {POWER_LEVELS})")
+    p.add_argument("--aoi-cap", type=int, default=30, help="K, the AoI cap (default 30)")
+    p.add_argument("--raise-cap", type=int, default=10,
+                   help="check the cap by re-evaluating at K + this (0: no check)")
+    p.add_argument("--model", help="also the exact cost of models/ID/actor.onnx")
+    p.add_argument("--models", default="models", help="models folder (default models)")
+    p.add_argument("--tol", type=float, default=1e-7, help="relative width of the bounds")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; a user error exits with one ``error:`` line (:func:`core.cli.user_errors`)."""
+    from core.cli import user_errors
+    from core.spec import SystemSpec
+
+    args = _parser().parse_args(argv)
+    with user_errors(args.system):
+        spec = SystemSpec.load(args.system)
+        policies = ({args.model: _model_policy(args.model, args.models, spec, args.scenario)}
+                    if args.model else None)
+        report = run(spec, args.scenario, levels=args.levels, aoi_cap=args.aoi_cap,
+                     raise_cap=args.raise_cap, policies=policies, tol=args.tol,
+                     progress=_bar_factory(sys.stderr.isatty()))
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    print(f"system {args.system}: (N, M) = ({spec.n_sensors}, {spec.n_channels}), scenario "
+          f"{args.scenario}, AoI cap {args.aoi_cap}, {report['states']:,} states, "
+          f"{report['actions']} actions")
+    print(f"optimal  {report['optimal']:.4f}  ({report['optimal_seconds']:.1f} s)")
+    for name in ["greedy", *([args.model] if args.model else [])]:
+        print(f"{name:8s} {report[name]:.4f}  ratio {report[f'{name}_ratio']:.4f}")
+    if "cap_check" in report:
+        check = report["cap_check"]
+        worst = max(check["relative_change"].values(), key=abs)
+        print(f"AoI cap {args.aoi_cap} -> {check['raised_to']}: largest relative change "
+              f"{worst:.2e} ({'ok' if check['ok'] else 'ABOVE'} {CAP_TOLERANCE:g})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
