@@ -70,8 +70,11 @@ MAX_WORK = 20_000_000_000
 MAX_LAW = 60_000_000
 #: Relative change the raised cap may make (DESIGN: raising K changes the result by < 1e-4).
 CAP_TOLERANCE = 1e-4
-#: Array entries per chunk of channel states in a sweep (memory of the temporaries).
+#: Array entries per chunk of channel states in a minimisation (memory of the temporaries).
 CHUNK = 1 << 22
+#: Weight of T V in a sweep, ``V <- (1 - a) V + a T V``: below 1 for aperiodicity (phases of a
+#: periodic policy), 0.9 converging in about a third fewer sweeps than 0.5 here.
+DAMPING = 0.9
 
 
 def delivery_law(failure: np.ndarray, chain: np.ndarray) -> np.ndarray:
@@ -205,21 +208,22 @@ class CappedMDP:
         tau = np.stack(np.unravel_index(np.arange(self.n_aoi_states), (aoi_cap,) * n), -1) + 1
         self.aoi = tau  # (T, N) ints in 1..K
         self.cost = self.costs(tau).sum(-1)  # (T,)
-        delivered = ((np.arange(self.n_outcomes)[:, None] >> np.arange(n)) & 1).astype(bool)
-        nxt = np.where(delivered[:, None, :], 1, np.minimum(tau + 1, aoi_cap))  # (O, T, N)
-        self.next = np.ravel_multi_index(tuple(np.moveaxis(nxt - 1, -1, 0)), (aoi_cap,) * n)
-        self.next_t = np.ascontiguousarray(self.next.T)  # (T, O)
+        self.aoi_shape = (aoi_cap,) * n
         grid = np.unravel_index(np.arange(self.n_channel_states), (h,) * (n * m))
         self.level_grid = np.stack(grid, -1).reshape(-1, n, m)  # (G, N, M)
         self.gains = spec.gain_levels_array[self.level_grid]  # (G, N, M) exact
         self.csi = self.gains.astype(np.float32).astype(np.float64)  # as policies observe it
         self.pair_transitions = spec.transitions_array.reshape(n * m, h, h)
-        rows = max(1, CHUNK // (self.n_aoi_states * max(self.n_outcomes, self.n_actions)))
+        rows = max(1, CHUNK // (self.n_aoi_states * self.n_actions))
         self._chunks = [slice(i, i + rows) for i in range(0, self.n_channel_states, rows)]
         self._actions = None
         self._action_laws = None
 
     # ---- the model ------------------------------------------------------------------------
+
+    def _delivers(self, outcome) -> np.ndarray:
+        """(..., N) bool: who outcome(s) ``outcome`` (bit masks) deliver."""
+        return (np.asarray(outcome)[..., None] >> np.arange(self.n_sensors)) & 1 == 1
 
     def actions(self) -> Allocation:
         """The action set as one Allocation with batch shape (A,) (module docstring)."""
@@ -282,27 +286,47 @@ class CappedMDP:
 
     # ---- iteration ------------------------------------------------------------------------
 
+    def _successors(self, w) -> list[np.ndarray]:
+        """``w`` (G, T) at the next AoI state of every outcome: 2^N arrays broadcastable to
+        (G, K, ..., K), by slicing (a delivered sensor's axis is w at AoI 1, a failed one's is w
+        shifted by one, capped at K) rather than gathering each outcome's (G, T)."""
+        k = self.aoi_cap
+        shift = np.minimum(np.arange(1, k + 1), k - 1)
+        x = w.reshape(len(w), *self.aoi_shape)
+        out = []
+        for delivered in self._delivers(np.arange(self.n_outcomes)):
+            y = x[(slice(None), *(slice(0, 1) if d else slice(None) for d in delivered))]
+            for axis in np.flatnonzero(~delivered) + 1:
+                y = np.take(y, shift, axis=axis)
+            out.append(y)
+        return out
+
     def _policy_backup(self, v, law_of):
-        """``T_pi v`` (P, G, T) for the policy whose law of phase p at channel states ``rows``
-        is ``law_of(p, rows)`` (rows, T, 2^N); the next phase is p + 1 mod P."""
+        """``T_pi v`` (P, G, T) for the policy whose probability of outcome o in phase p is
+        ``law_of(p, o)`` (G, T); the next phase is p + 1 mod P."""
         w = self.expect(v)
         out = np.empty_like(v)
+        grid = (self.n_channel_states, *self.aoi_shape)
+        term = np.empty(grid)
         phases = len(v)
         for p in range(phases):
-            nxt = w[(p + 1) % phases]
-            for rows in self._chunks:
-                out[p, rows] = self.cost + np.einsum(
-                    "gto,gto->gt", law_of(p, rows), nxt[rows][:, self.next_t])
+            total = np.zeros(grid)
+            for o, succ in enumerate(self._successors(w[(p + 1) % phases])):
+                total += np.multiply(law_of(p, o).reshape(grid), succ, out=term)
+            out[p] = total.reshape(v.shape[1:]) + self.cost
         return out
 
     def _min_backup(self, v):
         """``T v`` (G, T) and the minimising action (G, T) for ``v`` (G, T)."""
         laws = self.action_laws()
-        w = self.expect(v)
+        succ = self._successors(self.expect(v))
         out = np.empty_like(v)
         best = np.empty(v.shape, dtype=np.int32)
         for rows in self._chunks:
-            q = laws[rows] @ w[rows][:, self.next]  # (g, A, T)
+            g = len(best[rows])
+            after = np.stack([np.broadcast_to(x[rows], (g, *self.aoi_shape)).reshape(g, -1)
+                              for x in succ], 1)  # (g, O, T)
+            q = laws[rows] @ after  # (g, A, T)
             best[rows] = q.argmin(1)
             out[rows] = self.cost + np.take_along_axis(q, best[rows][:, None], 1)[:, 0]
         return out, best
@@ -311,11 +335,8 @@ class CappedMDP:
         """``law_of`` for an action table (G, T'); ``aoi_index`` (T,) maps this MDP's AoI
         states to the table's (None: the same)."""
         laws = self.action_laws()
-
-        def law_of(p, rows):
-            acts = table[rows] if aoi_index is None else table[rows][:, aoi_index]
-            return laws[rows][np.arange(acts.shape[0])[:, None], acts]
-        return law_of
+        acts = table if aoi_index is None else table[:, aoi_index]
+        return lambda p, o: np.take_along_axis(laws[:, :, o], acts, 1)
 
     @staticmethod
     def _bounds(tv, v):
@@ -324,7 +345,7 @@ class CappedMDP:
 
     @staticmethod
     def _damped(v, tv):
-        v = 0.5 * (v + tv)
+        v = (1.0 - DAMPING) * v + DAMPING * tv
         return v - v.reshape(-1)[0]
 
     def solve(self, tol: float = 1e-7, eval_sweeps: int = 10, max_sweeps: int = 10_000,
@@ -359,9 +380,11 @@ class CappedMDP:
         return Solution((lo + hi) / 2, (lo, hi), v, table, sweeps,
                         time.perf_counter() - start, self.aoi_cap)
 
-    def _iterate(self, law_of, phases, tol, max_sweeps, progress, desc) -> Solution:
+    def _iterate(self, law_of, phases, tol, max_sweeps, progress, desc, v0=None) -> Solution:
+        """Damped relative value iteration of a fixed policy from ``v0`` (P, G, T) or 0."""
         start = time.perf_counter()
-        v = np.zeros((phases, self.n_channel_states, self.n_aoi_states))
+        shape = (phases, self.n_channel_states, self.n_aoi_states)
+        v = np.zeros(shape) if v0 is None else np.broadcast_to(v0, shape).copy()
         bar = progress(desc=desc, unit="sweep")
         try:
             for sweep in range(1, max_sweeps + 1):
@@ -378,14 +401,14 @@ class CappedMDP:
         raise RuntimeError(f"max_sweeps: no convergence in {max_sweeps} sweeps")
 
     def policy_law(self, policy, period: int = 1, progress=_NullBar) -> np.ndarray:
-        """(P, G, T, 2^N) outcome law of ``policy(aoi, csi, slot) -> Allocation`` in every
+        """(P, G, 2^N, T) outcome law of ``policy(aoi, csi, slot) -> Allocation`` in every
         state, phase p calling it with ``slot = p`` (P = ``period``)."""
         size = period * self.n_channel_states * self.n_aoi_states * self.n_outcomes
         if period * self.n_channel_states * self.n_aoi_states > MAX_STATES or size > MAX_LAW:
             raise ValueError(f"system: a policy's law has {size:,} entries, above MAX_LAW = "
                              f"{MAX_LAW:,} (or its states exceed MAX_STATES = {MAX_STATES:,})")
         t = self.n_aoi_states
-        out = np.empty((period, self.n_channel_states, t, self.n_outcomes))
+        out = np.empty((period, self.n_channel_states, self.n_outcomes, t))
         bar = progress(desc="policy", unit="state", total=period * self.n_channel_states * t)
         try:
             for p in range(period):
@@ -395,21 +418,22 @@ class CappedMDP:
                     csi = np.repeat(self.csi[gi], t, axis=0)
                     allocation = policy(aoi, csi, p)
                     law = self.outcome_law(np.repeat(self.gains[gi], t, axis=0), allocation)
-                    out[p, rows] = law.reshape(gi.size, t, -1)
+                    out[p, rows] = law.reshape(gi.size, t, -1).transpose(0, 2, 1)
                     bar.update(gi.size * t)
         finally:
             bar.close()
         return out
 
-    def evaluate(self, policy=None, period: int = 1, *, law=None, tol: float = 1e-7,
+    def evaluate(self, policy=None, period: int = 1, *, law=None, v0=None, tol: float = 1e-7,
                  max_sweeps: int = 10_000, progress=_NullBar) -> Solution:
         """Exact average cost of ``policy`` (a ``core.policies``-style callable; periodic in
-        the slot with ``period``), or of a precomputed ``law`` (P, G, T, 2^N) of
-        :meth:`policy_law`."""
+        the slot with ``period``), or of a precomputed ``law`` (P, G, 2^N, T) of
+        :meth:`policy_law`. ``v0`` (P or 1, G, T): a start for the iteration (e.g. the
+        optimum's value function), changing only how many sweeps it takes."""
         if law is None:
             law = self.policy_law(policy, period, progress)
-        return self._iterate(lambda p, rows: law[p, rows], len(law), tol, max_sweeps,
-                             progress, "evaluate")
+        return self._iterate(lambda p, o: law[p, :, o], len(law), tol, max_sweeps,
+                             progress, "evaluate", v0)
 
     def evaluate_table(self, table, tol: float = 1e-7, max_sweeps: int = 10_000,
                        progress=_NullBar) -> Solution:
@@ -441,7 +465,7 @@ def cap_change(mdp: CappedMDP, result: Solution, *, law=None, by: int = 10,
                tol: float = 1e-7, progress=_NullBar) -> float:
     """Relative change of ``result`` when the AoI cap is raised by ``by``.
 
-    The policy of ``result`` (its table for a solve, else ``law`` (P, G, T, 2^N), the law the
+    The policy of ``result`` (its table for a solve, else ``law`` (P, G, 2^N, T), the law the
     evaluation used) is kept, seeing AoI capped at K, and evaluated on the MDP capped at
     K + ``by``: ``(cost there - result.cost) / result.cost``, >= 0 up to ``tol``. For a
     solve it bounds the change of the optimum itself (module docstring).
@@ -453,8 +477,9 @@ def cap_change(mdp: CappedMDP, result: Solution, *, law=None, by: int = 10,
         law_of = big._table_law(result.policy, clip)
         phases = 1
     else:
-        law_of, phases = (lambda p, rows: law[p, rows][:, clip]), len(law)
-    raised = big._iterate(law_of, phases, tol, 10_000, progress, f"K = {big.aoi_cap}")
+        law_of, phases = (lambda p, o: law[p, :, o][:, clip]), len(law)
+    raised = big._iterate(law_of, phases, tol, 10_000, progress, f"K = {big.aoi_cap}",
+                          result.value[..., clip])
     return (raised.cost - result.cost) / result.cost
 
 
@@ -515,7 +540,7 @@ def run(spec, scenario: int, *, levels: int = POWER_LEVELS, aoi_cap: int = 30,
     for name, policy in named.items():
         start = time.perf_counter()
         law = mdp.policy_law(policy, progress=progress)
-        result = mdp.evaluate(law=law, tol=tol, progress=progress)
+        result = mdp.evaluate(law=law, v0=opt.value, tol=tol, progress=progress)
         report[name] = result.cost
         report[f"{name}_ratio"] = result.cost / opt.cost
         report[f"{name}_seconds"] = round(time.perf_counter() - start, 3)

@@ -16,6 +16,9 @@ from core.policies import make_policy
 from core.spec import Channel, Plant, SystemSpec, generate
 
 
+pytestmark = pytest.mark.usefixtures("one_blas_thread")  # 2 busy cores: BLAS threads only wait
+
+
 @pytest.fixture(scope="module")
 def small():
     """generate(2, 1, seed=0) on transition channels, the notes' (2,1) system."""
@@ -105,9 +108,12 @@ def test_costs_and_next_states_by_hand(small):
     assert mdp.aoi.shape == (25, 2) and mdp.aoi[7].tolist() == [2, 3]
     table = mdp.costs.table
     assert mdp.cost[7] == pytest.approx(table[0, 2] + table[1, 3])
-    # outcome 0b01 (sensor 0 delivered) from tau = (2, 3): (1, 4); 0b10 from (5, 5): (5, 1)
-    assert mdp.aoi[mdp.next[1, 7]].tolist() == [1, 4]
-    assert mdp.aoi[mdp.next[2, 24]].tolist() == [5, 1]
+    w = np.random.default_rng(0).random((mdp.n_channel_states, 25))
+    after = [np.broadcast_to(x, (len(w), 5, 5)).reshape(len(w), 25) for x in mdp._successors(w)]
+    for t, (t0, t1) in enumerate(mdp.aoi):  # outcome bit n: sensor n delivered -> AoI 1
+        for o, (n0, n1) in enumerate([(t0 + 1, t1 + 1), (1, t1 + 1), (t0 + 1, 1), (1, 1)]):
+            nxt = (min(n0, 5) - 1) * 5 + min(n1, 5) - 1
+            np.testing.assert_array_equal(after[o][:, t], w[:, nxt])
     g, t = mdp.state_index(np.array([[2, 9]]), mdp.csi[[11]])
     assert g.tolist() == [11] and mdp.aoi[t[0]].tolist() == [2, 5]
 
