@@ -13,8 +13,10 @@ The average-cost MDP of DESIGN, with the AoI capped at ``K`` slots:
 - **Actions**: Scenario 1 every assignment of exactly min(M, N) sensors to distinct channels
   (DESIGN); Scenarios 2 and 3 per sensor off or one (channel, power level ``p_max / 2^k``,
   k < ``levels``), the greedy's own set (``core.packing``), so (1 + M levels)^N actions. In
-  Scenario 3 this is the action set the greedy and ``pack`` use (one channel per sensor), not
-  every power split: the optimum is over that set.
+  Scenario 3 this is the action set the greedy uses (one channel per sensor), not every power
+  split. The optimum is over that set: a policy sending at other powers (the paper's mappings,
+  or ``pack`` with a power cap below p_max) is evaluated exactly all the same, and could cost
+  less.
 - **Decoding**: the exact joint law of the delivered set from ``core.access``. A chain delivers
   a prefix of its decoding order, and with one shared uniform per chain sensor n is delivered
   iff ``u >= f_n`` (its marginal failure probability, increasing along the chain), so
@@ -205,13 +207,12 @@ class CappedMDP:
                 f"actions x {self.n_outcomes} outcomes = {work:,}, above MAX_WORK = "
                 f"{MAX_WORK:,} (lower the AoI cap or the power levels, or use a smaller system)")
         self.costs = CostTable(spec.plant_matrices()) if costs is None else costs
-        tau = np.stack(np.unravel_index(np.arange(self.n_aoi_states), (aoi_cap,) * n), -1) + 1
+        self.aoi_shape = (aoi_cap,) * n
+        tau = np.stack(np.unravel_index(np.arange(self.n_aoi_states), self.aoi_shape), -1) + 1
         self.aoi = tau  # (T, N) ints in 1..K
         self.cost = self.costs(tau).sum(-1)  # (T,)
-        self.aoi_shape = (aoi_cap,) * n
         grid = np.unravel_index(np.arange(self.n_channel_states), (h,) * (n * m))
-        self.level_grid = np.stack(grid, -1).reshape(-1, n, m)  # (G, N, M)
-        self.gains = spec.gain_levels_array[self.level_grid]  # (G, N, M) exact
+        self.gains = spec.gain_levels_array[np.stack(grid, -1).reshape(-1, n, m)]  # (G, N, M)
         self.csi = self.gains.astype(np.float32).astype(np.float64)  # as policies observe it
         self.pair_transitions = spec.transitions_array.reshape(n * m, h, h)
         rows = max(1, CHUNK // (self.n_aoi_states * self.n_actions))
@@ -258,10 +259,9 @@ class CappedMDP:
             out = np.empty((g, a, self.n_outcomes))
             for rows in self._chunks:
                 gi = np.arange(g)[rows]
-                idx = np.arange(a)
-                both = acts[np.tile(idx, gi.size)]
+                every = acts[np.tile(np.arange(a), gi.size)]  # each action in each state
                 gains = np.repeat(self.gains[gi], a, axis=0)
-                out[rows] = self.outcome_law(gains, both).reshape(gi.size, a, -1)
+                out[rows] = self.outcome_law(gains, every).reshape(gi.size, a, -1)
             self._action_laws = out
         return self._action_laws
 
@@ -282,7 +282,7 @@ class CappedMDP:
         g = np.ravel_multi_index(tuple(level.reshape(len(level), -1).T),
                                  (self.n_levels,) * (self.n_sensors * self.n_channels))
         tau = np.clip(np.asarray(aoi, dtype=np.int64), 1, self.aoi_cap) - 1
-        return g, np.ravel_multi_index(tuple(tau.T), (self.aoi_cap,) * self.n_sensors)
+        return g, np.ravel_multi_index(tuple(tau.T), self.aoi_shape)
 
     # ---- iteration ------------------------------------------------------------------------
 
@@ -330,6 +330,12 @@ class CappedMDP:
             best[rows] = q.argmin(1)
             out[rows] = self.cost + np.take_along_axis(q, best[rows][:, None], 1)[:, 0]
         return out, best
+
+    def improve(self, value: np.ndarray) -> np.ndarray:
+        """(G, T) action table of the one-step lookahead on ``value`` (G, T),
+        ``argmin_a E[V(next state) | state, a]``: a policy-iteration step when ``value`` is a
+        policy's relative value function (:meth:`evaluate`), e.g. the greedy's."""
+        return self._min_backup(value)[1]
 
     def _table_law(self, table, aoi_index=None):
         """``law_of`` for an action table (G, T'); ``aoi_index`` (T,) maps this MDP's AoI
@@ -449,7 +455,7 @@ class CappedMDP:
     def clip_index(self, other: CappedMDP) -> np.ndarray:
         """(T of ``other``,) index of each of its AoI states with AoI capped at this K."""
         tau = np.minimum(other.aoi, self.aoi_cap) - 1
-        return np.ravel_multi_index(tuple(tau.T), (self.aoi_cap,) * self.n_sensors)
+        return np.ravel_multi_index(tuple(tau.T), self.aoi_shape)
 
     def table_policy(self, table):
         """The stationary policy of an action table (G, T) as ``policy(aoi, csi, slot)``
@@ -524,7 +530,9 @@ def run(spec, scenario: int, *, levels: int = POWER_LEVELS, aoi_cap: int = 30,
         raise_cap: int = 10, policies: dict | None = None, tol: float = 1e-7,
         progress=_NullBar) -> dict:
     """The optimum and the exact cost of the greedy (and of ``policies``, name -> stationary
-    policy), with their cap checks; the CLI's report as a dict."""
+    policy), with their cap checks, and ``lookahead``: the exact cost of one policy-iteration
+    step from the greedy (:meth:`CappedMDP.improve` on its value function), what a lookahead
+    teacher with a perfect critic reaches. The CLI's report as a dict."""
     from core.policies import make_policy
 
     mdp = CappedMDP(spec, scenario, aoi_cap, levels)
@@ -547,6 +555,11 @@ def run(spec, scenario: int, *, levels: int = POWER_LEVELS, aoi_cap: int = 30,
         if raise_cap:
             checks[name] = cap_change(mdp, result, law=law, by=raise_cap, tol=tol,
                                       progress=progress)
+        if name == "greedy":
+            # The teacher with a perfect critic: one policy-iteration step from the greedy.
+            report["lookahead"] = mdp.evaluate_table(mdp.improve(result.value[0]), tol=tol,
+                                                     progress=progress).cost
+            report["lookahead_ratio"] = report["lookahead"] / opt.cost
     report["ratio"] = report["greedy_ratio"]
     if raise_cap:
         report["cap_check"] = {"raised_to": aoi_cap + raise_cap, "relative_change": checks,
@@ -593,9 +606,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"system {args.system}: (N, M) = ({spec.n_sensors}, {spec.n_channels}), scenario "
           f"{args.scenario}, AoI cap {args.aoi_cap}, {report['states']:,} states, "
           f"{report['actions']} actions")
-    print(f"optimal  {report['optimal']:.4f}  ({report['optimal_seconds']:.1f} s)")
-    for name in ["greedy", *([args.model] if args.model else [])]:
-        print(f"{name:8s} {report[name]:.4f}  ratio {report[f'{name}_ratio']:.4f}")
+    print(f"optimal   {report['optimal']:.4f}  ({report['optimal_seconds']:.1f} s)")
+    for name in ["greedy", "lookahead", *([args.model] if args.model else [])]:
+        print(f"{name:9s} {report[name]:.4f}  ratio {report[f'{name}_ratio']:.4f}")
     if "cap_check" in report:
         check = report["cap_check"]
         worst = max(check["relative_change"].values(), key=abs)

@@ -130,6 +130,16 @@ def test_optimum_is_never_above_a_policy(small, scenario):
         assert lo <= cost * (1 + 1e-9), name
 
 
+def test_lookahead_on_the_greedy_improves_it(small):
+    mdp = CappedMDP(small, 2, 12)
+    opt = mdp.solve()
+    greedy = mdp.evaluate(make_policy("greedy", small, 2, mdp.costs))
+    step = mdp.evaluate_table(mdp.improve(greedy.value[0])).cost
+    assert opt.bounds[0] <= step * (1 + 1e-9) and step <= greedy.cost * (1 + 1e-7)
+    again = mdp.evaluate_table(mdp.improve(opt.value[0])).cost  # the optimum is a fixed point
+    assert again == pytest.approx(opt.cost, rel=1e-6)
+
+
 @pytest.mark.parametrize("seed, channels, scenario, optimal, greedy", [
     (0, "transition", 2, 18.693, 18.907),
     (0, "paper", 1, 17.767, 17.801),
@@ -186,6 +196,7 @@ def test_cli_json_and_model(tmp_path, small, capsys):
     assert report["optimal"] <= min(report["greedy"], report["tiny-s2"])
     assert report["ratio"] == pytest.approx(report["greedy"] / report["optimal"])
     assert set(report["cap_check"]["relative_change"]) == {"optimal", "greedy", "tiny-s2"}
+    assert report["optimal"] <= report["lookahead"] <= report["greedy"] * (1 + 1e-7)
 
 
 def test_cli_errors_name_the_limit_and_the_field(tmp_path, small):
