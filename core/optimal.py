@@ -266,11 +266,12 @@ class CappedMDP:
         return self._action_laws
 
     def expect(self, v: np.ndarray) -> np.ndarray:
-        """``E[v(tau, g') | g]`` for ``v`` (..., G, T): one contraction per (sensor, channel)."""
-        lead = v.ndim - 2
-        x = v.reshape(*v.shape[:-2], *(self.n_levels,) * len(self.pair_transitions), -1)
+        """``E[v(tau, g') | g]`` for ``v`` (..., G, T): one contraction per (sensor, channel),
+        pair i's axis being the middle one of ``(H^i, H, rest)`` (a batched matmul, no
+        transposes)."""
+        x, h = v, self.n_levels
         for i, p in enumerate(self.pair_transitions):
-            x = np.moveaxis(np.tensordot(p, x, axes=([1], [lead + i])), 0, lead + i)
+            x = np.matmul(p, x.reshape(*v.shape[:-2], h**i, h, -1))
         return x.reshape(v.shape)
 
     def state_index(self, aoi, csi) -> tuple[np.ndarray, np.ndarray]:
@@ -440,6 +441,18 @@ class CappedMDP:
             law = self.policy_law(policy, period, progress)
         return self._iterate(lambda p, o: law[p, :, o], len(law), tol, max_sweeps,
                              progress, "evaluate", v0)
+
+    def horizon_cost(self, law: np.ndarray, horizon: int) -> np.ndarray:
+        """(G, T) expected sum cost of the state and the next ``horizon - 1`` ones under the
+        stationary policy of ``law`` (1, G, 2^N, T): ``T_pi^horizon 0``. :meth:`improve` on it
+        is the lookahead over every action with the policy's ``horizon - 1``-slot rollouts
+        (infinitely many) as the value; ``horizon = 1`` is the exact one-slot (myopic) best."""
+        if len(law) != 1:
+            raise ValueError(f"law: a stationary policy's (period 1), got period {len(law)}")
+        v = np.zeros((1, self.n_channel_states, self.n_aoi_states))
+        for _ in range(horizon):
+            v = self._policy_backup(v, lambda p, o: law[p, :, o])
+        return v[0]
 
     def evaluate_table(self, table, tol: float = 1e-7, max_sweeps: int = 10_000,
                        progress=_NullBar) -> Solution:

@@ -118,6 +118,15 @@ def test_costs_and_next_states_by_hand(small):
     assert g.tolist() == [11] and mdp.aoi[t[0]].tolist() == [2, 5]
 
 
+def test_channel_expectation_is_the_product_chain():
+    spec = generate(1, 2, 0, gain_levels="transition")  # two pairs
+    mdp = CappedMDP(spec, 2, 3)
+    v = np.random.default_rng(1).random((2, 64, 3))
+    p = spec.transitions_array
+    product = np.kron(p[0, 0], p[0, 1])  # levels (pair 0, pair 1), pair 1 fastest: g's order
+    np.testing.assert_allclose(mdp.expect(v), product @ v, rtol=1e-12)
+
+
 @pytest.mark.parametrize("scenario", [1, 2, 3])
 def test_optimum_is_never_above_a_policy(small, scenario):
     mdp = CappedMDP(small, scenario, 12)
@@ -138,6 +147,14 @@ def test_lookahead_on_the_greedy_improves_it(small):
     assert opt.bounds[0] <= step * (1 + 1e-9) and step <= greedy.cost * (1 + 1e-7)
     again = mdp.evaluate_table(mdp.improve(opt.value[0])).cost  # the optimum is a fixed point
     assert again == pytest.approx(opt.cost, rel=1e-6)
+
+
+def test_horizon_cost_grows_by_the_average_cost(small):
+    mdp = CappedMDP(small, 2, 12)
+    law = mdp.policy_law(make_policy("greedy", small, 2, mdp.costs))
+    np.testing.assert_array_equal(mdp.horizon_cost(law, 1), np.broadcast_to(mdp.cost, (64, 144)))
+    step = mdp.horizon_cost(law, 81) - mdp.horizon_cost(law, 80)
+    np.testing.assert_allclose(step, mdp.evaluate(law=law).cost, rtol=1e-6)
 
 
 @pytest.mark.parametrize("seed, channels, scenario, optimal, greedy", [
