@@ -75,7 +75,8 @@ CAP_TOLERANCE = 1e-4
 #: Array entries per chunk of channel states in a minimisation (memory of the temporaries).
 CHUNK = 1 << 22
 #: Weight of T V in a sweep, ``V <- (1 - a) V + a T V``: below 1 for aperiodicity (phases of a
-#: periodic policy), 0.9 converging in about a third fewer sweeps than 0.5 here.
+#: periodic policy). At (2,1), 0.9 takes 31 sweeps to evaluate the greedy and 56 to solve, where
+#: 0.5 takes 70 and 89.
 DAMPING = 0.9
 
 
