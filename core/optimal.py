@@ -66,8 +66,9 @@ from core.plant import CostTable
 
 #: Largest number of states (G T, times the period of a periodic policy) this module enumerates.
 MAX_STATES = 20_000_000
-#: Largest states x actions x outcomes of one minimisation sweep (work and memory grow with it).
-MAX_WORK = 20_000_000_000
+#: Largest states x actions x outcomes of one minimisation sweep (its work grows with it: (3,1)
+#: at K = 20 is 4.1e9, about 5 s a minimisation here).
+MAX_WORK = 10_000_000_000
 #: Largest outcome law of a given policy held in memory (states x outcomes, float64 entries).
 MAX_LAW = 60_000_000
 #: Relative change the raised cap may make (DESIGN: raising K changes the result by < 1e-4).
@@ -178,7 +179,8 @@ class CappedMDP:
         Scenarios 2, 3: power levels ``p_max / 2^k``, k < levels (the greedy's: 4).
     costs : CostTable, optional (shared with the policies to evaluate).
 
-    Raises ``ValueError`` naming ``MAX_STATES`` or ``MAX_WORK`` when the system is too large.
+    Raises ``ValueError`` naming ``MAX_STATES`` when the system is too large to enumerate
+    (and :meth:`action_laws` one naming ``MAX_WORK`` where it is too large to minimise over).
     """
 
     def __init__(self, spec, scenario: int, aoi_cap: int = 30, levels: int = POWER_LEVELS,
@@ -201,12 +203,6 @@ class CappedMDP:
                 f"system: too large to enumerate: K^N x H^(NM) = {aoi_cap}^{n} x {h}^{n * m} = "
                 f"{states:,} states, above MAX_STATES = {MAX_STATES:,} (lower the AoI cap or "
                 "use a smaller system)")
-        work = states * self.n_actions * self.n_outcomes
-        if work > MAX_WORK:
-            raise ValueError(
-                f"system: too large to enumerate: {states:,} states x {self.n_actions:,} "
-                f"actions x {self.n_outcomes} outcomes = {work:,}, above MAX_WORK = "
-                f"{MAX_WORK:,} (lower the AoI cap or the power levels, or use a smaller system)")
         self.costs = CostTable(spec.plant_matrices()) if costs is None else costs
         self.aoi_shape = (aoi_cap,) * n
         tau = np.stack(np.unravel_index(np.arange(self.n_aoi_states), self.aoi_shape), -1) + 1
@@ -253,8 +249,17 @@ class CappedMDP:
         return delivery_law(decoding.failure(), decoding.chain)
 
     def action_laws(self) -> np.ndarray:
-        """(G, A, 2^N) outcome law of every action in every channel state."""
+        """(G, A, 2^N) outcome law of every action in every channel state; raises
+        ``ValueError`` naming ``MAX_WORK`` where minimising over the actions is too much work."""
         if self._action_laws is None:
+            states = self.n_channel_states * self.n_aoi_states
+            work = states * self.n_actions * self.n_outcomes
+            if work > MAX_WORK:
+                raise ValueError(
+                    f"system: too large to enumerate: {states:,} states x {self.n_actions:,} "
+                    f"actions x {self.n_outcomes} outcomes = {work:,}, above MAX_WORK = "
+                    f"{MAX_WORK:,} (lower the AoI cap or the power levels, or use a smaller "
+                    "system)")
             acts = self.actions()
             a, g = self.n_actions, self.n_channel_states
             out = np.empty((g, a, self.n_outcomes))
@@ -408,13 +413,19 @@ class CappedMDP:
             bar.close()
         raise RuntimeError(f"max_sweeps: no convergence in {max_sweeps} sweeps")
 
+    def check_law_size(self, period: int = 1) -> None:
+        """Raise ``ValueError`` naming ``MAX_LAW`` or ``MAX_STATES`` if a policy of ``period``
+        phases is too large to evaluate (:meth:`policy_law`)."""
+        states = period * self.n_channel_states * self.n_aoi_states
+        if states > MAX_STATES or states * self.n_outcomes > MAX_LAW:
+            raise ValueError(f"system: a policy's law has {states * self.n_outcomes:,} entries "
+                             f"over {states:,} states, above MAX_LAW = {MAX_LAW:,} (or "
+                             f"MAX_STATES = {MAX_STATES:,}); lower the AoI cap")
+
     def policy_law(self, policy, period: int = 1, progress=_NullBar) -> np.ndarray:
         """(P, G, 2^N, T) outcome law of ``policy(aoi, csi, slot) -> Allocation`` in every
         state, phase p calling it with ``slot = p`` (P = ``period``)."""
-        size = period * self.n_channel_states * self.n_aoi_states * self.n_outcomes
-        if period * self.n_channel_states * self.n_aoi_states > MAX_STATES or size > MAX_LAW:
-            raise ValueError(f"system: a policy's law has {size:,} entries, above MAX_LAW = "
-                             f"{MAX_LAW:,} (or its states exceed MAX_STATES = {MAX_STATES:,})")
+        self.check_law_size(period)
         t = self.n_aoi_states
         out = np.empty((period, self.n_channel_states, self.n_outcomes, t))
         bar = progress(desc="policy", unit="state", total=period * self.n_channel_states * t)
@@ -550,6 +561,7 @@ def run(spec, scenario: int, *, levels: int = POWER_LEVELS, aoi_cap: int = 30,
     from core.policies import make_policy
 
     mdp = CappedMDP(spec, scenario, aoi_cap, levels)
+    mdp.check_law_size()  # before the solve, not after it
     report = {"scenario": scenario, "n_sensors": spec.n_sensors, "n_channels": spec.n_channels,
               "aoi_cap": aoi_cap, "levels": levels, "states": mdp.n_channel_states *
               mdp.n_aoi_states, "actions": mdp.n_actions}

@@ -225,5 +225,7 @@ def test_cli_errors_name_the_limit_and_the_field(tmp_path, small):
     small.save(path)
     with pytest.raises(SystemExit, match="--model: s1-n10-m5 is for scenario 1"):
         main(["--system", str(path), "--scenario", "2", "--model", "s1-n10-m5"])
+    with pytest.raises(ValueError, match="MAX_WORK"):
+        CappedMDP(generate(3, 1, 0, gain_levels="transition"), 2, 30).action_laws()
     with pytest.raises(SystemExit, match="aoi_cap"):
         main(["--system", str(path), "--scenario", "2", "--aoi-cap", "1"])
