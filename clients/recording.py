@@ -1,7 +1,7 @@
 """rerun side of the client: what is logged, how it is batched, and the default blueprint.
 
 Entities are named metric first (rerun 0.41 blueprint filters like ``$origin/*/aoi`` match
-nothing; ``/**`` suffixes work). ``p`` is a policy label (the actor's, e.g. ``ppo``, then the
+nothing; ``/**`` suffixes work). ``p`` is a policy label (``actor``, then the
 baselines), ``n`` a sensor index. The comparison entities hold one series per policy, in the
 order of the run with the actor first, because the viewer lists the series of one entity in
 that order but sorts separate entities by path (alphabetically):
@@ -85,7 +85,7 @@ def policy_color(k: int) -> tuple[int, int, int]:
 
 
 def policy_key(labels: list[str], k: int) -> str:
-    """``"ppo (blue)"``: the k-th policy with its colour, as titles and the league name it."""
+    """``"actor (blue)"``: the k-th policy with its colour, as titles and the league name it."""
     return f"{labels[k]} ({_POLICY_COLOR_NAMES[k % len(_POLICY_COLOR_NAMES)]})"
 
 

@@ -374,7 +374,7 @@ def _run(args: argparse.Namespace, console=None) -> int:
             model_id = choose_model(client.models(), args.model)
             card = client.card(model_id)
             scenario, spec = check_card(card, model_id)
-            policies = _remote_policies(names, card, client, model_id, scenario, spec)
+            policies = _remote_policies(names, client, model_id, scenario, spec)
             world = World.from_spec(spec, scenario, n_policies=len(policies), seed=args.seed)
             recorder, target = (None, None) if args.no_rerun else _recorder(
                 args, model_id, scenario, spec, world, [p.name for p in policies])
@@ -419,14 +419,12 @@ def _run(args: argparse.Namespace, console=None) -> int:
                 pass
 
 
-def _remote_policies(names, card: dict, client: ServiceClient, model_id: str, scenario: int,
+def _remote_policies(names, client: ServiceClient, model_id: str, scenario: int,
                      spec) -> list[RemotePolicy]:
-    """One RemotePolicy per name; the model's actor is labelled with its card's policy."""
-    actor_label = str(card.get("policy") or ACTOR)
-    if actor_label in BASELINES:  # a card naming its policy like a baseline
-        actor_label += "_actor"
+    """One RemotePolicy per name; the model's actor is labelled ``actor``, as the service's
+    ``?policy=`` names it (its card's ``policy`` says how it was made)."""
     shape = (scenario, spec.n_sensors, spec.n_channels, spec.radio.p_max_w)
-    return [RemotePolicy(actor_label, client, model_id, *shape) if name == ACTOR
+    return [RemotePolicy(ACTOR, client, model_id, *shape) if name == ACTOR
             else RemotePolicy(name, client, model_id, *shape, baseline=name) for name in names]
 
 

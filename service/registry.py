@@ -205,7 +205,7 @@ class LoadedModel(Decider):
 
     def summary(self) -> dict:
         return {"id": self.id, "available": True, "reason": None, "scenario": self.scenario,
-                "mapping": self.mapping, "policy": self.card.policy,
+                "mapping": self.mapping, "trained_by": self.card.policy,
                 "n_sensors": self.n_sensors, "n_channels": self.n_channels,
                 "virtual_dim": self.virtual_dim, "baselines": sorted(self.baselines),
                 "version": self.card.version}

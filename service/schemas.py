@@ -109,7 +109,9 @@ class ModelSummary(BaseModel):
     scenario: int | None = Field(None, description="Multiple-access scenario (1, 2 or 3).")
     mapping: str | None = Field(None, description="Action mapping (core.mapping.MAPPINGS): "
                                 "'proposed', 'naive', 'assign' or 'pack'.")
-    policy: str | None = Field(None, description="The trained policy's name from the card.")
+    trained_by: str | None = Field(None, description="How the actor was made (the card's "
+                                   "'policy': 'ppo', 'dqn', ...); allocate serves it as "
+                                   "?policy=actor.")
     n_sensors: int | None = Field(None, description="N, sensors (length of aoi).")
     n_channels: int | None = Field(None, description="M, channels (length of each csi row).")
     virtual_dim: int | None = Field(None, description="D, the actor's output size.")

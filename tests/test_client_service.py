@@ -67,8 +67,7 @@ def test_live_run_compares_policies_and_logs_every_slot(service, client_models, 
     summary = json.loads(out)
     assert summary["slots"] == 200 and summary["scenario"] == 2 and summary["model"] == MODEL
     names = [p["name"] for p in summary["policies"]]
-    actor = json.loads((client_models / MODEL / "card.json").read_text())["policy"]
-    assert names == [actor, "greedy", "round_robin"]  # the actor is named by its card
+    assert names == ["actor", "greedy", "round_robin"]  # as ?policy= names it
     for p in summary["policies"]:
         assert p["avg_sum_mse"] >= summary["floor"] - 1e-9
         assert p["latency_ms"]["p50"] > 0 and p["latency_ms"]["p99"] >= p["latency_ms"]["p50"]
@@ -96,7 +95,8 @@ def test_same_seed_gives_identical_traces_through_the_service(service, capsys):
 
 def test_human_summary_and_default_recording(service, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    code, out, err = cli(capsys, "--url", service, "--slots", 20, "--api-key", KEY)
+    code, out, err = cli(capsys, "--url", service, "--model", MODEL, "--slots", 20,
+                         "--api-key", KEY)
     assert code == 0, err
     saved = list((tmp_path / "runs").glob("*.rrd"))
     assert len(saved) == 1
@@ -120,8 +120,8 @@ def test_connect_streams_to_a_running_viewer(service, capsys):
                 break
             except OSError:
                 time.sleep(0.1)
-        code, out, err = cli(capsys, "--url", service, "--api-key", KEY, "--slots", 20,
-                             "--connect", url)
+        code, out, err = cli(capsys, "--url", service, "--model", MODEL, "--api-key", KEY,
+                             "--slots", 20, "--connect", url)
         assert code == 0, err
         assert f"streamed to the rerun viewer at {url}" in out
     finally:
@@ -151,12 +151,13 @@ def test_4xx_detail_is_printed(service, capsys):
 
 
 def test_unreachable_viewer_and_bad_arguments(service, capsys, monkeypatch):
-    code, _, err = cli(capsys, "--url", service, "--api-key", KEY, "--slots", 5,
+    code, _, err = cli(capsys, "--url", service, "--model", MODEL, "--api-key", KEY, "--slots", 5,
                        "--connect", f"rerun+http://127.0.0.1:{demo.free_port()}/proxy")
     assert code == 6 and "no rerun viewer at" in one_error_line(err)
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    code, _, err = cli(capsys, "--url", service, "--api-key", KEY, "--slots", 5, "--spawn")
+    code, _, err = cli(capsys, "--url", service, "--model", MODEL, "--api-key", KEY,
+                       "--slots", 5, "--spawn")
     assert code == 6 and "--spawn: no display" in one_error_line(err)
     code, _, err = cli(capsys, "--url", "ftp://example", "--no-rerun")
     assert code == 1 and "--url" in one_error_line(err)
