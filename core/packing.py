@@ -12,11 +12,10 @@ scenario's own decoder.
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from core import kernels
 from core.access import irc_sic_decoding, sic_decoding
 from core.bler import block_error_rate
 
@@ -49,83 +48,18 @@ def pack(weight, csi, power_levels, radio, allowed=None):
 
     Each channel's group is kept in sensor order (the decoder's tie rule), so a candidate
     group is the group with the new sensor slotted in; its failure probabilities are those of
-    :func:`core.access.sic_decoding` on one channel, computed by :func:`_group_failure`.
+    :func:`core.access.sic_decoding` on one channel, with its arithmetic (the compiled loop
+    :func:`core.kernels.pack`; tests/oracles.py ``pack_v1`` is the numpy version it equals
+    bit for bit). Memory O(B N M).
     """
-    weight = np.asarray(weight, dtype=np.float64)
-    csi = np.asarray(csi, dtype=np.float64)
-    levels = np.asarray(power_levels, dtype=np.float64)
-    b, n, m = csi.shape
-    n_levels = levels.shape[-1]
-    rows = np.arange(b)
-    members = np.full((b, m, n), n)  # sensor ids per channel group, ascending; n = empty
-    received = np.zeros((b, m, n))  # their received powers, watts
-    count = np.zeros((b, m), dtype=np.int64)
-    value = np.zeros((b, m))  # sum_k (1 - f_k) w_k of each group
-    channel = np.full((b, n), -1, dtype=np.int64)
-    power = np.zeros((b, n))
-    weight_of = np.concatenate([weight, np.zeros((b, 1))], axis=1)  # id n weighs 0
-    allowed = None if allowed is None else np.asarray(allowed)
-    slots = np.arange(n)
-    grid_b, grid_c = rows[:, None, None], np.arange(m)[None, :, None]  # (B, M, k) indexing
-    args = (radio.noise_w, radio.blocklength, radio.rate)
-    for sensor in np.argsort(-weight, axis=-1, kind="stable").T:  # (B,) j-th heaviest
-        k = int(count.max()) + 1
-        idx = slots[:k]
-        # Candidate groups (B, M, k): the group with the sensor at its place in id order.
-        at = (members[:, :, : k - 1] < sensor[:, None, None]).sum(-1)[..., None]  # (B, M, 1)
-        here = idx == at
-        src = idx - (idx > at)  # slot i takes member i, or member i - 1 after the sensor
-        ids = np.where(here, sensor[:, None, None], members[grid_b, grid_c, src])
-        new_rx = csi[rows, sensor][:, :, None] * levels[rows, sensor][:, None, :]  # (B, M, L)
-        rx = np.where(here[:, :, None, :], new_rx[..., None],
-                      received[grid_b, grid_c, src][:, :, None, :])  # (B, M, L, k)
-        failure = _group_failure(rx, *args)
-        rise = ((1.0 - failure) * weight_of[grid_b, ids][:, :, None, :]).sum(-1)
-        rise -= value[:, :, None]  # (B, M, L)
-        if allowed is not None:
-            rise = np.where(allowed[rows, sensor][:, :, None], rise, -np.inf)
-        # Near-ties (rounding in the group sums) go to the first candidate, whatever the
-        # scale of the weights: the packing depends only on their order and ratios.
-        flat = rise.reshape(b, m * n_levels)
-        top = flat.max(-1, keepdims=True)
-        best = np.argmax(flat >= top - TIE * weight[rows, sensor][:, None], axis=-1)
-        c, lvl = np.divmod(best, n_levels)
-        take = np.flatnonzero(rise[rows, c, lvl] > 0)
-        if take.size == 0:
-            continue
-        c, lvl, s_ = c[take], lvl[take], sensor[take]
-        members[take, c, :k] = ids[take, c]
-        received[take, c, :k] = rx[take, c, lvl]
-        count[take, c] += 1
-        value[take, c] += rise[take, c, lvl]
-        channel[take, s_] = c
-        power[take, s_] = levels[take, s_, lvl]
-    return channel, power
-
-
-def _group_failure(rx, noise, blocklength, rate):
-    """Failure probabilities (..., k) of one channel's SIC group, received powers ``rx``
-    (..., k) watts in sensor order (0 = empty): :func:`core.access.sic_decoding` on a single
-    channel, with its arithmetic (the same sums in the same order, so the same bits) and
-    without its general checks and masks (tests/test_packing.py compares the two)."""
-    eye, lower = _masks(rx.shape[-1])
-    sent = rx > 0
-    rx_j, rx_n = rx[..., None, :], rx[..., :, None]
-    # [n, j]: j is decoded before n (stronger; ties: lower index), or j is n. An empty j (rx 0)
-    # is never before a sent n, and rows of empty n are masked out at the end.
-    first = np.where(lower, rx_j >= rx_n, rx_j > rx_n) | eye
-    sinr = rx / (np.where(first, 0.0, rx_j).sum(-1) + noise)  # the later ones interfere
-    eps = block_error_rate(sinr, blocklength, rate)  # exactly 1 where empty (sinr 0)
-    with np.errstate(divide="ignore"):
-        log_ok = np.where(sent, np.log1p(-eps), 0.0)
-    total = np.where(first, log_ok[..., None, :], 0.0).sum(-1)
-    return np.where(sent, 0.0 - np.expm1(total), 1.0)
-
-
-@functools.cache
-def _masks(k: int) -> tuple[np.ndarray, np.ndarray]:
-    """(k, k) bool: the identity, and ``[n, j] = j < n``."""
-    return np.eye(k, dtype=bool), np.tri(k, k, -1, bool)
+    weight = np.ascontiguousarray(weight, dtype=np.float64)
+    csi = np.ascontiguousarray(csi, dtype=np.float64)
+    levels = np.ascontiguousarray(power_levels, dtype=np.float64)
+    allowed = (np.ones(csi.shape, dtype=bool) if allowed is None
+               else np.ascontiguousarray(np.broadcast_to(allowed, csi.shape), dtype=bool))
+    order = np.argsort(-weight, axis=-1, kind="stable")  # (B, N) heaviest first
+    return kernels.pack(weight, csi, levels, allowed, order, float(radio.noise_w),
+                        kernels.radio_args(radio), TIE)
 
 
 def assign(weight, csi, cap, radio, allowed=None):
