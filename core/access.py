@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from core import kernels
 from core.bler import block_error_rate
 
 UNSCHEDULED = np.iinfo(np.int64).max  # order key of a sensor that is never decoded
@@ -159,43 +160,11 @@ _SURE = 1e-20  # a step this reliable cannot change any product of (1 - eps) in 
 _REFRESH_ABOVE = 1e3  # error growth of the rank-one updates above which Y is rebuilt
 #: Rows whose trace of R = I + H^T H (a bound on its condition number) is below this keep
 #: Y = H R^-1 with rank-one downdates (the paper's gains give 1e9 at most); the others take an
-#: SVD per round (:func:`_irc_sinr`), 3x slower at (50, 25) but right for any gain.
+#: SVD per round, 3x slower at (50, 25) but right for any gain.
 _INVERSE_BELOW = 1e10
 #: SINRs this close (relative) are a tie, resolved to the lower index: the SVD does not give
 #: bit-identical rows for identical signatures, and float64 SINRs carry ~1e-12 of error anyway.
 _TIE = 1e-9
-
-
-def _signal_times_inverse(h: np.ndarray, remaining: np.ndarray) -> np.ndarray:
-    """``Y = H R^-1`` (B, N, M) with ``R = I + sum_{remaining i} h_i h_i^T`` (noise units)."""
-    hr = np.where(remaining[..., None], h, 0.0)
-    r = hr.transpose(0, 2, 1) @ hr  # batched BLAS, far faster than einsum here
-    r[:, np.arange(h.shape[-1]), np.arange(h.shape[-1])] += 1.0
-    return h @ np.linalg.inv(r)  # R is symmetric, so H R^-1 = (R^-1 H^T)^T
-
-
-def _irc_sinr(h: np.ndarray, remaining: np.ndarray) -> np.ndarray:
-    """IRC SINR (B, N) of every remaining signal against the other remaining ones and noise.
-
-    ``h`` (B, N, M) in noise units, ``R = I + H_rem^T H_rem``, ``s_n = h_n^T R^-1 h_n`` and
-    SINR ``s_n / (1 - s_n)`` (matrix inversion lemma). R's condition number is ~ gain * p /
-    noise, 1e20 and more at the accepted gains, where inverting it fails or returns garbage.
-    With the full SVD ``H_rem = U S V^T`` instead, ``s_n = sum_k U_nk^2 S_k^2 / (1 + S_k^2)``
-    and, the rows of ``U`` being orthonormal, ``1 - s_n = sum_k U_nk^2 / (1 + S_k^2)`` (S
-    padded with zeros): sums of positive terms, right for any gain.
-    """
-    hr = np.where(remaining[..., None], h, 0.0)
-    u, sv, _ = np.linalg.svd(hr, full_matrices=True)
-    # Singular values under the SVD's own error (numpy.linalg.matrix_rank's tolerance) are
-    # zero: as computed, ~1e3 where the rank is 1 at S = 1e19, they would pass for signal.
-    rtol = max(h.shape[1:]) * np.finfo(np.float64).eps
-    sv = np.where(sv > rtol * sv[:, :1], sv, 0.0)
-    s2 = np.zeros(u.shape[:2])
-    s2[:, :sv.shape[-1]] = sv * sv
-    w = u * u
-    s = (w * (s2 / (1.0 + s2))[:, None, :]).sum(-1)
-    one_minus_s = (w / (1.0 + s2)[:, None, :]).sum(-1)
-    return np.where(remaining, s / np.maximum(one_minus_s, 1e-300), -np.inf)
 
 
 def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding:
@@ -210,7 +179,8 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
     By the matrix inversion lemma that SINR is ``s_n / (1 - s_n)`` with
     ``s_n = h_n^T R^-1 h_n`` and ``R`` the covariance of *all* remaining signals plus noise,
     so one inverse serves every sensor of a round; where ``R`` is too ill-conditioned to
-    invert (trace above ``_INVERSE_BELOW``), one SVD per round does (:func:`_irc_sinr`).
+    invert (trace above ``_INVERSE_BELOW``), one SVD per round does. The rounds run row by
+    row in :func:`core.kernels.irc_sic` (tests/oracles.py keeps the numpy version).
     Two exact shortcuts keep rounds few:
 
     - Signals whose step error is below ``_SURE`` (1e-20) are all decoded in one round:
@@ -229,68 +199,9 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
     n_sensors, n_channels = gains.shape[-2:]
     # Noise units: R = I + H^T H.
     h = np.sqrt(power * gains / noise).reshape(-1, n_sensors, n_channels)
-    b = h.shape[0]
-    scheduled = (h > 0).any(-1)  # (B, N)
-    remaining = scheduled.copy()
-    step_eps = np.ones((b, n_sensors))
-    order = np.full((b, n_sensors), UNSCHEDULED, dtype=np.int64)
-    decoded = np.zeros(b, dtype=np.int64)  # steps taken so far in each row
-    alive = np.ones(b, dtype=bool)  # the chain can still succeed
-    well = n_channels + (h * h).sum((1, 2)) < _INVERSE_BELOW  # trace of R
-    y = np.zeros_like(h)
-    growth = np.full(b, np.inf)  # error growth of Y since it was last rebuilt
-    rows = np.arange(b)
-    all_well = bool(well.all())  # then no row takes the SVD path (the usual case)
-    while True:
-        active = alive & remaining.any(-1)
-        if not active.any():
-            break
-        stale = active & well & (growth > _REFRESH_ABOVE)
-        if stale.any():
-            y[stale] = _signal_times_inverse(h[stale], remaining[stale])
-            growth[stale] = 1.0
-        s = (y * h).sum(-1)
-        sinr = np.where(remaining, s / np.maximum(1.0 - s, 1e-300), -np.inf)
-        if not all_well:
-            ill = active & ~well
-            if ill.any():
-                sinr[ill] = _irc_sinr(h[ill], remaining[ill])
-        eps = block_error_rate(np.maximum(sinr, 0.0), blocklength, rate)
-        sure = remaining & (eps < _SURE) & active[:, None]
-        block = sure.any(-1)
-        single = active
-        if block.any():
-            # Block rounds: every sure signal at once, by decreasing SINR (ties: lower index).
-            rank = np.argsort(np.argsort(-np.where(sure, sinr, -np.inf), axis=-1,
-                                         kind="stable"), axis=-1, kind="stable")
-            order = np.where(sure, decoded[:, None] + rank, order)
-            step_eps = np.where(sure, eps, step_eps)
-            decoded += sure.sum(-1)
-            remaining &= ~sure
-            growth[block] = np.inf
-            single = active & ~block
-            if not single.any():
-                continue
-        # Uncertain rounds: the single strongest signal (first of the near-maxima), then a
-        # rank-one downdate where Y is kept.
-        near = sinr >= sinr.max(-1, keepdims=True) * (1.0 - _TIE)
-        r, p = rows[single], np.argmax(near, axis=-1)[single]
-        step_eps[r, p] = eps[r, p]
-        order[r, p] = decoded[r]
-        decoded[r] += 1
-        remaining[r, p] = False
-        alive[r] &= eps[r, p] < 1.0  # after a sure failure nothing more is delivered
-        if not all_well:
-            kept = well[r]
-            r, p = r[kept], p[kept]
-        # R^-1 += u u^T / (1 - s_p) with u = R^-1 h_p = Y[p]
-        coef = 1.0 / np.maximum(1.0 - s[r, p], 1e-300)
-        u = y[r, p]
-        y[r] += (np.einsum("bnm,bm->bn", y[r], h[r, p]) * coef[:, None])[..., None] * u[:, None, :]
-        growth[r] *= np.maximum(coef, 1.0)
-    # Scheduled sensors behind a sure failure are decoded after it and fail: keep them in the
-    # chain (step eps 1) so the order is complete.
-    order = np.where(scheduled & (order == UNSCHEDULED), n_sensors, order)
+    radio = kernels.bler_args(blocklength, rate)
+    step_eps, order = kernels.irc_sic(h, radio, (*kernels.below_band(*radio[:2], _SURE), _SURE),
+                                      _REFRESH_ABOVE, _INVERSE_BELOW, _TIE, UNSCHEDULED)
     return Decoding(
         step_eps=step_eps.reshape(*batch, n_sensors),
         chain=np.zeros((*batch, n_sensors), dtype=np.int64),

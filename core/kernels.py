@@ -77,33 +77,46 @@ def _np_sum(a, n):
     return _np_sum(a, half) + _np_sum(a[half:], n - half)
 
 
+#: Relative distance by which an SINR edge of core.bler.block_error_rate found by bisection is
+#: moved before it is trusted: far beyond any rounding wiggle of the function near the edge.
+MARGIN = 1e-6
+
+
+def _edge(blocklength: float, rate: float, holds) -> float:
+    """The SINR at which ``holds(eps)`` starts to hold as the SINR grows (eps =
+    core.bler.block_error_rate, decreasing), by bisection; 0 if it holds for every SINR > 0."""
+    def at(s):
+        return holds(float(block_error_rate(s, blocklength, rate)))
+
+    hi = 2.0**rate - 1.0  # eps = 1/2
+    while not at(hi):
+        hi *= 2.0
+    lo = hi
+    while lo > 0.0 and at(lo):
+        lo *= 0.5
+    for _ in range(2000):
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        lo, hi = (lo, mid) if at(mid) else (mid, hi)
+    return hi
+
+
 @functools.cache
 def saturation(blocklength: float, rate: float) -> tuple[float, float]:
     """SINRs ``(low, high)``: core.bler.block_error_rate is exactly 1 at or below ``low`` and
-    exactly 0 at or above ``high`` (each edge found by bisection on it, then moved 1e-6 into
-    the saturated side, far beyond any rounding wiggle), so :func:`bler` skips its libm calls
-    there: most SINRs of the paper's channels are."""
-    def eps(s):
-        return float(block_error_rate(s, blocklength, rate))
+    exactly 0 at or above ``high``, so :func:`bler` skips its libm calls there (most SINRs of
+    the paper's channels)."""
+    return ((1.0 - MARGIN) * _edge(blocklength, rate, lambda e: e < 1.0),
+            (1.0 + MARGIN) * _edge(blocklength, rate, lambda e: e == 0.0))
 
-    mid = 2.0**rate - 1.0  # eps = 1/2
-    high = mid
-    while eps(high) > 0.0:
-        high *= 2.0
-    below = mid
-    for _ in range(200):
-        if (nxt := 0.5 * (below + high)) in (below, high):
-            break
-        below, high = (below, nxt) if eps(nxt) == 0.0 else (nxt, high)
-    low = mid
-    while low > 0.0 and eps(low) < 1.0:
-        low *= 0.5
-    above = mid
-    for _ in range(200):
-        if low == 0.0 or (nxt := 0.5 * (low + above)) in (low, above):
-            break
-        low, above = (nxt, above) if eps(nxt) == 1.0 else (low, nxt)
-    return low * (1.0 - 1e-6), high * (1.0 + 1e-6)
+
+@functools.cache
+def below_band(blocklength: float, rate: float, level: float) -> tuple[float, float]:
+    """SINRs ``(lo, hi)``: the error rate is ``>= level`` at or below ``lo`` and ``< level``
+    at or above ``hi``; in between, compute it."""
+    edge = _edge(blocklength, rate, lambda e: e < level)
+    return (1.0 - MARGIN) * edge, (1.0 + MARGIN) * edge
 
 
 @njit(cache=True)
@@ -238,7 +251,133 @@ def _candidate(members, received, s, k, n, weight, ids, rx, w):
         w[i] = weight[ids[i]] if ids[i] < n else 0.0
 
 
-def radio_args(radio) -> tuple[float, float, float, float]:
-    """``(blocklength, rate, low, high)`` of a radio (a core.spec.Radio), :func:`bler`'s."""
-    blocklength, rate = float(radio.blocklength), float(radio.rate)
+def bler_args(blocklength, rate) -> tuple[float, float, float, float]:
+    """``(blocklength, rate, low, high)``: :func:`bler`'s arguments after the SINR."""
+    blocklength, rate = float(blocklength), float(rate)
     return (blocklength, rate, *saturation(blocklength, rate))
+
+
+@njit(cache=True)
+def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
+    """core.access.irc_sic_decoding's rounds, row by row: ``h`` (B, N, M) signatures in noise
+    units, ``radio`` as :func:`_group_value` has it, ``sure`` = (:func:`below_band` of the
+    sure level, the level), the other arguments core.access's constants. Returns ``step_eps`` (B, N) and
+    ``order`` (B, N) int64. Only the remaining sensors' rows of ``Y`` are kept up to date, and
+    an error rate is computed only where it is needed (a decoded step, an SINR in the band
+    where sure or not is not known from the SINR alone)."""
+    b, n, m = h.shape
+    sure_lo, sure_hi, sure_level = sure
+    step_eps = np.ones((b, n))
+    order = np.full((b, n), unscheduled, dtype=np.int64)
+    y = np.zeros((n, m))
+    s = np.zeros(n)
+    sinr = np.empty(n)
+    is_sure = np.empty(n, dtype=np.bool_)
+    u = np.empty(m)
+    terms = np.empty(m)
+    remaining = np.empty(n, dtype=np.bool_)
+    scheduled = np.empty(n, dtype=np.bool_)
+    for r in range(b):
+        hr = h[r]
+        for i in range(n):
+            scheduled[i] = False
+            for j in range(m):
+                scheduled[i] |= hr[i, j] > 0
+        remaining[:] = scheduled
+        well = m + (hr * hr).sum() < inverse_below  # trace of R = I + H^T H
+        decoded, alive, growth = 0, True, np.inf
+        while alive and remaining.any():
+            if well:
+                if growth > refresh_above:
+                    _signal_times_inverse(hr, remaining, y)
+                    growth = 1.0
+                for i in range(n):
+                    if remaining[i]:
+                        for j in range(m):
+                            terms[j] = y[i, j] * hr[i, j]
+                        s[i] = _np_sum(terms, m)
+                        sinr[i] = s[i] / max(1.0 - s[i], 1e-300)
+                    else:
+                        sinr[i] = -np.inf
+            else:
+                _irc_sinr(hr, remaining, sinr)
+            n_sure = 0
+            for i in range(n):
+                is_sure[i] = remaining[i] and (sinr[i] >= sure_hi or (
+                    sinr[i] > sure_lo and bler(max(sinr[i], 0.0), *radio) < sure_level))
+                n_sure += is_sure[i]
+            if n_sure:
+                # Block round: every sure signal at once, by decreasing SINR (ties: lower index).
+                ranked = np.argsort(np.where(is_sure, -sinr, np.inf), kind="mergesort")
+                for place in range(n_sure):
+                    i = ranked[place]
+                    order[r, i] = decoded + place
+                    step_eps[r, i] = bler(max(sinr[i], 0.0), *radio)
+                    remaining[i] = False
+                decoded += n_sure
+                growth = np.inf
+                continue
+            # Uncertain round: the first of the near-maxima, then a rank-one downdate of Y.
+            top = sinr.max() * (1.0 - tie)
+            p = 0
+            for i in range(n):
+                if sinr[i] >= top:
+                    p = i
+                    break
+            step_eps[r, p] = bler(max(sinr[p], 0.0), *radio)
+            order[r, p] = decoded
+            decoded += 1
+            remaining[p] = False
+            alive = step_eps[r, p] < 1.0  # after a sure failure nothing more is delivered
+            if well:
+                # R^-1 += u u^T / (1 - s_p) with u = R^-1 h_p = Y[p]
+                coef = 1.0 / max(1.0 - s[p], 1e-300)
+                u[:] = y[p]
+                for i in range(n):
+                    if remaining[i]:
+                        t = 0.0
+                        for j in range(m):
+                            t += y[i, j] * hr[p, j]
+                        t *= coef
+                        for j in range(m):
+                            y[i, j] += t * u[j]
+                growth *= max(coef, 1.0)
+        # Scheduled sensors behind a sure failure are decoded after it and fail: kept in the
+        # chain (step eps 1) so the order is complete.
+        for i in range(n):
+            if scheduled[i] and order[r, i] == unscheduled:
+                order[r, i] = n
+    return step_eps, order
+
+
+@njit(cache=True)
+def _signal_times_inverse(h, remaining, y):
+    """``Y = H R^-1`` with ``R = I + sum_{remaining i} h_i h_i^T`` (noise units), into the
+    remaining rows of ``y`` (N, M)."""
+    rows = np.flatnonzero(remaining)
+    hr = h[rows]
+    r = np.ascontiguousarray(hr.T) @ hr
+    for j in range(h.shape[1]):
+        r[j, j] += 1.0
+    y[rows] = hr @ np.linalg.inv(r)
+
+
+@njit(cache=True)
+def _irc_sinr(h, remaining, sinr):
+    """core.access's SVD form of the IRC SINRs (for R too ill-conditioned to invert) of one
+    row, into ``sinr`` (N,): ``s_n = sum_k U_nk^2 S_k^2 / (1 + S_k^2)``, ``1 - s_n =
+    sum_k U_nk^2 / (1 + S_k^2)`` (S padded with zeros), -inf where not remaining."""
+    n, m = h.shape
+    u, sv, _ = np.linalg.svd(h * remaining.reshape(-1, 1))
+    # Singular values under the SVD's own error are zero (numpy.linalg.matrix_rank's rule).
+    rtol = max(n, m) * np.finfo(np.float64).eps
+    s2 = np.zeros(n)
+    for k in range(sv.size):
+        s2[k] = sv[k] * sv[k] if sv[k] > rtol * sv[0] else 0.0
+    for i in range(n):
+        s, one_minus_s = 0.0, 0.0
+        for k in range(n):
+            w = u[i, k] * u[i, k]
+            s += w * (s2[k] / (1.0 + s2[k]))
+            one_minus_s += w / (1.0 + s2[k])
+        sinr[i] = s / max(one_minus_s, 1e-300) if remaining[i] else -np.inf

@@ -59,7 +59,7 @@ def pack(weight, csi, power_levels, radio, allowed=None):
                else np.ascontiguousarray(np.broadcast_to(allowed, csi.shape), dtype=bool))
     order = np.argsort(-weight, axis=-1, kind="stable")  # (B, N) heaviest first
     return kernels.pack(weight, csi, levels, allowed, order, float(radio.noise_w),
-                        kernels.radio_args(radio), TIE)
+                        kernels.bler_args(radio.blocklength, radio.rate), TIE)
 
 
 def assign(weight, csi, cap, radio, allowed=None):
