@@ -138,7 +138,7 @@ def bler(snr, blocklength, rate, low, high):
 def _group_value(rx, w, k, noise, radio, log_ok, terms, scratch):
     """``sum_i (1 - f_i) w_i`` of one channel's SIC group: ``rx``, ``w`` (k,) received powers
     (watts; 0 = empty slot) and weights in sensor order. The arithmetic of the numpy packing
-    (tests/oracles.py ``pack_v1``): masked length-k sums in slot order. ``radio`` is
+    (tests/oracles.py ``pack_v2``): masked length-k sums in slot order. ``radio`` is
     ``(blocklength, rate, low, high)`` (:func:`bler`'s arguments)."""
     for i in range(k):
         if rx[i] > 0:
@@ -146,7 +146,7 @@ def _group_value(rx, w, k, noise, radio, log_ok, terms, scratch):
                 later = rx[j] < rx[i] or (rx[j] == rx[i] and j > i)
                 scratch[j] = rx[j] if later else 0.0
             eps = bler(rx[i] / (_np_sum(scratch, k) + noise), *radio)
-            log_ok[i] = math.log1p(-eps)
+            log_ok[i] = -0.0 if eps == 0.0 else math.log1p(-eps)  # log1p(-0.0) is -0.0
         else:
             log_ok[i] = 0.0
     for i in range(k):
@@ -154,7 +154,9 @@ def _group_value(rx, w, k, noise, radio, log_ok, terms, scratch):
             for j in range(k):  # j decoded no later than i
                 first = rx[j] > rx[i] or (rx[j] == rx[i] and j <= i)
                 scratch[j] = log_ok[j] if first else 0.0
-            terms[i] = (1.0 - (0.0 - math.expm1(_np_sum(scratch, k)))) * w[i]
+            total = _np_sum(scratch, k)
+            # expm1 keeps the sign of a zero, and 0.0 - (+-0.0) is 0.0: a sure chain gives w.
+            terms[i] = w[i] if total == 0.0 else (1.0 - (0.0 - math.expm1(total))) * w[i]
         else:
             terms[i] = (1.0 - 1.0) * w[i]
     return _np_sum(terms, k)
@@ -164,7 +166,8 @@ def _group_value(rx, w, k, noise, radio, log_ok, terms, scratch):
 def pack(weight, csi, levels, allowed, order, noise, radio, tie):
     """core.packing.pack on arrays: ``weight`` (B, N), ``csi`` (B, N, M), ``levels`` (B, N, L)
     watts, ``allowed`` (B, N, M) bool, ``order`` (B, N) the visiting order (decreasing weight,
-    stable), ``radio`` as :func:`_group_value` has it. Returns channel (B, N) int64 (-1 = none) and power (B, N) watts.
+    stable), ``radio`` as :func:`_group_value` has it. Returns channel (B, N) int64 (-1 =
+    none) and power (B, N) watts.
 
     Candidate groups are padded to the batch's largest group + 1, as the numpy version's
     (B, M, L, k) tensors were, because numpy's summation order depends on that length.

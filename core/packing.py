@@ -49,7 +49,7 @@ def pack(weight, csi, power_levels, radio, allowed=None):
     Each channel's group is kept in sensor order (the decoder's tie rule), so a candidate
     group is the group with the new sensor slotted in; its failure probabilities are those of
     :func:`core.access.sic_decoding` on one channel, with its arithmetic (the compiled loop
-    :func:`core.kernels.pack`; tests/oracles.py ``pack_v1`` is the numpy version it equals
+    :func:`core.kernels.pack`; tests/oracles.py ``pack_v2`` is the numpy version it equals
     bit for bit). Memory O(B N M).
     """
     weight = np.ascontiguousarray(weight, dtype=np.float64)

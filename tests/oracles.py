@@ -6,7 +6,6 @@ import mpmath
 import numpy as np
 
 from core import access
-from core.access import sic_decoding
 from core.bler import block_error_rate
 from core.packing import TIE as PACK_TIE
 
@@ -66,40 +65,44 @@ def irc_sic_failure_loop(gains, power, noise, blocklength=200, rate=2.0, exact=F
     return fail
 
 
-def pack_v1(weight, csi, power_levels, radio, allowed=None):
-    """core.packing.pack as it was before its candidate groups were built in sensor order
-    (the exact oracle of the faster one: same arithmetic, so the same bits). Arguments and
-    returns as :func:`core.packing.pack`."""
+def pack_v2(weight, csi, power_levels, radio, allowed=None):
+    """core.packing.pack as numpy tensors over the batch, (B, M, L, k) candidates and their
+    (k, k) decoder masks, before it was compiled (core.kernels.pack): the exact oracle of the
+    compiled one (same arithmetic, so the same bits). Arguments and returns as
+    :func:`core.packing.pack`."""
     weight = np.asarray(weight, dtype=np.float64)
     csi = np.asarray(csi, dtype=np.float64)
     levels = np.asarray(power_levels, dtype=np.float64)
     b, n, m = csi.shape
     n_levels = levels.shape[-1]
     rows = np.arange(b)
-    members = np.full((b, m, n), n)  # sensor ids per channel group, n = empty
+    members = np.full((b, m, n), n)  # sensor ids per channel group, ascending; n = empty
     received = np.zeros((b, m, n))  # their received powers, watts
     count = np.zeros((b, m), dtype=np.int64)
     value = np.zeros((b, m))  # sum_k (1 - f_k) w_k of each group
     channel = np.full((b, n), -1, dtype=np.int64)
     power = np.zeros((b, n))
     weight_of = np.concatenate([weight, np.zeros((b, 1))], axis=1)  # id n weighs 0
+    allowed = None if allowed is None else np.asarray(allowed)
+    slots = np.arange(n)
+    grid_b, grid_c = rows[:, None, None], np.arange(m)[None, :, None]  # (B, M, k) indexing
+    args = (radio.noise_w, radio.blocklength, radio.rate)
     for sensor in np.argsort(-weight, axis=-1, kind="stable").T:  # (B,) j-th heaviest
         k = int(count.max()) + 1
-        # candidate groups (channel, level), channel-major: (B, M, L, k)
-        shape = (b, m, n_levels, k - 1)
-        ids = np.concatenate([np.broadcast_to(members[:, :, None, : k - 1], shape),
-                              np.broadcast_to(sensor[:, None, None, None], (*shape[:3], 1))], -1)
+        idx = slots[:k]
+        # Candidate groups (B, M, k): the group with the sensor at its place in id order.
+        at = (members[:, :, : k - 1] < sensor[:, None, None]).sum(-1)[..., None]  # (B, M, 1)
+        here = idx == at
+        src = idx - (idx > at)  # slot i takes member i, or member i - 1 after the sensor
+        ids = np.where(here, sensor[:, None, None], members[grid_b, grid_c, src])
         new_rx = csi[rows, sensor][:, :, None] * levels[rows, sensor][:, None, :]  # (B, M, L)
-        rx = np.concatenate([np.broadcast_to(received[:, :, None, : k - 1], shape),
-                             new_rx[..., None]], -1)
-        by_id = np.argsort(ids, axis=-1, kind="stable")  # sensor order: the decoder's tie rule
-        ids, rx = np.take_along_axis(ids, by_id, -1), np.take_along_axis(rx, by_id, -1)
-        failure = sic_decoding(np.ones((*rx.shape, 1)), np.zeros(rx.shape, dtype=np.int64), rx,
-                               radio.noise_w, radio.blocklength, radio.rate).failure()
-        w = np.take_along_axis(weight_of, ids.reshape(b, -1), 1).reshape(ids.shape)
-        rise = ((1.0 - failure) * w).sum(-1) - value[:, :, None]  # (B, M, L)
+        rx = np.where(here[:, :, None, :], new_rx[..., None],
+                      received[grid_b, grid_c, src][:, :, None, :])  # (B, M, L, k)
+        failure = _group_failure(rx, *args)
+        rise = ((1.0 - failure) * weight_of[grid_b, ids][:, :, None, :]).sum(-1)
+        rise -= value[:, :, None]  # (B, M, L)
         if allowed is not None:
-            rise = np.where(np.asarray(allowed)[rows, sensor][:, :, None], rise, -np.inf)
+            rise = np.where(allowed[rows, sensor][:, :, None], rise, -np.inf)
         # Near-ties (rounding in the group sums) go to the first candidate, whatever the
         # scale of the weights: the packing depends only on their order and ratios.
         flat = rise.reshape(b, m * n_levels)
@@ -110,9 +113,8 @@ def pack_v1(weight, csi, power_levels, radio, allowed=None):
         if take.size == 0:
             continue
         c, lvl, s_ = c[take], lvl[take], sensor[take]
-        slot = count[take, c]
-        members[take, c, slot] = s_
-        received[take, c, slot] = new_rx[take, c, lvl]
+        members[take, c, :k] = ids[take, c]
+        received[take, c, :k] = rx[take, c, lvl]
         count[take, c] += 1
         value[take, c] += rise[take, c, lvl]
         channel[take, s_] = c
@@ -120,15 +122,32 @@ def pack_v1(weight, csi, power_levels, radio, allowed=None):
     return channel, power
 
 
+def _group_failure(rx, noise, blocklength, rate):
+    """Failure probabilities (..., k) of one channel's SIC group, received powers ``rx``
+    (..., k) watts in sensor order (0 = empty): :func:`core.access.sic_decoding` on a single
+    channel, with its arithmetic (the same sums in the same order, so the same bits)."""
+    eye, lower = np.eye(rx.shape[-1], dtype=bool), np.tri(rx.shape[-1], k=-1, dtype=bool)
+    sent = rx > 0
+    rx_j, rx_n = rx[..., None, :], rx[..., :, None]
+    # [n, j]: j is decoded before n (stronger; ties: lower index), or j is n.
+    first = np.where(lower, rx_j >= rx_n, rx_j > rx_n) | eye
+    sinr = rx / (np.where(first, 0.0, rx_j).sum(-1) + noise)  # the later ones interfere
+    eps = block_error_rate(sinr, blocklength, rate)  # exactly 1 where empty (sinr 0)
+    with np.errstate(divide="ignore"):
+        log_ok = np.where(sent, np.log1p(-eps), 0.0)
+    total = np.where(first, log_ok[..., None, :], 0.0).sum(-1)
+    return np.where(sent, 0.0 - np.expm1(total), 1.0)
+
+
 def plan_v1(scenario, weight, csi, cap, radio, allowed=None, levels=4):
     """core.packing.plan as it was before it decoded both plans in one call (with
-    :func:`pack_v1`): the exact oracle of the faster one."""
+    :func:`pack_v2`): the exact oracle of the faster one."""
     from core.packing import assign, expected_delivery
 
     weight, csi = np.asarray(weight, dtype=np.float64), np.asarray(csi, dtype=np.float64)
     cap = np.broadcast_to(np.asarray(cap, dtype=np.float64), weight.shape)
     tried = cap[..., None] / 2.0 ** np.arange(levels)
-    channel, power = pack_v1(weight, csi, tried, radio, allowed)
+    channel, power = pack_v2(weight, csi, tried, radio, allowed)
     oma = assign(weight, csi, cap, radio, allowed)
     oma_power = np.where(oma >= 0, cap, 0.0)
     packed_value = expected_delivery(scenario, weight, csi, channel, power, radio)

@@ -3,11 +3,12 @@
 import numpy as np
 import pytest
 
-from core.access import decode
+from core.access import decode, sic_decoding
+from core.mapping import single_channel
 from core.packing import pack, plan, plan_failure
 from core.policies import make_policy
 from core.spec import generate
-from oracles import pack_v1, plan_v1, sic_failure_loop
+from oracles import irc_sic_decoding_v1, pack_v2, plan_v1, sic_failure_loop
 
 
 def pack_loop(weight, csi, levels, radio, allowed=None):
@@ -87,25 +88,63 @@ def test_noma_greedy_never_worse_than_the_oma_assignment(scenario, family):
                                           (10, 5, "paper"), (10, 5, "transition"),
                                           (24, 2, "paper"), (24, 2, "transition"),
                                           (50, 25, "paper")])
-def test_pack_equals_its_previous_version_bit_for_bit(family, n, m):
-    """The packing with candidate groups built in sensor order returns exactly what the
-    version that sorted every candidate group did (tests/oracles.pack_v1): same channels,
-    same powers, for batches, masks, weight ties and groups of 8 and more (N / M = 12)."""
+def test_pack_equals_the_numpy_version_bit_for_bit(family, n, m):
+    """The compiled packing (core.kernels.pack) returns exactly what the numpy version did
+    (tests/oracles.pack_v2): same channels, same powers, for batches and each row alone,
+    masks, weight ties and zeros, zero powers, and groups of 8 and more (N / M = 12), where
+    numpy's summation order changes with the batch's largest group."""
     spec = generate(n, m, seed=n + m, gain_levels=family)
     radio = spec.radio
     rng = np.random.default_rng(n * m)
-    b = 40 if n < 50 else 8
+    b = 60 if n < 50 else 12
     levels_of = spec.gain_levels_array
     csi = levels_of[rng.integers(0, len(levels_of), (b, n, m))]
     weight = rng.lognormal(0, 2, (b, n))
     weight[: b // 4] = np.round(weight[: b // 4])  # ties, zeros
+    weight[b // 4: b // 3] *= 1e-300  # tiny weights
     cap = radio.p_max_w * rng.uniform(0.05, 1.0, (b, n))
+    cap[-2:, ::3] = 0.0
     levels = cap[..., None] / 2.0 ** np.arange(4)
     for allowed in (None, rng.random((b, n, m)) < 0.7):
         channel, power = pack(weight, csi, levels, radio, allowed)
-        want_c, want_p = pack_v1(weight, csi, levels, radio, allowed)
+        want_c, want_p = pack_v2(weight, csi, levels, radio, allowed)
         np.testing.assert_array_equal(channel, want_c)
         np.testing.assert_array_equal(power, want_p)
+        for i in range(0, b, 4):
+            one = None if allowed is None else allowed[i:i + 1]
+            want = pack_v2(weight[i:i + 1], csi[i:i + 1], levels[i:i + 1], radio, one)
+            for got, exp in zip(pack(weight[i:i + 1], csi[i:i + 1], levels[i:i + 1], radio,
+                                     one), want):
+                np.testing.assert_array_equal(got, exp)
+
+
+@pytest.mark.parametrize("scenario", [2, 3])
+@pytest.mark.parametrize("n, m", [(10, 5), (50, 25)])
+def test_greedy_equals_the_numpy_version(scenario, n, m):
+    """The S2/S3 greedy on the compiled kernels decides exactly as on the numpy ones
+    (tests/oracles: pack_v2, irc_sic_decoding_v1, via plan_v1), batched and row by row, with
+    failure probabilities within 1e-12 of the numpy decoder's."""
+    spec = generate(n, m, seed=1)
+    rng = np.random.default_rng(n + scenario)
+    b = 30 if n < 50 else 6
+    aoi = rng.integers(1, 30, (b, n))
+    csi = spec.gain_levels_array[rng.integers(0, 8, (b, n, m))]
+    greedy = make_policy("greedy", spec, scenario)
+    got = greedy(aoi, csi)
+    weight = greedy.urgency(aoi)
+    channel, power = plan_v1(scenario, weight, csi, spec.radio.p_max_w, spec.radio)
+    want = single_channel(scenario, channel, power, m)
+    np.testing.assert_array_equal(got.power, want.power)
+    if scenario == 2:
+        np.testing.assert_array_equal(got.channel, want.channel)
+        old = sic_decoding(csi, channel, power, spec.radio.noise_w).failure()
+    else:
+        old = irc_sic_decoding_v1(csi, want.power, spec.radio.noise_w).failure()
+    np.testing.assert_allclose(got.failure, old, rtol=0, atol=1e-12)
+    for i in range(0, b, 3):
+        one = greedy(aoi[i:i + 1], csi[i:i + 1])
+        np.testing.assert_array_equal(one.power[0], got.power[i])
+        np.testing.assert_allclose(one.failure[0], got.failure[i], rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("scenario", [2, 3])

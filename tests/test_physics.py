@@ -213,3 +213,46 @@ def test_irc_sic_batch_mixing_ordinary_and_extreme_gains():
         if i % 2:
             np.testing.assert_allclose(fail[i], irc_sic_failure_loop(gains[i], power[i], NOISE),
                                        atol=1e-9)
+
+
+@pytest.mark.parametrize("n, m, density", [(6, 3, 0.6), (10, 5, 0.6), (20, 10, 0.6),
+                                           (50, 25, 1.0), (50, 25, 0.04)])
+def test_irc_sic_equals_the_numpy_version(n, m, density):
+    """The compiled IRC rounds (core.kernels.irc_sic) against the numpy rounds they replaced
+    (tests/oracles.irc_sic_decoding_v1), batched and row by row, on both sides of the
+    inverse/SVD switch: failure probabilities within 1e-12, the same order of every step that
+    is not sure (within a block of sure steps the order follows SINRs equal up to rounding,
+    and changes nothing), and the same deliveries from the same draws."""
+    from core.access import _SURE
+    from oracles import irc_sic_decoding_v1
+
+    rng = np.random.default_rng(n + m)
+    b = 40 if n < 50 else 16
+    gains = LEVELS[rng.integers(0, len(LEVELS), (b, n, m))]
+    gains[::4] *= 1e20
+    power = rng.uniform(0, P_MAX, (b, n, m)) * (rng.random((b, n, m)) < density)
+    got, want = irc_sic_decoding(gains, power, NOISE), irc_sic_decoding_v1(gains, power, NOISE)
+    np.testing.assert_allclose(got.failure(), want.failure(), rtol=0, atol=1e-12)
+    uncertain = want.step_eps >= _SURE
+    np.testing.assert_array_equal(np.where(uncertain, got.order, 0),
+                                  np.where(uncertain, want.order, 0))
+    u = rng.random((b, n))
+    np.testing.assert_array_equal(sample_delivery(got, u), sample_delivery(want, u))
+    for i in range(0, b, 5):
+        one = irc_sic_decoding(gains[i], power[i], NOISE)
+        np.testing.assert_allclose(one.failure(), got.failure()[i], rtol=0, atol=1e-12)
+
+
+def test_kernel_error_rate_is_core_bler_bit_for_bit():
+    """core.kernels.bler (scipy's ndtr through its C entry, the saturated ends skipped) gives
+    the bits of core.bler.block_error_rate, near the saturation edges too."""
+    import numba
+
+    from core.kernels import below_band, bler, bler_args
+
+    args = bler_args(200, 2.0)
+    edges = [*args[2:], *below_band(200.0, 2.0, 1e-20)]
+    snr = np.concatenate([[0.0, 1e-320, 1e300], np.logspace(-6, 8, 20001),
+                          *[e * (1 + np.linspace(-1e-5, 1e-5, 2001)) for e in edges]])
+    kernel = numba.njit(lambda x: [bler(v, *args) for v in x])
+    np.testing.assert_array_equal(np.array(kernel(snr)), block_error_rate(snr))
