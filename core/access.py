@@ -43,23 +43,20 @@ class Decoding(NamedTuple):
     order: np.ndarray
     solo: bool = False  # every sensor is a chain of its own (OMA): no N x N masks needed
 
-    def predecessors(self) -> np.ndarray:
-        """(..., N, N) bool: ``[n, j]`` is True iff step j must succeed for n to be delivered."""
-        scheduled = self.order != UNSCHEDULED
-        same = self.chain[..., :, None] == self.chain[..., None, :]
-        earlier = self.order[..., None, :] <= self.order[..., :, None]
-        return same & earlier & scheduled[..., None, :] & scheduled[..., :, None]
+    def _rows(self):
+        """step_eps, chain, order as contiguous (rows, N) arrays, the kernels' layout."""
+        n = self.order.shape[-1]
+        return (np.ascontiguousarray(self.step_eps, dtype=np.float64).reshape(-1, n),
+                np.ascontiguousarray(self.chain, dtype=np.int64).reshape(-1, n),
+                np.ascontiguousarray(self.order, dtype=np.int64).reshape(-1, n))
 
     def failure(self) -> np.ndarray:
-        """(..., N) exact probability that sensor n's packet is not delivered."""
+        """(..., N) exact probability that sensor n's packet is not delivered: 1 minus the
+        product of ``1 - eps`` over its chain's steps up to its own (in the log domain)."""
         scheduled = self.order != UNSCHEDULED
         if self.solo:
             return np.where(scheduled, self.step_eps, 1.0)
-        with np.errstate(divide="ignore"):
-            log_ok = np.log1p(-self.step_eps)
-        log_ok = np.where(scheduled, log_ok, 0.0)
-        total = np.where(self.predecessors(), log_ok[..., None, :], 0.0).sum(-1)
-        return np.where(scheduled, 0.0 - np.expm1(total), 1.0)  # 0 - x: never -0.0
+        return kernels.chain_failure(*self._rows(), UNSCHEDULED).reshape(self.order.shape)
 
 
 def sample_delivery(decoding: Decoding, uniforms: np.ndarray) -> np.ndarray:
@@ -76,11 +73,11 @@ def sample_delivery(decoding: Decoding, uniforms: np.ndarray) -> np.ndarray:
     -------
     (..., N) bool, True where the packet was decoded.
     """
-    step_ok = (uniforms >= decoding.step_eps) & (decoding.order != UNSCHEDULED)
     if decoding.solo:
-        return step_ok
-    blocked = decoding.predecessors() & ~step_ok[..., None, :]
-    return step_ok & ~blocked.any(-1)
+        return (uniforms >= decoding.step_eps) & (decoding.order != UNSCHEDULED)
+    u = np.ascontiguousarray(uniforms, dtype=np.float64).reshape(-1, decoding.order.shape[-1])
+    return kernels.chain_delivery(*decoding._rows(), u, UNSCHEDULED).reshape(
+        decoding.order.shape)
 
 
 def _scheduled_gain(gains: np.ndarray, channel: np.ndarray) -> np.ndarray:
@@ -138,21 +135,14 @@ def sic_decoding(gains, channel, power, noise, blocklength=200, rate=2.0) -> Dec
     """
     gains, channel, power = _check_shapes(gains, channel, power)
     received = _scheduled_gain(gains, channel) * power  # (..., N) watts
-    scheduled = received > 0
     n = received.shape[-1]
-    idx = np.arange(n)
-    same = (channel[..., :, None] == channel[..., None, :]) & scheduled[..., None, :]
-    # before[n, i]: signal i is decoded before signal n on the same channel.
-    stronger = received[..., None, :] > received[..., :, None]
-    tie_first = (received[..., None, :] == received[..., :, None]) & (idx[None, :] < idx[:, None])
-    before = same & (stronger | tie_first)
-    later = same & ~before & (idx[None, :] != idx[:, None])
-    interference = np.where(later, received[..., None, :], 0.0).sum(-1)
-    sinr = received / (interference + noise)
+    step_eps, position = kernels.sic(np.ascontiguousarray(received.reshape(-1, n)),
+                                     np.ascontiguousarray(channel, dtype=np.int64).reshape(-1, n),
+                                     float(noise), kernels.bler_args(blocklength, rate))
     return Decoding(
-        step_eps=np.where(scheduled, block_error_rate(sinr, blocklength, rate), 1.0),
+        step_eps=step_eps.reshape(received.shape),
         chain=channel,
-        order=np.where(scheduled, before.sum(-1), UNSCHEDULED),
+        order=np.where(position >= 0, position, UNSCHEDULED).reshape(received.shape),
     )
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from core import kernels
+
 
 def alias_tables(probabilities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Walker/Vose alias tables for each row of ``probabilities`` (R, H), rows summing to 1.
@@ -62,11 +64,12 @@ class MarkovChannels:
         The integer part of ``H u`` picks the column and its fractional part, uniform and
         independent of it, decides between the column and its alias.
         """
-        scaled = uniforms * self.n_levels
-        column = np.minimum(scaled.astype(np.int64), self.n_levels - 1)
-        entry = self._table[self._base + levels * self.n_levels + column]
-        alias = entry.astype(np.int64)  # floor: entries are >= 0
-        return np.where(scaled - column < entry - alias, column, alias)
+        levels = np.asarray(levels, dtype=np.int64)
+        shape = np.broadcast_shapes(levels.shape, np.shape(uniforms))
+        base = np.broadcast_to(self._base, shape).ravel()
+        return kernels.markov_step(np.broadcast_to(levels, shape).ravel(),
+                                   np.broadcast_to(uniforms, shape).astype(np.float64).ravel(),
+                                   self._table, base, self.n_levels).reshape(shape)
 
     def gains(self, levels: np.ndarray) -> np.ndarray:
         """Power gains (..., N, M) of the levels."""

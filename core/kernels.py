@@ -384,3 +384,87 @@ def _irc_sinr(h, remaining, sinr):
             s += w * (s2[k] / (1.0 + s2[k]))
             one_minus_s += w / (1.0 + s2[k])
         sinr[i] = s / max(one_minus_s, 1e-300) if remaining[i] else -np.inf
+
+
+@njit(cache=True)
+def sic(received, channel, noise, radio):
+    """core.access.sic_decoding's steps: ``received`` (B, N) watts (0 = not scheduled),
+    ``channel`` (B, N). Returns ``step_eps`` (B, N) and the position of each scheduled sensor
+    in its channel's chain (B, N) int64 (-1 where not scheduled), with its arithmetic (the
+    interference as numpy's length-N masked sum)."""
+    b, n = received.shape
+    step_eps = np.ones((b, n))
+    position = np.full((b, n), -1, dtype=np.int64)
+    scratch = np.empty(n)
+    for r in range(b):
+        rx, ch = received[r], channel[r]
+        for i in range(n):
+            if not rx[i] > 0:
+                continue
+            before = 0
+            for j in range(n):
+                same = ch[j] == ch[i] and rx[j] > 0 and j != i
+                first = rx[j] > rx[i] or (rx[j] == rx[i] and j < i)
+                before += same and first
+                scratch[j] = rx[j] if same and not first else 0.0  # decoded later: interferes
+            position[r, i] = before
+            step_eps[r, i] = bler(rx[i] / (_np_sum(scratch, n) + noise), *radio)
+    return step_eps, position
+
+
+@njit(cache=True)
+def chain_failure(step_eps, chain, order, unscheduled):
+    """core.access.Decoding.failure: (B, N) probability that a packet is not delivered, with
+    its arithmetic (log-domain products as numpy's length-N masked sums)."""
+    b, n = step_eps.shape
+    failure = np.ones((b, n))
+    log_ok = np.empty(n)
+    scratch = np.empty(n)
+    for r in range(b):
+        for j in range(n):
+            log_ok[j] = math.log1p(-step_eps[r, j]) if order[r, j] != unscheduled else 0.0
+        for i in range(n):
+            if order[r, i] == unscheduled:
+                continue
+            for j in range(n):
+                before = (chain[r, j] == chain[r, i] and order[r, j] <= order[r, i]
+                          and order[r, j] != unscheduled)
+                scratch[j] = log_ok[j] if before else 0.0
+            failure[r, i] = 0.0 - math.expm1(_np_sum(scratch, n))
+    return failure
+
+
+@njit(cache=True)
+def chain_delivery(step_eps, chain, order, uniforms, unscheduled):
+    """core.access.sample_delivery: (B, N) bool, delivered iff its own step and every earlier
+    step of its chain succeed (step j succeeds iff ``uniforms[j] >= step_eps[j]``)."""
+    b, n = step_eps.shape
+    delivered = np.zeros((b, n), dtype=np.bool_)
+    ok = np.empty(n, dtype=np.bool_)
+    for r in range(b):
+        for j in range(n):
+            ok[j] = uniforms[r, j] >= step_eps[r, j] and order[r, j] != unscheduled
+        for i in range(n):
+            if not ok[i]:
+                continue
+            delivered[r, i] = True
+            for j in range(n):
+                if (not ok[j] and chain[r, j] == chain[r, i] and order[r, j] <= order[r, i]
+                        and order[r, j] != unscheduled):
+                    delivered[r, i] = False
+                    break
+    return delivered
+
+
+@njit(cache=True)
+def markov_step(levels, uniforms, table, base, n_levels):
+    """core.channel.MarkovChannels.step on flat arrays: ``levels`` (K,) int64 and ``uniforms``
+    (K,) in [0, 1) of K chains, row ``base`` (K,) of each chain's alias ``table``."""
+    out = np.empty_like(levels)
+    for i in range(levels.size):
+        scaled = uniforms[i] * n_levels
+        column = min(int(scaled), n_levels - 1)
+        entry = table[base[i] + levels[i] * n_levels + column]
+        alias = int(entry)  # floor: entries are >= 0
+        out[i] = column if scaled - column < entry - alias else alias
+    return out

@@ -267,3 +267,64 @@ def irc_sic_decoding_v1(gains, power, noise, blocklength=200, rate=2.0):
         chain=np.zeros((*batch, n_sensors), dtype=np.int64),
         order=order.reshape(*batch, n_sensors),
     )
+
+
+def sic_decoding_v1(gains, channel, power, noise, blocklength=200, rate=2.0):
+    """core.access.sic_decoding as (..., N, N) numpy masks, before it was compiled
+    (core.kernels.sic): the same bits. Arguments and returns as core.access.sic_decoding."""
+    gains, channel, power = access._check_shapes(gains, channel, power)
+    received = access._scheduled_gain(gains, channel) * power  # (..., N) watts
+    scheduled = received > 0
+    n = received.shape[-1]
+    idx = np.arange(n)
+    same = (channel[..., :, None] == channel[..., None, :]) & scheduled[..., None, :]
+    # before[n, i]: signal i is decoded before signal n on the same channel.
+    stronger = received[..., None, :] > received[..., :, None]
+    tie_first = (received[..., None, :] == received[..., :, None]) & (idx[None, :] < idx[:, None])
+    before = same & (stronger | tie_first)
+    later = same & ~before & (idx[None, :] != idx[:, None])
+    interference = np.where(later, received[..., None, :], 0.0).sum(-1)
+    sinr = received / (interference + noise)
+    return access.Decoding(
+        step_eps=np.where(scheduled, block_error_rate(sinr, blocklength, rate), 1.0),
+        chain=channel,
+        order=np.where(scheduled, before.sum(-1), access.UNSCHEDULED),
+    )
+
+
+def predecessors_v1(decoding):
+    """(..., N, N) bool: ``[n, j]`` is True iff step j must succeed for n to be delivered."""
+    scheduled = decoding.order != access.UNSCHEDULED
+    same = decoding.chain[..., :, None] == decoding.chain[..., None, :]
+    earlier = decoding.order[..., None, :] <= decoding.order[..., :, None]
+    return same & earlier & scheduled[..., None, :] & scheduled[..., :, None]
+
+
+def failure_v1(decoding):
+    """core.access.Decoding.failure as (..., N, N) numpy masks (before core.kernels)."""
+    scheduled = decoding.order != access.UNSCHEDULED
+    if decoding.solo:
+        return np.where(scheduled, decoding.step_eps, 1.0)
+    with np.errstate(divide="ignore"):
+        log_ok = np.log1p(-decoding.step_eps)
+    log_ok = np.where(scheduled, log_ok, 0.0)
+    total = np.where(predecessors_v1(decoding), log_ok[..., None, :], 0.0).sum(-1)
+    return np.where(scheduled, 0.0 - np.expm1(total), 1.0)
+
+
+def sample_delivery_v1(decoding, uniforms):
+    """core.access.sample_delivery as (..., N, N) numpy masks (before core.kernels)."""
+    step_ok = (uniforms >= decoding.step_eps) & (decoding.order != access.UNSCHEDULED)
+    if decoding.solo:
+        return step_ok
+    blocked = predecessors_v1(decoding) & ~step_ok[..., None, :]
+    return step_ok & ~blocked.any(-1)
+
+
+def markov_step_v1(channels, levels, uniforms):
+    """core.channel.MarkovChannels.step as numpy gathers (before core.kernels.markov_step)."""
+    scaled = uniforms * channels.n_levels
+    column = np.minimum(scaled.astype(np.int64), channels.n_levels - 1)
+    entry = channels._table[channels._base + levels * channels.n_levels + column]
+    alias = entry.astype(np.int64)  # floor: entries are >= 0
+    return np.where(scaled - column < entry - alias, column, alias)

@@ -5,7 +5,7 @@ import pytest
 from scipy.stats import norm
 
 from core.access import (decode, irc_sic_decoding, irc_sic_failure, oma_failure, sample_delivery,
-                         sic_failure)
+                         sic_decoding, sic_failure)
 from core.bler import block_error_rate
 from core.mapping import Allocation
 from oracles import irc_sic_failure_loop, sic_failure_loop
@@ -256,3 +256,40 @@ def test_kernel_error_rate_is_core_bler_bit_for_bit():
                           *[e * (1 + np.linspace(-1e-5, 1e-5, 2001)) for e in edges]])
     kernel = numba.njit(lambda x: [bler(v, *args) for v in x])
     np.testing.assert_array_equal(np.array(kernel(snr)), block_error_rate(snr))
+
+
+@pytest.mark.parametrize("n, m, b", [(1, 1, 4), (10, 5, 200), (24, 2, 100), (50, 25, 60),
+                                     (200, 3, 6)])
+def test_sic_failure_and_delivery_equal_the_numpy_versions_bit_for_bit(n, m, b):
+    """The compiled SIC steps, failure probabilities and draws (core.kernels) give the bits of
+    the (..., N, N)-mask numpy versions they replaced (tests/oracles), in S2 and for S3's
+    chain, power ties and unscheduled sensors included, and above 128 sensors (numpy's
+    summation splits there)."""
+    from oracles import failure_v1, sample_delivery_v1, sic_decoding_v1
+
+    rng = np.random.default_rng(n * b)
+    gains, channel = random_case(rng, n, m, (b,))
+    power = rng.uniform(0, P_MAX, (b, n)) * (rng.random((b, n)) < 0.8)
+    power[:, ::4] = power[:, :1]
+    got, want = sic_decoding(gains, channel, power, NOISE), sic_decoding_v1(gains, channel, power,
+                                                                             NOISE)
+    for a, e in zip(got[:3], want[:3]):
+        np.testing.assert_array_equal(a, e)
+    u = rng.random((b, n))
+    np.testing.assert_array_equal(got.failure(), failure_v1(want))
+    np.testing.assert_array_equal(sample_delivery(got, u), sample_delivery_v1(want, u))
+    s3 = irc_sic_decoding(gains, power[..., None] * (rng.random((b, n, m)) < 0.3), NOISE)
+    np.testing.assert_array_equal(s3.failure(), failure_v1(s3))
+    np.testing.assert_array_equal(sample_delivery(s3, u), sample_delivery_v1(s3, u))
+
+
+def test_markov_step_equals_the_numpy_version():
+    from core.channel import MarkovChannels
+    from oracles import markov_step_v1
+
+    rng = np.random.default_rng(4)
+    transitions = rng.dirichlet(np.ones(8), (5, 3, 8))
+    transitions[0, 0] = np.eye(8)
+    channels = MarkovChannels(transitions, LEVELS)
+    levels, u = rng.integers(0, 8, (40, 5, 3)), rng.random((40, 5, 3))
+    np.testing.assert_array_equal(channels.step(levels, u), markov_step_v1(channels, levels, u))
