@@ -10,6 +10,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[all]'
+	$(PY) -m core.kernels  # compile the numba kernels into their cache once (about a minute)
 	-$(VENV)/bin/rerun analytics disable >/dev/null 2>&1
 	touch $(STAMP)
 

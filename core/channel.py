@@ -64,12 +64,12 @@ class MarkovChannels:
         The integer part of ``H u`` picks the column and its fractional part, uniform and
         independent of it, decides between the column and its alias.
         """
-        levels = np.asarray(levels, dtype=np.int64)
-        shape = np.broadcast_shapes(levels.shape, np.shape(uniforms))
-        base = np.broadcast_to(self._base, shape).ravel()
-        return kernels.markov_step(np.broadcast_to(levels, shape).ravel(),
-                                   np.broadcast_to(uniforms, shape).astype(np.float64).ravel(),
-                                   self._table, base, self.n_levels).reshape(shape)
+        shape = np.broadcast_shapes(np.shape(levels), np.shape(uniforms))
+        chains = self._base.size
+        levels = np.ascontiguousarray(np.broadcast_to(levels, shape), dtype=np.int64)
+        uniforms = np.ascontiguousarray(np.broadcast_to(uniforms, shape), dtype=np.float64)
+        return kernels.markov_step(levels.reshape(-1, chains), uniforms.reshape(-1, chains),
+                                   self._table, self._base.ravel(), self.n_levels).reshape(shape)
 
     def gains(self, levels: np.ndarray) -> np.ndarray:
         """Power gains (..., N, M) of the levels."""

@@ -458,13 +458,37 @@ def chain_delivery(step_eps, chain, order, uniforms, unscheduled):
 
 @njit(cache=True)
 def markov_step(levels, uniforms, table, base, n_levels):
-    """core.channel.MarkovChannels.step on flat arrays: ``levels`` (K,) int64 and ``uniforms``
-    (K,) in [0, 1) of K chains, row ``base`` (K,) of each chain's alias ``table``."""
+    """core.channel.MarkovChannels.step: ``levels`` (B, K) int64 and ``uniforms`` (B, K) in
+    [0, 1) of K chains per row, chain k's alias rows from ``table[base[k]]`` on."""
     out = np.empty_like(levels)
-    for i in range(levels.size):
-        scaled = uniforms[i] * n_levels
-        column = min(int(scaled), n_levels - 1)
-        entry = table[base[i] + levels[i] * n_levels + column]
-        alias = int(entry)  # floor: entries are >= 0
-        out[i] = column if scaled - column < entry - alias else alias
+    for r in range(levels.shape[0]):
+        for k in range(levels.shape[1]):
+            scaled = uniforms[r, k] * n_levels
+            column = min(int(scaled), n_levels - 1)
+            entry = table[base[k] + levels[r, k] * n_levels + column]
+            alias = int(entry)  # floor: entries are >= 0
+            out[r, k] = column if scaled - column < entry - alias else alias
     return out
+
+
+def warm() -> None:
+    """Compile (first run after a change: about a minute) or load from the cache (about a
+    second) every kernel, on tiny inputs, so that no decision pays for it; ``python -m
+    core.kernels`` does this once after an install."""
+    radio = bler_args(200, 2.0)
+    one = np.ones((1, 2, 1))
+    pack(np.ones((1, 2)), one, one, np.ones((1, 2, 1), dtype=np.bool_),
+         np.zeros((1, 2), dtype=np.int64), 1.0, radio, 1e-9)
+    unscheduled = np.iinfo(np.int64).max
+    sure = (*below_band(200.0, 2.0, 1e-20), 1e-20)
+    for gain in (1.0, 1e30):  # both sides of the inverse/SVD switch
+        step_eps, order = irc_sic(gain * one, radio, sure, 1e3, 1e10, 1e-9, unscheduled)
+    chain = np.zeros((1, 2), dtype=np.int64)
+    chain_failure(step_eps, chain, order, unscheduled)
+    chain_delivery(step_eps, chain, order, np.zeros((1, 2)), unscheduled)
+    sic(np.ones((1, 2)), chain, 1.0, radio)
+    markov_step(chain, np.zeros((1, 2)), np.zeros(2), np.zeros(2, dtype=np.int64), 1)
+
+
+if __name__ == "__main__":
+    warm()
