@@ -46,9 +46,8 @@ class Decoding(NamedTuple):
     def _rows(self):
         """step_eps, chain, order as contiguous (rows, N) arrays, the kernels' layout."""
         n = self.order.shape[-1]
-        return (np.ascontiguousarray(self.step_eps, dtype=np.float64).reshape(-1, n),
-                np.ascontiguousarray(self.chain, dtype=np.int64).reshape(-1, n),
-                np.ascontiguousarray(self.order, dtype=np.int64).reshape(-1, n))
+        return tuple(kernels.c_array(np.reshape(x, (-1, n)), dtype) for x, dtype in (
+            (self.step_eps, np.float64), (self.chain, np.int64), (self.order, np.int64)))
 
     def failure(self) -> np.ndarray:
         """(..., N) exact probability that sensor n's packet is not delivered: 1 minus the
@@ -75,7 +74,7 @@ def sample_delivery(decoding: Decoding, uniforms: np.ndarray) -> np.ndarray:
     """
     if decoding.solo:
         return (uniforms >= decoding.step_eps) & (decoding.order != UNSCHEDULED)
-    u = np.ascontiguousarray(uniforms, dtype=np.float64).reshape(-1, decoding.order.shape[-1])
+    u = kernels.c_array(np.reshape(uniforms, (-1, decoding.order.shape[-1])))
     return kernels.chain_delivery(*decoding._rows(), u, UNSCHEDULED).reshape(
         decoding.order.shape)
 
@@ -136,8 +135,8 @@ def sic_decoding(gains, channel, power, noise, blocklength=200, rate=2.0) -> Dec
     gains, channel, power = _check_shapes(gains, channel, power)
     received = _scheduled_gain(gains, channel) * power  # (..., N) watts
     n = received.shape[-1]
-    step_eps, position = kernels.sic(np.ascontiguousarray(received.reshape(-1, n)),
-                                     np.ascontiguousarray(channel, dtype=np.int64).reshape(-1, n),
+    step_eps, position = kernels.sic(kernels.c_array(received.reshape(-1, n)),
+                                     kernels.c_array(channel.reshape(-1, n), np.int64),
                                      float(noise), kernels.bler_args(blocklength, rate))
     return Decoding(
         step_eps=step_eps.reshape(received.shape),
@@ -188,7 +187,7 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
     batch = gains.shape[:-2]
     n_sensors, n_channels = gains.shape[-2:]
     # Noise units: R = I + H^T H.
-    h = np.sqrt(power * gains / noise).reshape(-1, n_sensors, n_channels)
+    h = kernels.c_array(np.sqrt(power * gains / noise).reshape(-1, n_sensors, n_channels))
     radio = kernels.bler_args(blocklength, rate)
     step_eps, order = kernels.irc_sic(h, radio, (*kernels.below_band(*radio[:2], _SURE), _SURE),
                                       _REFRESH_ABOVE, _INVERSE_BELOW, _TIE, UNSCHEDULED)

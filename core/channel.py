@@ -66,10 +66,10 @@ class MarkovChannels:
         """
         shape = np.broadcast_shapes(np.shape(levels), np.shape(uniforms))
         chains = self._base.size
-        levels = np.ascontiguousarray(np.broadcast_to(levels, shape), dtype=np.int64)
-        uniforms = np.ascontiguousarray(np.broadcast_to(uniforms, shape), dtype=np.float64)
-        return kernels.markov_step(levels.reshape(-1, chains), uniforms.reshape(-1, chains),
-                                   self._table, self._base.ravel(), self.n_levels).reshape(shape)
+        levels = kernels.c_array(np.broadcast_to(levels, shape).reshape(-1, chains), np.int64)
+        uniforms = kernels.c_array(np.broadcast_to(uniforms, shape).reshape(-1, chains))
+        return kernels.markov_step(levels, uniforms, self._table, self._base.ravel(),
+                                   self.n_levels).reshape(shape)
 
     def gains(self, levels: np.ndarray) -> np.ndarray:
         """Power gains (..., N, M) of the levels."""

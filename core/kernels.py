@@ -46,18 +46,29 @@ def _ndtr(typingctx, x):
 
 
 @njit(cache=True)
-def _np_sum(a, n):
-    """``numpy.add.reduce(a[:n])`` bit for bit: numpy's pairwise summation of a contiguous
-    run (sequential below 8 terms, 8 accumulators up to 128, halves above)."""
-    if n < 8:
+def _np_sum(a, n, length):
+    """``numpy.add.reduce`` of a contiguous run of ``length`` values, ``a[:n]`` then zeros, bit
+    for bit: numpy's pairwise summation (sequential below 8 terms, 8 accumulators up to 128,
+    halves above), whose rounding depends on ``length``. The zeros are not visited: adding
+    one changes no sum but the sign of a zero one, which no caller reads."""
+    if length < 8:
         res = 0.0
         for i in range(n):
             res += a[i]
         return res
-    if n <= 128:
-        r0, r1, r2, r3, r4, r5, r6, r7 = a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7]
+    if length <= 128:
+        r0 = a[0] if n > 0 else 0.0
+        r1 = a[1] if n > 1 else 0.0
+        r2 = a[2] if n > 2 else 0.0
+        r3 = a[3] if n > 3 else 0.0
+        r4 = a[4] if n > 4 else 0.0
+        r5 = a[5] if n > 5 else 0.0
+        r6 = a[6] if n > 6 else 0.0
+        r7 = a[7] if n > 7 else 0.0
+        blocks = length - length % 8
+        end = min(n, blocks)
         i = 8
-        while i < n - n % 8:
+        while i + 8 <= end:
             r0 += a[i]
             r1 += a[i + 1]
             r2 += a[i + 2]
@@ -67,14 +78,21 @@ def _np_sum(a, n):
             r6 += a[i + 6]
             r7 += a[i + 7]
             i += 8
+        if i < end:  # a block cut short by the zeros
+            r0 += a[i]
+            r1 += a[i + 1] if i + 1 < end else 0.0
+            r2 += a[i + 2] if i + 2 < end else 0.0
+            r3 += a[i + 3] if i + 3 < end else 0.0
+            r4 += a[i + 4] if i + 4 < end else 0.0
+            r5 += a[i + 5] if i + 5 < end else 0.0
+            r6 += a[i + 6] if i + 6 < end else 0.0
         res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-        while i < n:
+        for i in range(blocks, n):
             res += a[i]
-            i += 1
         return res
-    half = n // 2
+    half = length // 2
     half -= half % 8
-    return _np_sum(a, half) + _np_sum(a[half:], n - half)
+    return _np_sum(a, min(n, half), half) + _np_sum(a[half:], max(n - half, 0), length - half)
 
 
 #: Relative distance by which an SINR edge of core.bler.block_error_rate found by bisection is
@@ -135,31 +153,32 @@ def bler(snr, blocklength, rate, low, high):
 
 
 @njit(cache=True)
-def _group_value(rx, w, k, noise, radio, log_ok, terms, scratch):
-    """``sum_i (1 - f_i) w_i`` of one channel's SIC group: ``rx``, ``w`` (k,) received powers
-    (watts; 0 = empty slot) and weights in sensor order. The arithmetic of the numpy packing
-    (tests/oracles.py ``pack_v2``): masked length-k sums in slot order. ``radio`` is
-    ``(blocklength, rate, low, high)`` (:func:`bler`'s arguments)."""
-    for i in range(k):
+def _group_value(rx, w, real, k, noise, radio, log_ok, terms, scratch):
+    """``sum_i (1 - f_i) w_i`` of one channel's SIC group: ``rx``, ``w`` (real,) received
+    powers (watts) and weights in sensor order, as a group padded to k slots with empty ones.
+    The arithmetic of the numpy packing (tests/oracles.py ``pack_v2``): masked length-k sums
+    in slot order. ``radio`` is ``(blocklength, rate, low, high)`` (:func:`bler`'s
+    arguments)."""
+    for i in range(real):
         if rx[i] > 0:
-            for j in range(k):  # j decoded after i (weaker; ties: higher index) interferes
+            for j in range(real):  # j decoded after i (weaker; ties: higher index) interferes
                 later = rx[j] < rx[i] or (rx[j] == rx[i] and j > i)
                 scratch[j] = rx[j] if later else 0.0
-            eps = bler(rx[i] / (_np_sum(scratch, k) + noise), *radio)
+            eps = bler(rx[i] / (_np_sum(scratch, real, k) + noise), *radio)
             log_ok[i] = -0.0 if eps == 0.0 else math.log1p(-eps)  # log1p(-0.0) is -0.0
         else:
             log_ok[i] = 0.0
-    for i in range(k):
+    for i in range(real):
         if rx[i] > 0:
-            for j in range(k):  # j decoded no later than i
+            for j in range(real):  # j decoded no later than i
                 first = rx[j] > rx[i] or (rx[j] == rx[i] and j <= i)
                 scratch[j] = log_ok[j] if first else 0.0
-            total = _np_sum(scratch, k)
+            total = _np_sum(scratch, real, k)
             # expm1 keeps the sign of a zero, and 0.0 - (+-0.0) is 0.0: a sure chain gives w.
             terms[i] = w[i] if total == 0.0 else (1.0 - (0.0 - math.expm1(total))) * w[i]
         else:
             terms[i] = (1.0 - 1.0) * w[i]
-    return _np_sum(terms, k)
+    return _np_sum(terms, real, k)
 
 
 @njit(cache=True)
@@ -201,8 +220,9 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
                 at = _slot_of(members[r, c], s, k)
                 for lvl in range(n_levels):
                     rx[at] = csi[r, s, c] * levels[r, s, lvl]
-                    rise[c * n_levels + lvl] = (_group_value(rx, w, k, noise, radio, log_ok, terms,
-                                                             scratch) - value[r, c])
+                    rise[c * n_levels + lvl] = (_group_value(
+                        rx, w, count[r, c] + 1, k, noise, radio, log_ok, terms, scratch)
+                        - value[r, c])
             top = rise[0]
             for i in range(1, rise.size):  # numpy's max: a NaN wins
                 if rise[i] > top or math.isnan(rise[i]):
@@ -298,7 +318,7 @@ def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
                     if remaining[i]:
                         for j in range(m):
                             terms[j] = y[i, j] * hr[i, j]
-                        s[i] = _np_sum(terms, m)
+                        s[i] = _np_sum(terms, m, m)
                         sinr[i] = s[i] / max(1.0 - s[i], 1e-300)
                     else:
                         sinr[i] = -np.inf
@@ -408,7 +428,7 @@ def sic(received, channel, noise, radio):
                 before += same and first
                 scratch[j] = rx[j] if same and not first else 0.0  # decoded later: interferes
             position[r, i] = before
-            step_eps[r, i] = bler(rx[i] / (_np_sum(scratch, n) + noise), *radio)
+            step_eps[r, i] = bler(rx[i] / (_np_sum(scratch, n, n) + noise), *radio)
     return step_eps, position
 
 
@@ -430,7 +450,7 @@ def chain_failure(step_eps, chain, order, unscheduled):
                 before = (chain[r, j] == chain[r, i] and order[r, j] <= order[r, i]
                           and order[r, j] != unscheduled)
                 scratch[j] = log_ok[j] if before else 0.0
-            failure[r, i] = 0.0 - math.expm1(_np_sum(scratch, n))
+            failure[r, i] = 0.0 - math.expm1(_np_sum(scratch, n, n))
     return failure
 
 
@@ -492,3 +512,10 @@ def warm() -> None:
 
 if __name__ == "__main__":
     warm()
+
+
+def c_array(x, dtype=np.float64) -> np.ndarray:
+    """``x`` as the kernels' compiled argument type: C-contiguous, writeable, ``dtype`` (a
+    read-only view, e.g. from numpy.broadcast_to, would be a type of its own and compile
+    anew at its first decision)."""
+    return np.require(x, dtype, ["C", "W"])

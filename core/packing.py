@@ -52,12 +52,11 @@ def pack(weight, csi, power_levels, radio, allowed=None):
     :func:`core.kernels.pack`; tests/oracles.py ``pack_v2`` is the numpy version it equals
     bit for bit). Memory O(B N M).
     """
-    weight = np.ascontiguousarray(weight, dtype=np.float64)
-    csi = np.ascontiguousarray(csi, dtype=np.float64)
-    levels = np.ascontiguousarray(power_levels, dtype=np.float64)
-    allowed = (np.ones(csi.shape, dtype=bool) if allowed is None
-               else np.ascontiguousarray(np.broadcast_to(allowed, csi.shape), dtype=bool))
-    order = np.argsort(-weight, axis=-1, kind="stable")  # (B, N) heaviest first
+    weight, csi, levels = (kernels.c_array(x) for x in (weight, csi, power_levels))
+    allowed = kernels.c_array(np.broadcast_to(True if allowed is None else allowed, csi.shape),
+                              bool)
+    # (B, N) the visiting order: heaviest first (ties: lower index)
+    order = kernels.c_array(np.argsort(-weight, axis=-1, kind="stable"), np.int64)
     return kernels.pack(weight, csi, levels, allowed, order, float(radio.noise_w),
                         kernels.bler_args(radio.blocklength, radio.rate), TIE)
 
