@@ -14,17 +14,12 @@ runs only where the training or service extras (which bring onnx) are installed.
 from __future__ import annotations
 
 import hashlib
-import os
-import shutil
-import tempfile
-from pathlib import Path
 
+from core.artifact import Card
 from core.features import CONSTANTS, feature_constants
-from core.files import atomic_write_bytes
 from core.mapping import virtual_dim
 
 GENERALIST_INPUTS = ("aoi", "csi", *CONSTANTS)
-KIND = "generalist"
 
 
 def bake(generalist: bytes, spec, scenario: int, mapping: str, costs=None) -> bytes:
@@ -79,52 +74,20 @@ def baked_id(generalist_id: str, spec) -> str:
     return f"{generalist_id}-n{spec.n_sensors}-m{spec.n_channels}-{digest}"
 
 
-def baked_card(generalist_card: dict, spec, model_id: str) -> dict:
-    """The card of ``generalist_card``'s actor baked for ``spec`` (no evaluation yet)."""
+def baked_card(generalist_card: dict, spec, model_id: str, source: str) -> Card:
+    """The card of ``generalist_card``'s actor baked for ``spec`` (no evaluation yet);
+    ``source``: where the generalist came from (a folder, a checkpoint, the service)."""
     n, m = spec.n_sensors, spec.n_channels
     scenario, mapping = generalist_card["scenario"], generalist_card["mapping"]
     d = virtual_dim(scenario, n, m, mapping)
-    return {
-        "id": model_id, "scenario": scenario, "mapping": mapping, "policy": "ppo",
-        "recipe": "generalist", "actor": generalist_card.get("actor"),
-        "baked_from": {"generalist": generalist_card["id"],
-                       "training": generalist_card.get("training", {}).get("systems"),
-                       "version": generalist_card.get("version")},
-        "n_sensors": n, "n_channels": m, "virtual_dim": d,
-        "inputs": {"aoi": ["batch", n], "csi": ["batch", n, m]},
-        "outputs": {"action": ["batch", d]},
-        "system": spec.model_dump(mode="json"),
-        "onnx": generalist_card.get("onnx"), "version": generalist_card.get("version"),
-        "format": generalist_card.get("format"),
-    }
-
-
-def write_model(models_dir: str | os.PathLike, model_id: str, actor: bytes, card_json: bytes,
-                replace: bool = False) -> Path:
-    """Write ``models_dir/<model_id>/`` whole or not at all; returns the folder.
-
-    Both files go into a hidden temporary folder (the registry skips names starting with '.'),
-    which is then renamed into place; ``FileExistsError`` if the model exists and not
-    ``replace``.
-    """
-    root = Path(models_dir)
-    root.mkdir(parents=True, exist_ok=True)
-    folder = root / model_id
-    if folder.exists() and not replace:
-        raise FileExistsError(f"model {model_id!r} already exists")
-    tmp = Path(tempfile.mkdtemp(dir=root, prefix=f".{model_id}."))
-    try:
-        atomic_write_bytes(tmp / "actor.onnx", actor)
-        atomic_write_bytes(tmp / "card.json", card_json)
-        os.chmod(tmp, 0o755)
-        if folder.exists():
-            old = Path(tempfile.mkdtemp(dir=root, prefix=f".{model_id}.old."))
-            os.replace(folder, old / model_id)
-            os.replace(tmp, folder)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, folder)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return folder
+    return Card(
+        id=model_id, scenario=scenario, mapping=mapping,
+        policy=generalist_card.get("policy", "ppo"), recipe="generalist",
+        actor=generalist_card.get("actor"),
+        baked_from={"generalist": generalist_card["id"],
+                    "training": (generalist_card.get("training") or {}).get("systems"),
+                    "version": generalist_card.get("version"), "source": source},
+        n_sensors=n, n_channels=m, virtual_dim=d,
+        inputs={"aoi": ["batch", n], "csi": ["batch", n, m]}, outputs={"action": ["batch", d]},
+        system=spec.model_dump(mode="json"), onnx=generalist_card.get("onnx"),
+        version=generalist_card.get("version"), format=generalist_card.get("format"))

@@ -1,19 +1,21 @@
 """The allocation service: ``uvicorn service.app:app`` (DESIGN, "Service API").
 
-Routes: ``GET /healthz``, ``GET /metrics``, ``GET /v1/models``, ``GET /v1/models/{id}``,
-``POST /v1/models/{id}/allocate``, ``POST /v1/models/{id}/allocate/batch`` (both with
+Routes: ``GET /healthz`` (and ``HEAD``), ``GET /metrics``, ``GET /v1/models``, ``GET
+/v1/models/{id}``, ``DELETE /v1/models/{id}`` (a baked model), ``POST
+/v1/models/{id}/allocate``, ``POST /v1/models/{id}/allocate/batch`` (both with
 ``?policy=actor|round_robin|greedy|persistent``), ``POST /v1/models/reload`` and ``POST
-/v1/models`` (bake a generalist for a new system, ``core.bake``). The OpenAPI
-page at ``/docs`` documents every field with its units.
+/v1/models`` (bake a generalist for a new system, ``core.bake``, in a child process:
+``service.bake_job``). The OpenAPI page at ``/docs`` documents every field with its units.
 
 Performance choices (measured, see benchmarks/service_latency.py): routes are ``async def`` and
-compute inline (a decision takes 0.1-1 ms; a threadpool hop alone costs 0.2-0.5 ms), except
-requests with a large body, computed in a worker thread so the event loop keeps serving;
+compute inline (a small decision takes well under a millisecond, less than a threadpool hop),
+except requests above a work threshold (states x N x M, setting ``offload_work``), computed in
+a bounded pool of worker threads so the event loop keeps serving;
 bodies are parsed by pydantic's JSON parser and responses written by orjson from numpy;
 onnxruntime runs one thread per session (scale with ``--workers``); uvicorn's access log is off
-unless ``ALLOCATOR_ACCESS_LOG=true``; the two allocate routes are served by plain Starlette
-routes that do what their FastAPI routes (which document them) would, without FastAPI's
-per-request dependency solving (``_add_fast_route``).
+unless ``ALLOCATOR_ACCESS_LOG=true``; the two allocate routes are FastAPI routes (documented as
+any other) whose handler does their checks itself, without FastAPI's per-request dependency
+solving (:class:`AllocateRoute`).
 """
 
 from __future__ import annotations
@@ -21,9 +23,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
+import inspect
 import logging
+import os
 import secrets
 import shutil
+import sys
 import time
 from enum import Enum
 from pathlib import Path as FilePath
@@ -33,10 +38,12 @@ import fastapi_offline
 import numpy as np
 import orjson
 from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request
+from fastapi.routing import APIRoute
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from pydantic import TypeAdapter, ValidationError
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from anyio import CapacityLimiter, to_thread
 from starlette.concurrency import run_in_threadpool
 from starlette.middleware import Middleware
 from starlette.requests import ClientDisconnect
@@ -45,17 +52,18 @@ from starlette.staticfiles import StaticFiles
 from threadpoolctl import threadpool_limits
 
 from core import __version__
-from core.bake import bake, baked_card, baked_id, write_model
+from core.artifact import (TooManyModels, publish, remove_leftovers, remove_model,
+                           staging_folder)
 from core.policies import POLICIES
-from core.spec import SystemSpec, error_summary
+from service import bake_job
 from service.errors import ApiError, short
 from service.middleware import (BodyLimitMiddleware, BodyTimeout, BodyTooLarge, Metrics,
                                 MetricsMiddleware, too_large_body)
 from service.registry import LoadedModel, Registry, load_registry
 from service.schemas import (AllocateRequest, AllocateResponse, BakeRequest, BakeResponse,
-                             BatchAllocateRequest, BatchAllocateResponse, ErrorResponse, Health,
-                             ModelDetail, ModelList, ReloadResponse, REF, REQUEST_MODELS,
-                             body_schema, field_path, parse_body)
+                             BatchAllocateRequest, BatchAllocateResponse, DeleteResponse,
+                             ErrorResponse, Health, ModelDetail, ModelList, ReloadResponse, REF,
+                             REQUEST_MODELS, body_schema, field_path, parse_body)
 from service.settings import Settings, get_settings
 
 log = logging.getLogger("service")
@@ -92,8 +100,7 @@ ALLOCATE_ERRORS = {**MODEL_ERRORS, **POST_ERRORS, **_error(413, "Request body to
 async def get_registry(request: Request) -> Registry:
     """The registry of the moment (taken once per request: a reload never changes it mid-way).
 
-    The fast allocate routes (``_add_fast_route``) take ``app.state.registry`` themselves: an
-    override of this dependency reaches them only with ``create_app(fast_allocate=False)``.
+    The allocate routes (:class:`AllocateRoute`) call it, or its override, themselves.
     """
     return request.app.state.registry
 
@@ -163,9 +170,13 @@ v1 = APIRouter(prefix="/v1")
 
 @root.get("/healthz", response_model=Health, tags=["service"])
 async def healthz(registry: RegistryDep) -> Response:
-    """Liveness: the process serves; how many models it has."""
+    """Liveness: the process serves; how many models it has (``HEAD`` too, for load
+    balancers)."""
     return JSONBytes({"status": "ok", "models_available": len(registry.models),
                       "models_unavailable": len(registry.unavailable)})
+
+
+root.add_api_route("/healthz", healthz, methods=["HEAD"], include_in_schema=False)
 
 
 #: /metrics on its own router: it lists the model ids and their traffic, so it follows the API
@@ -213,7 +224,11 @@ async def _reload(app: FastAPI) -> tuple[Registry, float]:
 
 BAKE_ERRORS = {**AUTH_ERRORS, **POST_ERRORS, **_error(404, "Unknown generalist."),
                **_error(409, "A model of that id exists."), **_error(413, "Body too large."),
-               **_error(422, "Invalid request or system spec (the message names the field).")}
+               **_error(422, "Invalid request or system spec, a system above the bake size "
+                             "settings, or a bake past bake_timeout_s (the message names the "
+                             "field)."),
+               **_error(503, "Every bake slot stayed busy for bake_timeout_s."),
+               **_error(507, "max_models baked models exist: DELETE one first.")}
 
 
 @v1.post("/models", response_model=BakeResponse, status_code=201, responses=BAKE_ERRORS,
@@ -222,42 +237,116 @@ async def bake_model(request: Request, registry: RegistryDep) -> Response:
     """Bake a generalist for a new system: a servable model in seconds, with no training.
 
     Request body: ``BakeRequest`` (``generalist``, ``system``, optional ``id``). The system's
-    constants go into the generalist's graph (``core.bake``); the model folder is written
-    whole or not at all, then the registry reloads. The card is not evaluated here (``python
-    -m training.export --generalist ... --system ...`` evaluates it beside the baselines).
+    constants go into the generalist's graph (``core.bake``), in a child process
+    (``service.bake_job``) with a deadline (setting ``bake_timeout_s``) and size bounds
+    (``bake_max_*``); the model folder appears whole or not at all, then the registry loads
+    it. The card is not evaluated here (``python -m training.export --generalist ...
+    --system ...`` evaluates it beside the baselines).
     """
-    req = parse_body(BakeRequest, await request.body())
-    generalist = registry.generalist(req.generalist)
+    app, settings = request.app, request.app.state.settings
+    body = await request.body()
+    if registry.n_baked() >= settings.max_models:
+        raise _too_many(settings.max_models)
     try:
-        spec = SystemSpec.model_validate(req.system)
-    except ValidationError as err:
-        path, _, message = error_summary(err).partition(": ")
-        raise ApiError(422, f"system.{path}" if message else "system", message or path) from None
-    model_id = req.id or baked_id(generalist.id, spec)
-    if registry.taken(model_id):
-        raise ApiError(409, "id", f"model {model_id!r} already exists")
-    start = time.perf_counter()
+        await asyncio.wait_for(app.state.bake_slots.acquire(), settings.bake_timeout_s)
+    except TimeoutError:
+        raise ApiError(503, "body", f"every bake slot (setting bake_workers = "
+                                    f"{settings.bake_workers}) stayed busy for "
+                                    f"{settings.bake_timeout_s:g} s; retry later",
+                       headers={"Retry-After": "10"}) from None
+    staging = await run_in_threadpool(staging_folder, registry.models_dir, "bake")
     try:
-        await run_in_threadpool(_bake, registry.models_dir, generalist, spec, model_id)
-    except FileExistsError:
-        raise ApiError(409, "id", f"model {model_id!r} already exists") from None
-    bake_s = time.perf_counter() - start
-    registry, reload_s = await _reload(request.app)
+        start = time.perf_counter()
+        model_id = await _bake_in_child(settings, registry, staging, body)
+        bake_s = time.perf_counter() - start
+        try:
+            await run_in_threadpool(functools.partial(publish, staging, model_id,
+                                                      max_baked=settings.max_models))
+        except FileExistsError:
+            raise ApiError(409, "id", f"model {model_id!r} already exists") from None
+        except TooManyModels as exc:
+            raise _too_many(exc.limit) from None
+    finally:
+        app.state.bake_slots.release()
+        await run_in_threadpool(shutil.rmtree, staging, True)  # gone already once published
+    registry, reload_s = await _reload(app)
     if model_id not in registry.models:  # never expected of a fresh bake: say why, remove it
         reason = registry.unavailable.get(model_id, "not loaded")
-        await run_in_threadpool(shutil.rmtree, registry.models_dir / model_id, True)
-        await _reload(request.app)
+        await run_in_threadpool(remove_model, registry.models_dir, model_id)
+        await _reload(app)
         raise ApiError(422, "system", f"the baked model cannot be served: {reason}")
-    log.info("baked %s from %s in %.2f s", model_id, generalist.id, bake_s)
+    log.info("baked %s in %.2f s", model_id, bake_s)
     return JSONBytes({**registry.models[model_id].summary(), "bake_s": bake_s,
                       "reload_s": reload_s}, status_code=201)
 
 
-def _bake(models_dir, generalist, spec: SystemSpec, model_id: str) -> None:
-    card = baked_card(generalist.card, spec, model_id)
-    graph = bake(generalist.graph, spec, generalist.scenario, generalist.mapping)
-    card["baked_from"]["source"] = "POST /v1/models"
-    write_model(models_dir, model_id, graph, orjson.dumps(card, option=orjson.OPT_INDENT_2))
+def _too_many(limit: int) -> ApiError:
+    return ApiError(507, "id", f"{limit} baked models exist (setting max_models): delete one "
+                               "with DELETE /v1/models/{id} first")
+
+
+#: The child's environment: one thread per numerical library (it runs beside the service).
+_CHILD_ENV = {name: "1" for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                     "MKL_NUM_THREADS")}
+
+
+async def _bake_in_child(settings: Settings, registry: Registry, staging, body: bytes) -> str:
+    """Run ``service.bake_job`` on ``body``; the new model's id, its files in ``staging``."""
+    generalists = {k: registry.models_dir / k for k in registry.generalists}
+    stdin = bake_job.job(settings, generalists, staging) + body
+    root = FilePath(__file__).resolve().parents[1]
+    env = {**os.environ, **_CHILD_ENV,
+           "PYTHONPATH": os.pathsep.join(filter(None, [str(root), os.environ.get("PYTHONPATH")]))}
+    child = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "service.bake_job", stdin=asyncio.subprocess.PIPE,
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE, env=env, cwd=root)
+    try:
+        out, err = await asyncio.wait_for(child.communicate(stdin), settings.bake_timeout_s)
+    except TimeoutError:
+        raise ApiError(422, "system", f"the bake did not finish within "
+                                      f"{settings.bake_timeout_s:g} s (setting bake_timeout_s)"
+                       ) from None
+    finally:
+        if child.returncode is None:
+            child.kill()
+            await child.wait()
+    try:
+        result = orjson.loads(out)
+    except orjson.JSONDecodeError:
+        log.error("bake child exited %s: %s", child.returncode, err.decode(errors="replace")[-2000:])
+        raise RuntimeError("the bake's child process failed") from None
+    if "status" in result:
+        raise ApiError(result["status"], result["field"], result["detail"].partition(": ")[2],
+                       errors=result.get("errors"))
+    return result["id"]
+
+
+DELETE_ERRORS = {**MODEL_ERRORS, **_error(403, "A model that was not baked (setting "
+                                               "allow_delete_shipped), or a generalist.")}
+
+
+@v1.delete("/models/{model_id}", response_model=DeleteResponse, responses=DELETE_ERRORS,
+           tags=["models"])
+async def delete_model(model_id: ModelId, request: Request, registry: RegistryDep) -> Response:
+    """Remove a baked model: its folder goes at once, and every worker stops serving it.
+
+    Models that were not baked (shipped or exported) are refused unless the setting
+    ``allow_delete_shipped`` is true; generalists always are.
+    """
+    if model_id in registry.generalists:
+        raise ApiError(403, "model_id", f"{model_id!r} is a generalist: remove its folder by "
+                                        "hand if you mean it")
+    if model_id not in registry.models and model_id not in registry.unavailable:
+        registry.get(model_id)  # the 404 naming the field
+    if not registry.baked(model_id) and not request.app.state.settings.allow_delete_shipped:
+        raise ApiError(403, "model_id", f"{model_id!r} was not baked: deleting shipped models "
+                                        "needs the setting allow_delete_shipped")
+    try:
+        await run_in_threadpool(remove_model, registry.models_dir, model_id)
+    except FileNotFoundError:  # removed by another worker meanwhile
+        raise ApiError(404, "model_id", f"model {model_id!r} does not exist") from None
+    registry, seconds = await _reload(request.app)
+    return JSONBytes({"id": model_id, "deleted": True, "reload_s": seconds})
 
 
 @v1.get("/models/{model_id}", response_model=ModelDetail, tags=["models"], responses={
@@ -274,9 +363,39 @@ ALLOCATE_PATH = "/v1/models/{model_id}/allocate"
 BATCH_PATH = ALLOCATE_PATH + "/batch"
 
 
-@v1.post(ALLOCATE_PATH.removeprefix("/v1"), response_model=AllocateResponse,
-         responses=ALLOCATE_ERRORS, openapi_extra=body_schema(AllocateRequest),
-         dependencies=JSON_BODY, tags=["allocate"])
+class AllocateRoute(APIRoute):
+    """An allocate route: documented by FastAPI like any other (its endpoint's signature and
+    the router's dependencies make its OpenAPI), served by a plain handler that runs the same
+    checks in the same order, with none of FastAPI's per-request dependency solving (what that
+    saves: README, "Service latency"): the query once (:func:`check_single_query_values`),
+    the API key when one is set (:func:`check_api_key`), the Content-Type (:func:`check_json`),
+    the policy, the model (``get_registry`` or its override)."""
+
+    def get_route_handler(self):
+        batch = self.path.endswith("/batch")
+
+        async def handler(request: Request) -> Response:
+            check_single_query_values(request)
+            if request.app.state.settings.api_key is not None:
+                check_api_key(request)
+            check_json(request)
+            policy = _policy_of(request)
+            registry = await _registry_of(request)
+            return await _allocate(request, registry.get(request.path_params["model_id"]),
+                                   policy, batch)
+        return handler
+
+
+async def _registry_of(request: Request) -> Registry:
+    """:func:`get_registry`, or its override (one that takes no parameters), for a handler
+    that does not solve dependencies."""
+    override = request.app.dependency_overrides.get(get_registry)
+    if override is None:
+        return request.app.state.registry
+    value = override()
+    return await value if inspect.isawaitable(value) else value
+
+
 async def allocate(model_id: ModelId, request: Request, registry: RegistryDep,
                    policy: PolicyQuery = PolicyName.actor) -> Response:
     """Allocate one slot: channels and powers, exact failure probabilities, expected cost.
@@ -286,9 +405,6 @@ async def allocate(model_id: ModelId, request: Request, registry: RegistryDep,
     return await _allocate(request, registry.get(model_id), policy.value, batch=False)
 
 
-@v1.post(BATCH_PATH.removeprefix("/v1"), response_model=BatchAllocateResponse,
-         responses=ALLOCATE_ERRORS, openapi_extra=body_schema(BatchAllocateRequest),
-         dependencies=JSON_BODY, tags=["allocate"])
 async def allocate_batch(model_id: ModelId, request: Request, registry: RegistryDep,
                          policy: PolicyQuery = PolicyName.actor) -> Response:
     """Allocate B independent slots in one vectorised call (onnxruntime and core batched).
@@ -298,19 +414,22 @@ async def allocate_batch(model_id: ModelId, request: Request, registry: Registry
     return await _allocate(request, registry.get(model_id), policy.value, batch=True)
 
 
+for _path, _endpoint, _response, _body in (
+        (ALLOCATE_PATH, allocate, AllocateResponse, AllocateRequest),
+        (BATCH_PATH, allocate_batch, BatchAllocateResponse, BatchAllocateRequest)):
+    v1.add_api_route(_path.removeprefix("/v1"), _endpoint, methods=["POST"],
+                     response_model=_response, responses=ALLOCATE_ERRORS,
+                     openapi_extra=body_schema(_body), dependencies=JSON_BODY,
+                     tags=["allocate"], route_class_override=AllocateRoute)
+
+
 async def _allocate(request: Request, model: LoadedModel, policy: str, batch: bool) -> Response:
     if batch:
-        _bound_batch(request.app.state.settings.max_batch, model, await request.body())
-        return await _serve(request, model, policy, _parse_many, _respond_many)
-    return await _serve(request, model, policy, _parse_one, _respond_one)
+        states = _bound_batch(request.app.state.settings, model, await request.body())
+        return await _serve(request, model, policy, _parse_many, _respond_many, states)
+    return await _serve(request, model, policy, _parse_one, _respond_one, 1)
 
 
-# -- the allocate routes, served without FastAPI's per-request dependency solving -------------
-#: The routes above document the allocate routes (OpenAPI) and define their checks; these plain
-#: Starlette routes, matched before them, serve them: the same checks in FastAPI's order
-#: (query parameters given once, API key, Content-Type, policy, model), the same errors, and
-#: none of FastAPI's per-request dependency solving (what that saves: README, "Service
-#: latency"). tests/test_service.py compares the two byte for byte.
 _POLICY = TypeAdapter(PolicyName)
 
 
@@ -326,45 +445,40 @@ def _policy_of(request: Request) -> str:
                                       for e in err.errors(include_url=False)]) from None
 
 
-def _add_fast_route(app: FastAPI, path: str, batch: bool) -> None:
-    async def endpoint(request: Request) -> Response:
-        request.scope["route"] = route  # FastAPI sets it for its own routes only (metrics)
-        check_single_query_values(request)
-        if request.app.state.settings.api_key is not None:
-            check_api_key(request)
-        check_json(request)
-        registry: Registry = request.app.state.registry
-        policy = _policy_of(request)
-        return await _allocate(request, registry.get(request.path_params["model_id"]), policy,
-                               batch)
-
-    app.add_route(path, endpoint, methods=["POST"], include_in_schema=False)
-    route = app.router.routes[-1]
-
-
-def _bound_batch(limit: int, model: LoadedModel, body: bytes) -> None:
-    """max_batch, checked before the parse (a 4 MB body costs ~1 s of it, then a 422 anyway).
+def _bound_batch(settings: Settings, model: LoadedModel, body: bytes) -> int:
+    """The number of states B of a batch body, bounded by max_batch and max_batch_work before
+    the parse (a 4 MB body costs ~1 s of it, then a 422 anyway).
 
     A valid batch of B states holds ``2 + B (N + 2)`` brackets (one per aoi row, one per csi
     state and row, the two outer lists; one more for a list of slots): counting them, at
     memory speed, gives B exactly. An invalid body that only looks large is a 422 either way.
     """
-    states = (body.count(b"[") - 2) // (model.n_sensors + 2)
-    if states > limit:
-        raise ApiError(422, "aoi", f"at most {limit} states per batch (setting max_batch), got "
-                                   f"{states}")
+    states = max(1, (body.count(b"[") - 2) // (model.n_sensors + 2))
+    if states > settings.max_batch:
+        raise ApiError(422, "aoi", f"at most {settings.max_batch} states per batch (setting "
+                                   f"max_batch), got {states}")
+    size = model.n_sensors * model.n_channels
+    if states * size > settings.max_batch_work:
+        raise ApiError(422, "aoi", f"at most {settings.max_batch_work // size} states per "
+                                   f"batch for model {model.id!r} (setting max_batch_work = "
+                                   f"{settings.max_batch_work} states x N x M), got {states}")
+    return states
 
 
-async def _serve(request: Request, model: LoadedModel, policy: str, parse, respond) -> Response:
-    """Parse, decide, respond: inline for small bodies, in a worker thread for large ones.
+async def _serve(request: Request, model: LoadedModel, policy: str, parse, respond,
+                 states: int) -> Response:
+    """Parse, decide, respond: inline for small requests, in a worker thread of the bounded
+    pool (setting compute_threads) for those of more than offload_work states x N x M.
 
     Inline work never waits: a request whose AoI lies beyond the model's cost table (first
     use of a large AoI) has the table extended in a worker thread first.
     """
     app = request.app
     body = await request.body()
-    if len(body) > app.state.settings.offload_bytes:
-        return await run_in_threadpool(lambda: respond(app, model, policy, parse(app, model, body)))
+    if states * model.n_sensors * model.n_channels > app.state.settings.offload_work:
+        return await to_thread.run_sync(lambda: respond(app, model, policy,
+                                                        parse(app, model, body)),
+                                        limiter=app.state.compute_limiter)
     state = parse(app, model, body)
     tau_max = int(state[1].max()) + 1
     if not model.costs.covers(tau_max):
@@ -431,11 +545,26 @@ def _docs_page(render, title: str, **assets: str):
 
 
 docs.add_api_route("/docs", _docs_page(
-    get_swagger_ui_html, "Swagger UI", swagger_js_url="swagger-ui-bundle.js",
-    swagger_css_url="swagger-ui.css", swagger_favicon_url="favicon.png"))
+    # Swagger UI sends the schema to its public validator unless told not to
+    functools.partial(get_swagger_ui_html, swagger_ui_parameters={"validatorUrl": None}),
+    "Swagger UI", swagger_js_url="swagger-ui-bundle.js", swagger_css_url="swagger-ui.css",
+    swagger_favicon_url="favicon.png"))
 docs.add_api_route("/redoc", _docs_page(
     functools.partial(get_redoc_html, with_google_fonts=False), "ReDoc",
     redoc_js_url="redoc.standalone.js", redoc_favicon_url="favicon.png"))
+
+#: ReDoc's footer loads its maker's logo from a CDN: that one URL, made an empty image.
+REDOC_LOGO = b"https://cdn.redoc.ly/redoc/logo-mini.svg"
+
+
+@functools.cache
+def _redoc_js() -> bytes:
+    return (DOCS_ASSETS / "redoc.standalone.js").read_bytes().replace(REDOC_LOGO, b"data:,")
+
+
+@docs.get(f"{ASSETS_URL}/redoc.standalone.js")
+async def redoc_js() -> Response:
+    return Response(_redoc_js(), media_type="text/javascript")
 
 
 # -- errors ----------------------------------------------------------------------------------
@@ -494,19 +623,37 @@ async def lifespan(app: FastAPI):
     with contextlib.ExitStack() as stack:
         if settings.blas_threads is not None:
             stack.enter_context(threadpool_limits(settings.blas_threads, user_api="blas"))
+        for name in remove_leftovers(settings.models_dir, 2 * settings.bake_timeout_s):
+            log.warning("removed %s, left in the models folder by a process that died", name)
         app.state.registry = load_registry(settings)
         app.state.reload_lock = asyncio.Lock()
+        app.state.compute_limiter = CapacityLimiter(settings.compute_threads)
+        app.state.bake_slots = asyncio.Semaphore(settings.bake_workers)
         log.info("serving %d models from %s (%d unavailable)", len(app.state.registry.models),
                  settings.models_dir, len(app.state.registry.unavailable))
-        yield
+        watcher = (None if settings.watch_interval_s is None
+                   else asyncio.create_task(_watch(app, settings.watch_interval_s)))
+        try:
+            yield
+        finally:
+            if watcher is not None:
+                watcher.cancel()
 
 
-def create_app(settings: Settings | None = None, *, fast_allocate: bool = True) -> FastAPI:
-    """A new app (own settings, registry and metrics); ``app`` below uses the environment's.
+async def _watch(app: FastAPI, interval: float) -> None:
+    """Reload whatever changed in the models folder: how a bake, a delete or a reload on one
+    worker process reaches the others (each has its own registry)."""
+    while True:
+        await asyncio.sleep(interval)
+        try:
+            if app.state.registry.changed():
+                await _reload(app)
+        except Exception:  # a watcher that dies would leave this worker stale for good
+            log.exception("checking the models folder failed")
 
-    ``fast_allocate=False`` serves the allocate routes through their FastAPI routes (the
-    reference that tests/test_service.py compares the fast routes with).
-    """
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """A new app (own settings, registry and metrics); ``app`` below uses the environment's."""
     settings = get_settings() if settings is None else settings
     metrics_ = Metrics()
     app = FastAPI(
@@ -529,9 +676,6 @@ def create_app(settings: Settings | None = None, *, fast_allocate: bool = True) 
     )
     app.state.settings = settings
     app.state.metrics = metrics_
-    if fast_allocate:  # first: matched before every other route
-        _add_fast_route(app, ALLOCATE_PATH, batch=False)
-        _add_fast_route(app, BATCH_PATH, batch=True)
     app.include_router(root)
     app.include_router(docs)
     app.mount(ASSETS_URL, StaticFiles(directory=DOCS_ASSETS), name="docs-assets")

@@ -17,22 +17,21 @@ report and the JSON of the GET routes. A request then costs one ``session.run``,
 from __future__ import annotations
 
 import logging
-import re
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
 
 import numpy as np
 import onnxruntime as ort
 import orjson
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import ValidationError
 
-from core.access import decode
-from core.bake import GENERALIST_INPUTS, KIND
-from core.mapping import MAPPINGS, Allocation, check_scenario, to_allocation, virtual_dim
-from core.plant import CostTable
-from core.policies import ACTOR, BASELINES, make_policy
+from core.artifact import (ACTOR_FILE, CARD_FILE, KIND, Card, GeneralistCard, check_actor_io,
+                           check_model_id, is_baked, open_session)
+from core.bake import GENERALIST_INPUTS
+from core.decision import Decider, Decision, NonFiniteAction, UnavailablePolicy
+from core.mapping import check_scenario, virtual_dim
 from core.spec import SystemSpec, error_summary
 from core.stability import stability_report
 from service.errors import ApiError, short
@@ -41,40 +40,10 @@ from service.settings import Settings
 
 log = logging.getLogger("service.registry")
 
-CARD_FILE, ACTOR_FILE = "card.json", "actor.onnx"
-_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
 
 class ModelLoadError(Exception):
     """Why a model folder cannot be served (shown in /v1/models and the log)."""
-
-
-class ModelCard(BaseModel):
-    """The fields of card.json the service relies on (DESIGN, "The artifacts in models/")."""
-
-    model_config = ConfigDict(extra="allow")
-
-    id: str
-    scenario: Literal[1, 2, 3]
-    mapping: Literal[MAPPINGS]
-    policy: str | None = None
-    n_sensors: int = Field(ge=1)
-    n_channels: int = Field(ge=1)
-    virtual_dim: int = Field(ge=1)
-    system: dict[str, Any]
-    version: Any = None
-
-
-class GeneralistCard(BaseModel):
-    """The fields of a generalist's card.json the service relies on (``kind: "generalist"``)."""
-
-    model_config = ConfigDict(extra="allow")
-
-    id: str
-    kind: Literal["generalist"]
-    scenario: Literal[1, 2, 3]
-    mapping: Literal["assign", "pack"]
-    version: Any = None
 
 
 @dataclass(frozen=True)
@@ -111,17 +80,9 @@ class Generalist:
                 "version": self.card.get("version")}
 
 
-@dataclass(frozen=True)
-class Decision:
-    """Allocations of a batch of B states, with exact failure probabilities and costs."""
-
-    allocation: Allocation  # channel (B, N) or None; power (B, N) or (B, N, M), watts
-    failure: np.ndarray  # (B, N)
-    expected_cost: np.ndarray  # (B,)
-
-
-class LoadedModel:
-    """One servable model: its card, spec, onnxruntime session and precomputed tables."""
+class LoadedModel(Decider):
+    """One servable model: its card, spec, onnxruntime session and precomputed tables; its
+    decisions are :class:`core.decision.Decider`'s, with errors as HTTP errors."""
 
     def __init__(self, folder: Path, settings: Settings, card: dict | None = None):
         self.id = folder.name
@@ -132,19 +93,11 @@ class LoadedModel:
         self.n_sensors, self.n_channels = self.spec.n_sensors, self.spec.n_channels
         self.virtual_dim = self.card.virtual_dim
         self._check_card()
-        self.radio = self.spec.radio
-        self.p_max_w = self.radio.p_max_w
-        self.session = _open_session(folder / ACTOR_FILE, settings)
+        # The cost table J[n, tau] grows itself thread-safely, and the routes have it grown in
+        # a worker thread before an inline lookup would need it (see service.app._serve).
+        super().__init__(_open_session(folder / ACTOR_FILE, settings), self.spec,
+                         self.scenario, self.mapping)
         self._check_actor()
-        # J[n, tau]; CostTable grows itself thread-safely, and the routes have it grown in a
-        # worker thread before an inline lookup would need it (see service.app._serve).
-        self.costs = CostTable(self.spec.plant_matrices())
-        self.baselines, self.baseline_errors = {}, {}
-        for name in BASELINES:
-            try:
-                self.baselines[name] = make_policy(name, self.spec, self.scenario, self.costs)
-            except Exception as exc:  # a baseline that cannot be built is just not offered
-                self.baseline_errors[name] = f"{type(exc).__name__}: {exc}"
         try:
             self.stability, self.stability_error = stability_report(self.spec), None
         except Exception as exc:  # e.g. too many channel states: the model is still servable
@@ -176,18 +129,10 @@ class LoadedModel:
 
     def _check_actor(self) -> None:
         n, m, d = self.n_sensors, self.n_channels, self.virtual_dim
-        inputs = {i.name: i for i in self.session.get_inputs()}
-        if set(inputs) != {"aoi", "csi"}:
-            raise ModelLoadError(f"{ACTOR_FILE}: inputs must be 'aoi' and 'csi', got "
-                                 f"{sorted(inputs)}")
-        for name, want in (("aoi", ["batch", n]), ("csi", ["batch", n, m])):
-            _check_arg(inputs[name], want, "input")
-        outputs = {o.name: o for o in self.session.get_outputs()}
-        if "action" not in outputs:
-            raise ModelLoadError(f"{ACTOR_FILE}: no output named 'action' (outputs: "
-                                 f"{sorted(outputs)})")
-        _check_arg(outputs["action"], ["batch", d], "output")
-        self._outputs = ["action"]
+        try:
+            check_actor_io(self.session, n, m, d)
+        except ValueError as exc:
+            raise ModelLoadError(f"{ACTOR_FILE}: {exc}") from None
         # A dry run on a batch of 2 catches what symbolic shapes hide (a wrong output size, a
         # batch axis that is not one) and warms the session up.
         level = float(np.median(self.spec.gain_levels_array))
@@ -247,36 +192,16 @@ class LoadedModel:
                 raise ApiError(422, f"csi{at}[{i}]", f"expected M = {m} gains (one per channel "
                                                      f"of model {self.id!r}), got {len(row)}")
 
-    def policy(self, name: str):
-        """The baseline ``name`` or a 422 naming the ``policy`` field."""
-        try:
-            return self.baselines[name]
-        except KeyError:
-            reason = self.baseline_errors.get(name, "unknown policy")
-            raise ApiError(422, "policy", f"{name!r} is not available for model {self.id!r}: "
-                                          f"{reason}") from None
-
-    def actor_action(self, aoi: np.ndarray, csi: np.ndarray) -> np.ndarray:
-        """The actor's mean virtual action (B, D) float32 for aoi (B, N), csi (B, N, M)."""
-        feed = {"aoi": aoi.astype(np.float32), "csi": csi.astype(np.float32)}
-        return self.session.run(self._outputs, feed)[0]
-
     def decide(self, aoi: np.ndarray, csi: np.ndarray, slot, policy: str) -> Decision:
-        """Allocate B slots: aoi (B, N) int64, csi (B, N, M) float64, slot int or (B,) ints."""
-        if policy == ACTOR:
-            action = self.actor_action(aoi, csi)
-            if not np.isfinite(action).all():  # the model's fault, not the client's: a 500
-                raise ApiError(500, "model", f"the actor of {self.id!r} returned non-finite "
-                                             "actions for this state")
-            allocation = to_allocation(self.scenario, action, self.n_sensors, self.n_channels,
-                                       self.p_max_w, self.mapping, csi=csi, radio=self.radio)
-        else:
-            allocation = self.policy(policy)(aoi, csi, slot)
-        failure = allocation.failure  # where the mapping or policy computed it already
-        if failure is None:
-            failure = decode(self.scenario, csi, allocation, self.radio).failure()
-        expected = self.costs.expected_next(aoi, failure)
-        return Decision(allocation, failure, expected)
+        """:meth:`core.decision.Decider.decide`; an unavailable baseline is a 422 naming the
+        ``policy`` field, a non-finite action a 500 (the model's fault, not the client's)."""
+        try:
+            return super().decide(aoi, csi, slot, policy)
+        except UnavailablePolicy as exc:
+            raise ApiError(422, "policy", f"{policy!r} is not available for model "
+                                          f"{self.id!r}: {exc}") from None
+        except NonFiniteAction as exc:
+            raise ApiError(500, "model", f"the actor of {self.id!r}: {exc}") from None
 
     def summary(self) -> dict:
         return {"id": self.id, "available": True, "reason": None, "scenario": self.scenario,
@@ -303,9 +228,9 @@ def _read_card(folder: Path) -> dict:
     return card
 
 
-def _valid_card(card: dict) -> ModelCard:
+def _valid_card(card: dict) -> Card:
     try:
-        return ModelCard.model_validate(card)
+        return Card.model_validate(card)
     except ValidationError as err:
         first = errors_of(err)[0]
         raise ModelLoadError(f"{CARD_FILE}: {first['field']}: {first['message']}") from None
@@ -321,32 +246,12 @@ def _read_spec(system: dict) -> SystemSpec:
 def _open_session(path: Path, settings: Settings) -> ort.InferenceSession:
     if not path.is_file():
         raise ModelLoadError(f"{ACTOR_FILE}: missing")
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = settings.intra_op_threads
-    options.inter_op_num_threads = settings.inter_op_threads
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.log_severity_level = 3  # errors only: a bad file is reported through the registry
     try:
-        return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        return open_session(path, settings.intra_op_threads, settings.inter_op_threads)
     except Exception as exc:
         text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         text = text.replace(str(path), ACTOR_FILE)  # reasons are public: no server paths
         raise ModelLoadError(f"{ACTOR_FILE}: onnxruntime cannot load it ({text[:300]})") from None
-
-
-def _check_arg(arg, want: list, kind: str) -> None:
-    """An ONNX input/output: float32, rank and fixed dims as ``want`` (str = any size)."""
-    if arg.type != "tensor(float)":
-        raise ModelLoadError(f"{ACTOR_FILE}: {kind} {arg.name!r} must be float32, got {arg.type}")
-    shape = arg.shape
-    if len(shape) != len(want):
-        raise ModelLoadError(f"{ACTOR_FILE}: {kind} {arg.name!r} has rank {len(shape)} "
-                             f"({shape}), expected {len(want)} ({want})")
-    for axis, (have, expect) in enumerate(zip(shape, want)):
-        if isinstance(expect, int) and isinstance(have, int) and have != expect:
-            raise ModelLoadError(f"{ACTOR_FILE}: {kind} {arg.name!r} has shape {shape}, "
-                                 f"expected {want} (axis {axis}: {have} != {expect})")
 
 
 @dataclass(frozen=True)
@@ -360,11 +265,14 @@ class Registry:
     #: Why the last load of a folder failed, where its last good version is still served.
     reload_errors: dict[str, str] = field(default_factory=dict)
     list_json: bytes = field(repr=False, default=b"")  # GET /v1/models, prepared once
+    #: :func:`scan` of the folder as loaded: a folder whose entry is unchanged is not reloaded.
+    fingerprints: dict[str, tuple] = field(repr=False, default_factory=dict)
 
     @classmethod
     def build(cls, models: dict[str, LoadedModel], unavailable: dict[str, str],
               models_dir: Path, generalists: dict[str, Generalist] | None = None,
-              reload_errors: dict[str, str] | None = None) -> Registry:
+              reload_errors: dict[str, str] | None = None,
+              fingerprints: dict[str, tuple] | None = None) -> Registry:
         generalists, reload_errors = generalists or {}, reload_errors or {}
         rows = [{**m.summary(), "reload_error": reload_errors.get(m.id)}
                 for m in models.values()]
@@ -375,7 +283,20 @@ class Registry:
             {**g.summary(), "reload_error": reload_errors.get(k)}
             for k, g in sorted(generalists.items())]}
         return cls(models, unavailable, models_dir, generalists, reload_errors,
-                   orjson.dumps(listing))
+                   orjson.dumps(listing), fingerprints or {})
+
+    def changed(self) -> bool:
+        """Whether the models folder differs from what this registry loaded (a few stat calls
+        per folder: cheap enough to poll)."""
+        return scan(self.models_dir) != self.fingerprints
+
+    def baked(self, model_id: str) -> bool:
+        """Whether ``model_id`` is a served model that a bake wrote."""
+        model = self.models.get(model_id)
+        return model is not None and is_baked(model.card_dict)
+
+    def n_baked(self) -> int:
+        return sum(is_baked(m.card_dict) for m in self.models.values())
 
     def taken(self, model_id: str) -> bool:
         """Whether ``model_id`` names a folder of the registry (served, skipped or generalist)."""
@@ -418,16 +339,18 @@ def load_registry(settings: Settings, previous: Registry | None = None) -> Regis
     models, unavailable, generalists, reload_errors = {}, {}, {}, {}
     if not root.is_dir():
         log.warning("models folder %s does not exist: serving no models", root)
-        folders = []
-    else:
-        folders = sorted(p for p in root.iterdir()
-                         if p.is_dir() and not p.name.startswith((".", "_")))
-    for folder in folders:
+    fingerprints = scan(root)
+    for name, print_ in fingerprints.items():
+        if previous is not None and previous.fingerprints.get(name) == print_:
+            _keep(previous, name, models, generalists, unavailable, reload_errors)
+            continue
+        folder = root / name
         start = time.perf_counter()
         try:
-            if not _ID.match(folder.name):
-                raise ModelLoadError("folder name is not a valid model id "
-                                     "(letters, digits, '.', '_', '-'; at most 128)")
+            try:
+                check_model_id(folder.name)
+            except ValueError as exc:
+                raise ModelLoadError(f"folder name is not a valid model id: {exc}") from None
             card = _read_card(folder)
             if card.get("kind") == KIND:
                 generalists[folder.name] = Generalist.load(folder, card, settings)
@@ -453,7 +376,41 @@ def load_registry(settings: Settings, previous: Registry | None = None) -> Regis
         log.info("model %s loaded (scenario %d, N = %d, M = %d) in %.0f ms", model.id,
                  model.scenario, model.n_sensors, model.n_channels,
                  1e3 * (time.perf_counter() - start))
-    return Registry.build(models, unavailable, root, generalists, reload_errors)
+    return Registry.build(models, unavailable, root, generalists, reload_errors, fingerprints)
+
+
+def scan(root: Path) -> dict[str, tuple]:
+    """Every model folder of ``root`` (names not starting with '.' or '_'), sorted, with what
+    changes when it or its files are replaced: (inode, mtime, size) of each."""
+    try:
+        entries = sorted(os.scandir(root), key=lambda e: e.name)
+    except OSError:
+        return {}
+    out = {}
+    for entry in entries:
+        if entry.name.startswith((".", "_")) or not entry.is_dir():
+            continue
+        out[entry.name] = tuple(_stat_key(os.path.join(entry.path, name))
+                                for name in ("", CARD_FILE, ACTOR_FILE))
+    return out
+
+
+def _stat_key(path: str) -> tuple | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_ino, st.st_mtime_ns, st.st_size
+
+
+def _keep(previous: Registry, name: str, models: dict, generalists: dict, unavailable: dict,
+          reload_errors: dict) -> None:
+    """Carry ``previous``'s entry of the unchanged folder ``name`` over as it was."""
+    for old, new in ((previous.models, models), (previous.generalists, generalists),
+                     (previous.unavailable, unavailable), (previous.reload_errors,
+                                                           reload_errors)):
+        if name in old:
+            new[name] = old[name]
 
 
 def _last_good(previous: Registry | None, name: str, models: dict, generalists: dict) -> bool:

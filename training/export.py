@@ -14,7 +14,8 @@ observation normalisation is inside it, the batch axis is dynamic, the weights a
 (one self-contained file). Before anything is written, onnxruntime is checked against torch on
 random states (max abs difference <= 1e-5) and ``onnx.checker`` (full check) must pass; the
 evaluation of the card is run on the ONNX session itself, i.e. on exactly what is shipped.
-Both files are written atomically (temp file + os.replace).
+The model folder is written whole or not at all (``core.bake.write_model``); an existing id
+is refused unless ``--force``.
 
 A generalist checkpoint (``--generalist`` training) is exported to ``models/generalist-sS``: a
 graph that also takes ``core.features``' constants as inputs, with N and M symbolic. ``--generalist
@@ -29,6 +30,7 @@ import json
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -37,12 +39,13 @@ from torch import nn
 
 from core import __version__
 from core.cli import user_errors
-from core.bake import KIND, bake, baked_card, baked_id, write_model
+from core.artifact import (ACTOR_FILE, CARD_FILE, KIND, Card, GeneralistCard, check_actor_io,
+                           check_model_id, open_session, write_model)
+from core.bake import bake, baked_card, baked_id
 from core.features import TAU_CAP
-from core.files import atomic_write_bytes
 from core.policies import virtual_action_policy
 from core.spec import SystemSpec
-from training.common import (FORMAT_VERSION, atomic_write_json, generalist_id, is_hard,
+from training.common import (FORMAT_VERSION, generalist_id, is_hard,
                              model_id, recipe_of,
                              set_torch_threads)
 
@@ -106,8 +109,15 @@ def generalist_onnx_bytes(actor: nn.Module) -> bytes:
         "gain_norm": None, "radio": None})
 
 
+#: What torch's exporter says of every export of these graphs, none of it actionable: the
+#: batch axis (and N) named twice in the dynamic shapes, and its own deprecated pytree use.
+_EXPORT_NOISE = (r"# The axis name: \w+ will not be used", r".*LeafSpec.* is deprecated")
+
+
 def _onnx_bytes(module: nn.Module, example: tuple, dynamic_shapes: dict) -> bytes:
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        for message in _EXPORT_NOISE:
+            warnings.filterwarnings("ignore", message=message)
         path = Path(tmp) / "actor.onnx"
         torch.onnx.export(module, example, str(path), input_names=list(dynamic_shapes),
                           output_names=["action"], opset_version=OPSET, dynamo=True,
@@ -119,23 +129,16 @@ def _onnx_bytes(module: nn.Module, example: tuple, dynamic_shapes: dict) -> byte
 
 
 def check_contract(data: bytes, spec: SystemSpec):
-    """onnx.checker (full) + names/shapes per DESIGN; returns an onnxruntime session."""
+    """onnx.checker (full) + the artifact contract (``core.artifact.check_actor_io``, batch
+    axis symbolic); returns an onnxruntime session."""
     import onnx
-    import onnxruntime as ort
-    model = onnx.load_from_string(data)
-    onnx.checker.check_model(model, full_check=True)
-    n, m = spec.n_sensors, spec.n_channels
-    ins = {i.name: i for i in model.graph.input}
-    outs = [o.name for o in model.graph.output]
-    if sorted(ins) != ["aoi", "csi"] or outs != ["action"]:
-        raise ValueError(f"ONNX names: inputs {sorted(ins)}, outputs {outs}")
-    for name, dims in (("aoi", [n]), ("csi", [n, m])):
-        shape = ins[name].type.tensor_type.shape.dim
-        if not shape[0].dim_param or [d.dim_value for d in shape[1:]] != dims:
-            raise ValueError(f"ONNX input {name}: expected [batch, {dims}], got {shape}")
-        if ins[name].type.tensor_type.elem_type != onnx.TensorProto.FLOAT:
-            raise ValueError(f"ONNX input {name}: expected float32")
-    return ort.InferenceSession(data, providers=["CPUExecutionProvider"])
+    onnx.checker.check_model(onnx.load_from_string(data), full_check=True)
+    session = open_session(data)
+    try:
+        check_actor_io(session, spec.n_sensors, spec.n_channels, None, symbolic_batch=True)
+    except ValueError as exc:
+        raise ValueError(f"ONNX: {exc}") from None
+    return session
 
 
 def check_onnx(data: bytes, actor: nn.Module, spec: SystemSpec, *, batches=(1, 7, 256),
@@ -185,7 +188,9 @@ def verdict(evaluation: dict) -> str:
     ppo, b, rr = (float(res[k]["mean"]) for k in ("ppo", best, "round_robin"))
     bound = max(evaluation["lower_bounds"].values())
     rel = (ppo - b) / b
-    if rel <= 0:
+    if abs(rel) < 5e-5:  # what would print as 0.00%
+        head = f"PPO ties the best baseline ({best}, {b:.3f})"
+    elif rel < 0:
         head = f"PPO beats the best baseline ({best}, {b:.3f}) by {-100 * rel:.2f}%"
     elif rel <= 0.01:
         head = f"PPO is within 1% of the best baseline ({best}, {b:.3f}): +{100 * rel:.2f}%"
@@ -201,53 +206,54 @@ def verdict(evaluation: dict) -> str:
 
 def export(checkpoint, models_dir="models", *, slots: int | None = None, seed: int | None = None,
            num_envs: int | None = None, evaluate: bool = True, model_name: str | None = None,
-           baseline_cache=None) -> Path:
+           baseline_cache=None, replace: bool = False) -> Path:
     """Export the PPO actor of ``checkpoint`` to ``models_dir/<id>/``; returns the folder.
 
-    A generalist checkpoint goes to ``models_dir/generalist-sS/`` (:func:`generalist_card`)."""
+    A generalist checkpoint goes to ``models_dir/generalist-sS/`` (:func:`generalist_card`).
+    ``FileExistsError`` (before any evaluation) if that model exists and not ``replace``."""
     from training.ppo import load_actor
     set_torch_threads(1)
     actor, cfg, spec = load_actor(checkpoint)
     if cfg.generalist:
         card = generalist_card(actor, cfg, checkpoint, model_name)
-        return write_model(models_dir, card["id"], generalist_onnx_bytes(actor),
-                           _card_bytes(card), replace=True)
+        _refuse_existing(models_dir, card.id, replace)
+        return write_model(models_dir, card.id, generalist_onnx_bytes(actor), card.to_json(),
+                           replace=replace)
     recipe = recipe_of(cfg)
     mid = model_name or model_id(cfg.scenario, cfg.n_sensors, cfg.n_channels, cfg.mapping,
                                  recipe, is_hard(spec))
+    _refuse_existing(models_dir, mid, replace)
     data = to_onnx_bytes(actor, cfg.n_sensors, cfg.n_channels)
     max_diff = check_onnx(data, actor, spec)
-    card = {
-        "id": mid, "scenario": cfg.scenario, "mapping": cfg.mapping, "policy": "ppo",
-        "recipe": recipe, "actor": _actor_summary(actor, cfg),
-        "n_sensors": cfg.n_sensors, "n_channels": cfg.n_channels,
-        "virtual_dim": cfg.action_dim,
-        "inputs": {"aoi": ["batch", cfg.n_sensors], "csi": ["batch", cfg.n_sensors, cfg.n_channels]},
-        "outputs": {"action": ["batch", cfg.action_dim]},
-        "system": spec.model_dump(mode="json"),
-        "training": {**_training_summary(cfg, Path(checkpoint).parent),
-                     "selected": getattr(actor, "selected", None)},
-        "onnx": {"opset": OPSET, "max_abs_diff_vs_torch": max_diff, "tolerance": TOLERANCE,
-                 "normalisation": cfg.obs_norm, "torch": torch.__version__},
-        "version": __version__, "format": FORMAT_VERSION,
-    }
+    card = Card(
+        id=mid, scenario=cfg.scenario, mapping=cfg.mapping, policy="ppo", recipe=recipe,
+        actor=_actor_summary(actor, cfg), n_sensors=cfg.n_sensors, n_channels=cfg.n_channels,
+        virtual_dim=cfg.action_dim,
+        inputs={"aoi": ["batch", cfg.n_sensors], "csi": ["batch", cfg.n_sensors, cfg.n_channels]},
+        outputs={"action": ["batch", cfg.action_dim]}, system=spec.model_dump(mode="json"),
+        training={**_training_summary(cfg, Path(checkpoint).parent),
+                  "selected": getattr(actor, "selected", None)},
+        onnx={"opset": OPSET, "max_abs_diff_vs_torch": max_diff, "tolerance": TOLERANCE,
+              "normalisation": cfg.obs_norm, "torch": torch.__version__},
+        version=__version__, format=FORMAT_VERSION)
     if evaluate:
-        card["evaluation"] = evaluation(data, spec, cfg.scenario, cfg.mapping, slots=slots,
-                                        seed=seed, num_envs=num_envs, cache=baseline_cache)
-    folder = Path(models_dir) / mid
-    folder.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(folder / "actor.onnx", data)
-    atomic_write_json(folder / "card.json", card)
-    return folder
+        card.evaluation = evaluation(data, spec, cfg.scenario, cfg.mapping, slots=slots,
+                                     seed=seed, num_envs=num_envs, cache=baseline_cache)
+    return write_model(models_dir, mid, data, card.to_json(), replace=replace)
+
+
+def _refuse_existing(models_dir, model_id: str, replace: bool) -> None:
+    """Fail early (before the evaluation) where :func:`core.bake.write_model` would at the
+    end; the id checked for portability too."""
+    check_model_id(model_id)
+    if not replace and (Path(models_dir) / model_id).exists():
+        raise FileExistsError(f"--id: model {model_id!r} exists in {models_dir}; give --force "
+                              "to replace it")
 
 
 def _actor_summary(actor: nn.Module, cfg) -> dict:
     return {"structure": cfg.actor, "expert_start": cfg.expert,
             "parameters": sum(p.numel() for p in actor.parameters())}
-
-
-def _card_bytes(card: dict) -> bytes:
-    return (json.dumps(card, indent=2) + "\n").encode()
 
 
 def evaluation(data: bytes, spec: SystemSpec, scenario: int, mapping: str, *,
@@ -264,7 +270,7 @@ def evaluation(data: bytes, spec: SystemSpec, scenario: int, mapping: str, *,
         report = ev.evaluate_all(
             spec, scenario, {"ppo": policy}, mapping=mapping,
             slots=slots or ev.DEFAULT_SLOTS, seed=ev.DEFAULT_SEED if seed is None else seed,
-            num_envs=num_envs or ev.DEFAULT_NUM_ENVS, cache=cache)
+            num_envs=num_envs or ev.DEFAULT_NUM_ENVS, cache=cache, progress=True)
     return {"slots": report["slots"], "seed": report["seed"], "num_envs": report["num_envs"],
             "results": {k: {"mean": v["mean"], "ci95": v["ci95"]}
                         for k, v in report["results"].items()},
@@ -276,7 +282,8 @@ def evaluation(data: bytes, spec: SystemSpec, scenario: int, mapping: str, *,
 # ------------------------------------------------------------------------- generalists
 
 
-def generalist_card(actor: nn.Module, cfg, checkpoint, model_name: str | None = None) -> dict:
+def generalist_card(actor: nn.Module, cfg, checkpoint,
+                    model_name: str | None = None) -> GeneralistCard:
     """The card of a generalist checkpoint's artifact (``kind: "generalist"``, no system).
 
     ``validation``: the held-out drawn systems of the training's periodic evaluation and the
@@ -284,7 +291,7 @@ def generalist_card(actor: nn.Module, cfg, checkpoint, model_name: str | None = 
     from training.generalist import VAL_DRAWS, draw_system
     val = [draw_system(cfg, VAL_DRAWS + k) for k in range(cfg.val_systems)]
     selected = getattr(actor, "selected", None) or {}
-    return {
+    return GeneralistCard.model_validate({
         "id": model_name or generalist_id(cfg.scenario), "kind": KIND,
         "scenario": cfg.scenario, "mapping": cfg.mapping, "policy": "ppo", "recipe": "ours",
         "actor": _actor_summary(actor, cfg),
@@ -305,23 +312,23 @@ def generalist_card(actor: nn.Module, cfg, checkpoint, model_name: str | None = 
             "num_envs": cfg.eval_envs},
         "onnx": {"opset": OPSET, "tolerance": TOLERANCE, "torch": torch.__version__},
         "version": __version__, "format": FORMAT_VERSION,
-    }
+    })
 
 
-def read_generalist(source) -> tuple[bytes, dict, nn.Module | None]:
+def read_generalist(source) -> tuple[bytes, GeneralistCard, nn.Module | None]:
     """(generalist graph bytes, its card, the torch actor or None) of a ``models/generalist-sS``
     folder or of a generalist training checkpoint."""
     path = Path(source)
     if path.is_dir():
         try:
-            card = json.loads((path / "card.json").read_text())
-            data = (path / "actor.onnx").read_bytes()
+            card = json.loads((path / CARD_FILE).read_text())
+            data = (path / ACTOR_FILE).read_bytes()
         except (OSError, json.JSONDecodeError) as exc:
             raise ValueError(f"--generalist: {source} is not a model folder ({exc})") from None
         if card.get("kind") != KIND:
             raise ValueError(f"--generalist: {source} holds a {card.get('kind', 'per-system')} "
                              "model, not a generalist")
-        return data, card, None
+        return data, GeneralistCard.model_validate(card), None
     from training.ppo import load_actor
     actor, cfg, _ = load_actor(path)
     if not cfg.generalist:
@@ -331,29 +338,30 @@ def read_generalist(source) -> tuple[bytes, dict, nn.Module | None]:
 
 def bake_model(source, system, models_dir="models", *, scenario: int | None = None,
                model_name: str | None = None, evaluate: bool = True, slots: int | None = None,
-               seed: int | None = None, baseline_cache=None) -> Path:
-    """Bake the generalist ``source`` for the spec file ``system`` into ``models_dir/<id>/``."""
+               seed: int | None = None, baseline_cache=None, replace: bool = False) -> Path:
+    """Bake the generalist ``source`` for the spec file ``system`` into ``models_dir/<id>/``
+    (``FileExistsError`` if that model exists and not ``replace``)."""
     set_torch_threads(1)
     t0 = time.perf_counter()
     data, gcard, actor = read_generalist(source)
-    if scenario is not None and scenario != gcard["scenario"]:
-        raise ValueError(f"--scenario {scenario}: {source} is a scenario-{gcard['scenario']} "
+    if scenario is not None and scenario != gcard.scenario:
+        raise ValueError(f"--scenario {scenario}: {source} is a scenario-{gcard.scenario} "
                          "generalist")
     spec = SystemSpec.load(system)
-    baked = bake(data, spec, gcard["scenario"], gcard["mapping"])
-    mid = model_name or baked_id(gcard["id"], spec)
-    card = baked_card(gcard, spec, mid)
-    card["baked_from"]["source"] = str(source)
-    card["baked_from"]["bake_s"] = round(time.perf_counter() - t0, 3)
+    baked = bake(data, spec, gcard.scenario, gcard.mapping)
+    mid = model_name or baked_id(gcard.id, spec)
+    _refuse_existing(models_dir, mid, replace)
+    card = baked_card(gcard.model_dump(), spec, mid, source=str(source))
+    card.baked_from["bake_s"] = round(time.perf_counter() - t0, 3)
     if actor is not None:
         actor.load_system(spec)
-        card["onnx"] = {**card["onnx"], "max_abs_diff_vs_torch": check_onnx(baked, actor, spec)}
+        card.onnx = {**card.onnx, "max_abs_diff_vs_torch": check_onnx(baked, actor, spec)}
     else:
         check_contract(baked, spec)
     if evaluate:
-        card["evaluation"] = evaluation(baked, spec, gcard["scenario"], gcard["mapping"],
+        card.evaluation = evaluation(baked, spec, gcard.scenario, gcard.mapping,
                                         slots=slots, seed=seed, cache=baseline_cache)
-    return write_model(models_dir, mid, baked, _card_bytes(card), replace=True)
+    return write_model(models_dir, mid, baked, card.to_json(), replace=replace)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -365,6 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--system", help="with --generalist: the system spec JSON to bake for")
     p.add_argument("--models", default="models", help="models folder")
     p.add_argument("--id", dest="model_name", help="model id (default: DESIGN's id)")
+    p.add_argument("--force", action="store_true", help="replace a model of that id (by "
+                   "default an existing id is refused, before training's export step)")
     p.add_argument("--slots", type=int, default=None, help="evaluation slots (10,000)")
     p.add_argument("--eval-seed", type=int, default=None)
     p.add_argument("--no-eval", action="store_true", help="skip the card's evaluation")
@@ -398,7 +408,7 @@ def _export_main(args, train_argv) -> Path:
         checkpoint = str(Path(result["out"]) / "checkpoint.pt")
     folder = export(checkpoint, args.models, slots=args.slots, seed=args.eval_seed,
                     evaluate=not args.no_eval, baseline_cache=args.baseline_cache or None,
-                    model_name=args.model_name)
+                    model_name=args.model_name, replace=args.force)
     card = json.loads((folder / "card.json").read_text())
     print(f"wrote {folder}/actor.onnx and card.json")
     if "evaluation" in card:
@@ -415,7 +425,7 @@ def _bake_main(args, rest) -> Path:
     folder = bake_model(args.generalist, args.system, args.models, scenario=scenario,
                         model_name=args.model_name, evaluate=not args.no_eval,
                         slots=args.slots, seed=args.eval_seed,
-                        baseline_cache=args.baseline_cache or None)
+                        baseline_cache=args.baseline_cache or None, replace=args.force)
     card = json.loads((folder / "card.json").read_text())
     print(f"baked {folder} from {args.generalist} in {card['baked_from']['bake_s']:.2f} s")
     if "evaluation" in card:
