@@ -159,6 +159,7 @@ def _group_value(rx, w, real, k, noise, radio, log_ok, terms, scratch):
     The arithmetic of the numpy packing (tests/oracles.py ``pack_v2``): masked length-k sums
     in slot order. ``radio`` is ``(blocklength, rate, low, high)`` (:func:`bler`'s
     arguments)."""
+    sure = True  # every step succeeds surely: then every chain's log sum is a zero
     for i in range(real):
         if rx[i] > 0:
             for j in range(real):  # j decoded after i (weaker; ties: higher index) interferes
@@ -166,10 +167,13 @@ def _group_value(rx, w, real, k, noise, radio, log_ok, terms, scratch):
                 scratch[j] = rx[j] if later else 0.0
             eps = bler(rx[i] / (_np_sum(scratch, real, k) + noise), *radio)
             log_ok[i] = -0.0 if eps == 0.0 else math.log1p(-eps)  # log1p(-0.0) is -0.0
+            sure &= eps == 0.0
         else:
             log_ok[i] = 0.0
     for i in range(real):
-        if rx[i] > 0:
+        if rx[i] > 0 and sure:
+            terms[i] = w[i]
+        elif rx[i] > 0:
             for j in range(real):  # j decoded no later than i
                 first = rx[j] > rx[i] or (rx[j] == rx[i] and j <= i)
                 scratch[j] = log_ok[j] if first else 0.0
@@ -518,4 +522,7 @@ def c_array(x, dtype=np.float64) -> np.ndarray:
     """``x`` as the kernels' compiled argument type: C-contiguous, writeable, ``dtype`` (a
     read-only view, e.g. from numpy.broadcast_to, would be a type of its own and compile
     anew at its first decision)."""
-    return np.require(x, dtype, ["C", "W"])
+    x = np.asarray(x)
+    if x.dtype == dtype and x.flags.c_contiguous and x.flags.writeable:
+        return x
+    return np.array(x, dtype=dtype, order="C")  # a copy
