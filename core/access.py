@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from core import kernels
 from core.bler import block_error_rate
 
 UNSCHEDULED = np.iinfo(np.int64).max  # order key of a sensor that is never decoded
@@ -42,23 +43,19 @@ class Decoding(NamedTuple):
     order: np.ndarray
     solo: bool = False  # every sensor is a chain of its own (OMA): no N x N masks needed
 
-    def predecessors(self) -> np.ndarray:
-        """(..., N, N) bool: ``[n, j]`` is True iff step j must succeed for n to be delivered."""
-        scheduled = self.order != UNSCHEDULED
-        same = self.chain[..., :, None] == self.chain[..., None, :]
-        earlier = self.order[..., None, :] <= self.order[..., :, None]
-        return same & earlier & scheduled[..., None, :] & scheduled[..., :, None]
+    def _rows(self):
+        """step_eps, chain, order as contiguous (rows, N) arrays, the kernels' layout."""
+        n = self.order.shape[-1]
+        return tuple(kernels.c_array(np.reshape(x, (-1, n)), dtype) for x, dtype in (
+            (self.step_eps, np.float64), (self.chain, np.int64), (self.order, np.int64)))
 
     def failure(self) -> np.ndarray:
-        """(..., N) exact probability that sensor n's packet is not delivered."""
+        """(..., N) exact probability that sensor n's packet is not delivered: 1 minus the
+        product of ``1 - eps`` over its chain's steps up to its own (in the log domain)."""
         scheduled = self.order != UNSCHEDULED
         if self.solo:
             return np.where(scheduled, self.step_eps, 1.0)
-        with np.errstate(divide="ignore"):
-            log_ok = np.log1p(-self.step_eps)
-        log_ok = np.where(scheduled, log_ok, 0.0)
-        total = np.where(self.predecessors(), log_ok[..., None, :], 0.0).sum(-1)
-        return np.where(scheduled, 0.0 - np.expm1(total), 1.0)  # 0 - x: never -0.0
+        return kernels.chain_failure(*self._rows(), UNSCHEDULED).reshape(self.order.shape)
 
 
 def sample_delivery(decoding: Decoding, uniforms: np.ndarray) -> np.ndarray:
@@ -75,11 +72,11 @@ def sample_delivery(decoding: Decoding, uniforms: np.ndarray) -> np.ndarray:
     -------
     (..., N) bool, True where the packet was decoded.
     """
-    step_ok = (uniforms >= decoding.step_eps) & (decoding.order != UNSCHEDULED)
     if decoding.solo:
-        return step_ok
-    blocked = decoding.predecessors() & ~step_ok[..., None, :]
-    return step_ok & ~blocked.any(-1)
+        return (uniforms >= decoding.step_eps) & (decoding.order != UNSCHEDULED)
+    u = kernels.c_array(np.reshape(uniforms, (-1, decoding.order.shape[-1])))
+    return kernels.chain_delivery(*decoding._rows(), u, UNSCHEDULED).reshape(
+        decoding.order.shape)
 
 
 def _scheduled_gain(gains: np.ndarray, channel: np.ndarray) -> np.ndarray:
@@ -137,21 +134,14 @@ def sic_decoding(gains, channel, power, noise, blocklength=200, rate=2.0) -> Dec
     """
     gains, channel, power = _check_shapes(gains, channel, power)
     received = _scheduled_gain(gains, channel) * power  # (..., N) watts
-    scheduled = received > 0
     n = received.shape[-1]
-    idx = np.arange(n)
-    same = (channel[..., :, None] == channel[..., None, :]) & scheduled[..., None, :]
-    # before[n, i]: signal i is decoded before signal n on the same channel.
-    stronger = received[..., None, :] > received[..., :, None]
-    tie_first = (received[..., None, :] == received[..., :, None]) & (idx[None, :] < idx[:, None])
-    before = same & (stronger | tie_first)
-    later = same & ~before & (idx[None, :] != idx[:, None])
-    interference = np.where(later, received[..., None, :], 0.0).sum(-1)
-    sinr = received / (interference + noise)
+    step_eps, position = kernels.sic(kernels.c_array(received.reshape(-1, n)),
+                                     kernels.c_array(channel.reshape(-1, n), np.int64),
+                                     float(noise), kernels.bler_args(blocklength, rate))
     return Decoding(
-        step_eps=np.where(scheduled, block_error_rate(sinr, blocklength, rate), 1.0),
+        step_eps=step_eps.reshape(received.shape),
         chain=channel,
-        order=np.where(scheduled, before.sum(-1), UNSCHEDULED),
+        order=np.where(position >= 0, position, UNSCHEDULED).reshape(received.shape),
     )
 
 
@@ -159,43 +149,11 @@ _SURE = 1e-20  # a step this reliable cannot change any product of (1 - eps) in 
 _REFRESH_ABOVE = 1e3  # error growth of the rank-one updates above which Y is rebuilt
 #: Rows whose trace of R = I + H^T H (a bound on its condition number) is below this keep
 #: Y = H R^-1 with rank-one downdates (the paper's gains give 1e9 at most); the others take an
-#: SVD per round (:func:`_irc_sinr`), 3x slower at (50, 25) but right for any gain.
+#: SVD per round, 3x slower at (50, 25) but right for any gain.
 _INVERSE_BELOW = 1e10
 #: SINRs this close (relative) are a tie, resolved to the lower index: the SVD does not give
 #: bit-identical rows for identical signatures, and float64 SINRs carry ~1e-12 of error anyway.
 _TIE = 1e-9
-
-
-def _signal_times_inverse(h: np.ndarray, remaining: np.ndarray) -> np.ndarray:
-    """``Y = H R^-1`` (B, N, M) with ``R = I + sum_{remaining i} h_i h_i^T`` (noise units)."""
-    hr = np.where(remaining[..., None], h, 0.0)
-    r = hr.transpose(0, 2, 1) @ hr  # batched BLAS, far faster than einsum here
-    r[:, np.arange(h.shape[-1]), np.arange(h.shape[-1])] += 1.0
-    return h @ np.linalg.inv(r)  # R is symmetric, so H R^-1 = (R^-1 H^T)^T
-
-
-def _irc_sinr(h: np.ndarray, remaining: np.ndarray) -> np.ndarray:
-    """IRC SINR (B, N) of every remaining signal against the other remaining ones and noise.
-
-    ``h`` (B, N, M) in noise units, ``R = I + H_rem^T H_rem``, ``s_n = h_n^T R^-1 h_n`` and
-    SINR ``s_n / (1 - s_n)`` (matrix inversion lemma). R's condition number is ~ gain * p /
-    noise, 1e20 and more at the accepted gains, where inverting it fails or returns garbage.
-    With the full SVD ``H_rem = U S V^T`` instead, ``s_n = sum_k U_nk^2 S_k^2 / (1 + S_k^2)``
-    and, the rows of ``U`` being orthonormal, ``1 - s_n = sum_k U_nk^2 / (1 + S_k^2)`` (S
-    padded with zeros): sums of positive terms, right for any gain.
-    """
-    hr = np.where(remaining[..., None], h, 0.0)
-    u, sv, _ = np.linalg.svd(hr, full_matrices=True)
-    # Singular values under the SVD's own error (numpy.linalg.matrix_rank's tolerance) are
-    # zero: as computed, ~1e3 where the rank is 1 at S = 1e19, they would pass for signal.
-    rtol = max(h.shape[1:]) * np.finfo(np.float64).eps
-    sv = np.where(sv > rtol * sv[:, :1], sv, 0.0)
-    s2 = np.zeros(u.shape[:2])
-    s2[:, :sv.shape[-1]] = sv * sv
-    w = u * u
-    s = (w * (s2 / (1.0 + s2))[:, None, :]).sum(-1)
-    one_minus_s = (w / (1.0 + s2)[:, None, :]).sum(-1)
-    return np.where(remaining, s / np.maximum(one_minus_s, 1e-300), -np.inf)
 
 
 def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding:
@@ -210,7 +168,8 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
     By the matrix inversion lemma that SINR is ``s_n / (1 - s_n)`` with
     ``s_n = h_n^T R^-1 h_n`` and ``R`` the covariance of *all* remaining signals plus noise,
     so one inverse serves every sensor of a round; where ``R`` is too ill-conditioned to
-    invert (trace above ``_INVERSE_BELOW``), one SVD per round does (:func:`_irc_sinr`).
+    invert (trace above ``_INVERSE_BELOW``), one SVD per round does. The rounds run row by
+    row in :func:`core.kernels.irc_sic` (tests/oracles.py keeps the numpy version).
     Two exact shortcuts keep rounds few:
 
     - Signals whose step error is below ``_SURE`` (1e-20) are all decoded in one round:
@@ -228,69 +187,10 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
     batch = gains.shape[:-2]
     n_sensors, n_channels = gains.shape[-2:]
     # Noise units: R = I + H^T H.
-    h = np.sqrt(power * gains / noise).reshape(-1, n_sensors, n_channels)
-    b = h.shape[0]
-    scheduled = (h > 0).any(-1)  # (B, N)
-    remaining = scheduled.copy()
-    step_eps = np.ones((b, n_sensors))
-    order = np.full((b, n_sensors), UNSCHEDULED, dtype=np.int64)
-    decoded = np.zeros(b, dtype=np.int64)  # steps taken so far in each row
-    alive = np.ones(b, dtype=bool)  # the chain can still succeed
-    well = n_channels + (h * h).sum((1, 2)) < _INVERSE_BELOW  # trace of R
-    y = np.zeros_like(h)
-    growth = np.full(b, np.inf)  # error growth of Y since it was last rebuilt
-    rows = np.arange(b)
-    all_well = bool(well.all())  # then no row takes the SVD path (the usual case)
-    while True:
-        active = alive & remaining.any(-1)
-        if not active.any():
-            break
-        stale = active & well & (growth > _REFRESH_ABOVE)
-        if stale.any():
-            y[stale] = _signal_times_inverse(h[stale], remaining[stale])
-            growth[stale] = 1.0
-        s = (y * h).sum(-1)
-        sinr = np.where(remaining, s / np.maximum(1.0 - s, 1e-300), -np.inf)
-        if not all_well:
-            ill = active & ~well
-            if ill.any():
-                sinr[ill] = _irc_sinr(h[ill], remaining[ill])
-        eps = block_error_rate(np.maximum(sinr, 0.0), blocklength, rate)
-        sure = remaining & (eps < _SURE) & active[:, None]
-        block = sure.any(-1)
-        single = active
-        if block.any():
-            # Block rounds: every sure signal at once, by decreasing SINR (ties: lower index).
-            rank = np.argsort(np.argsort(-np.where(sure, sinr, -np.inf), axis=-1,
-                                         kind="stable"), axis=-1, kind="stable")
-            order = np.where(sure, decoded[:, None] + rank, order)
-            step_eps = np.where(sure, eps, step_eps)
-            decoded += sure.sum(-1)
-            remaining &= ~sure
-            growth[block] = np.inf
-            single = active & ~block
-            if not single.any():
-                continue
-        # Uncertain rounds: the single strongest signal (first of the near-maxima), then a
-        # rank-one downdate where Y is kept.
-        near = sinr >= sinr.max(-1, keepdims=True) * (1.0 - _TIE)
-        r, p = rows[single], np.argmax(near, axis=-1)[single]
-        step_eps[r, p] = eps[r, p]
-        order[r, p] = decoded[r]
-        decoded[r] += 1
-        remaining[r, p] = False
-        alive[r] &= eps[r, p] < 1.0  # after a sure failure nothing more is delivered
-        if not all_well:
-            kept = well[r]
-            r, p = r[kept], p[kept]
-        # R^-1 += u u^T / (1 - s_p) with u = R^-1 h_p = Y[p]
-        coef = 1.0 / np.maximum(1.0 - s[r, p], 1e-300)
-        u = y[r, p]
-        y[r] += (np.einsum("bnm,bm->bn", y[r], h[r, p]) * coef[:, None])[..., None] * u[:, None, :]
-        growth[r] *= np.maximum(coef, 1.0)
-    # Scheduled sensors behind a sure failure are decoded after it and fail: keep them in the
-    # chain (step eps 1) so the order is complete.
-    order = np.where(scheduled & (order == UNSCHEDULED), n_sensors, order)
+    h = kernels.c_array(np.sqrt(power * gains / noise).reshape(-1, n_sensors, n_channels))
+    radio = kernels.bler_args(blocklength, rate)
+    step_eps, order = kernels.irc_sic(h, radio, (*kernels.below_band(*radio[:2], _SURE), _SURE),
+                                      _REFRESH_ABOVE, _INVERSE_BELOW, _TIE, UNSCHEDULED)
     return Decoding(
         step_eps=step_eps.reshape(*batch, n_sensors),
         chain=np.zeros((*batch, n_sensors), dtype=np.int64),

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from core import kernels
+
 
 def alias_tables(probabilities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Walker/Vose alias tables for each row of ``probabilities`` (R, H), rows summing to 1.
@@ -62,11 +64,12 @@ class MarkovChannels:
         The integer part of ``H u`` picks the column and its fractional part, uniform and
         independent of it, decides between the column and its alias.
         """
-        scaled = uniforms * self.n_levels
-        column = np.minimum(scaled.astype(np.int64), self.n_levels - 1)
-        entry = self._table[self._base + levels * self.n_levels + column]
-        alias = entry.astype(np.int64)  # floor: entries are >= 0
-        return np.where(scaled - column < entry - alias, column, alias)
+        shape = np.broadcast_shapes(np.shape(levels), np.shape(uniforms))
+        chains = self._base.size
+        levels = kernels.c_array(np.broadcast_to(levels, shape).reshape(-1, chains), np.int64)
+        uniforms = kernels.c_array(np.broadcast_to(uniforms, shape).reshape(-1, chains))
+        return kernels.markov_step(levels, uniforms, self._table, self._base.ravel(),
+                                   self.n_levels).reshape(shape)
 
     def gains(self, levels: np.ndarray) -> np.ndarray:
         """Power gains (..., N, M) of the levels."""

@@ -1,0 +1,528 @@
+"""Compiled loops (numba) behind core.packing and core.access: one row at a time, no tensors.
+
+The numpy versions these replace (kept in tests/oracles.py) built every candidate as a slice of
+a (B, M, L, k, k) tensor, or ran one Python-level round of numpy calls per decoding step; here
+each row is a plain loop over its own sensors, with memory linear in the batch.
+
+Where a kernel must return the bits of its numpy version (the packing: its ``rise > 0`` and
+near-tie tests see rounding), it does the same arithmetic in the same order: the same libm
+``log1p``/``expm1``, scipy's own ``ndtr`` (called through its C entry point), and numpy's
+summation order (:func:`_np_sum`). Compiled code is cached next to this file
+(``cache=True``), so only the first process after a change compiles.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import llvmlite.binding as llvm
+import numpy as np
+from llvmlite import ir
+from numba import njit
+from numba.core import cgutils, types
+from numba.extending import get_cython_function_address, intrinsic
+
+from core.bler import LOG2E, block_error_rate
+
+# scipy.special.ndtr's C function, by a symbol name the cached code links against in every
+# process (a ctypes pointer would be baked into the code and make it uncacheable).
+_NDTR = "core_kernels_scipy_ndtr"
+llvm.add_symbol(_NDTR, get_cython_function_address("scipy.special.cython_special",
+                                                   "__pyx_fuse_1ndtr"))
+
+LOG2E_SQ = LOG2E**2  # as core.bler computes it, so the same bits
+
+
+@intrinsic
+def _ndtr(typingctx, x):
+    """scipy.special.ndtr of a float64 (its ``double (double, int skip_dispatch)`` entry)."""
+    def codegen(context, builder, signature, args):
+        fnty = ir.FunctionType(ir.DoubleType(), [ir.DoubleType(), ir.IntType(32)])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, _NDTR)
+        return builder.call(fn, [args[0], ir.Constant(ir.IntType(32), 0)])
+
+    return types.float64(types.float64), codegen
+
+
+@njit(cache=True)
+def _np_sum(a, n, length):
+    """``numpy.add.reduce`` of a contiguous run of ``length`` values, ``a[:n]`` then zeros, bit
+    for bit: numpy's pairwise summation (sequential below 8 terms, 8 accumulators up to 128,
+    halves above), whose rounding depends on ``length``. The zeros are not visited: adding
+    one changes no sum but the sign of a zero one, which no caller reads."""
+    if length < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[i]
+        return res
+    if length <= 128:
+        r0 = a[0] if n > 0 else 0.0
+        r1 = a[1] if n > 1 else 0.0
+        r2 = a[2] if n > 2 else 0.0
+        r3 = a[3] if n > 3 else 0.0
+        r4 = a[4] if n > 4 else 0.0
+        r5 = a[5] if n > 5 else 0.0
+        r6 = a[6] if n > 6 else 0.0
+        r7 = a[7] if n > 7 else 0.0
+        blocks = length - length % 8
+        end = min(n, blocks)
+        i = 8
+        while i + 8 <= end:
+            r0 += a[i]
+            r1 += a[i + 1]
+            r2 += a[i + 2]
+            r3 += a[i + 3]
+            r4 += a[i + 4]
+            r5 += a[i + 5]
+            r6 += a[i + 6]
+            r7 += a[i + 7]
+            i += 8
+        if i < end:  # a block cut short by the zeros
+            r0 += a[i]
+            r1 += a[i + 1] if i + 1 < end else 0.0
+            r2 += a[i + 2] if i + 2 < end else 0.0
+            r3 += a[i + 3] if i + 3 < end else 0.0
+            r4 += a[i + 4] if i + 4 < end else 0.0
+            r5 += a[i + 5] if i + 5 < end else 0.0
+            r6 += a[i + 6] if i + 6 < end else 0.0
+        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+        for i in range(blocks, n):
+            res += a[i]
+        return res
+    half = length // 2
+    half -= half % 8
+    return _np_sum(a, min(n, half), half) + _np_sum(a[half:], max(n - half, 0), length - half)
+
+
+#: Relative distance by which an SINR edge of core.bler.block_error_rate found by bisection is
+#: moved before it is trusted: far beyond any rounding wiggle of the function near the edge.
+MARGIN = 1e-6
+
+
+def _edge(blocklength: float, rate: float, holds) -> float:
+    """The SINR at which ``holds(eps)`` starts to hold as the SINR grows (eps =
+    core.bler.block_error_rate, decreasing), by bisection; 0 if it holds for every SINR > 0."""
+    def at(s):
+        return holds(float(block_error_rate(s, blocklength, rate)))
+
+    hi = 2.0**rate - 1.0  # eps = 1/2
+    while not at(hi):
+        hi *= 2.0
+    lo = hi
+    while lo > 0.0 and at(lo):
+        lo *= 0.5
+    for _ in range(2000):
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        lo, hi = (lo, mid) if at(mid) else (mid, hi)
+    return hi
+
+
+@functools.cache
+def saturation(blocklength: float, rate: float) -> tuple[float, float]:
+    """SINRs ``(low, high)``: core.bler.block_error_rate is exactly 1 at or below ``low`` and
+    exactly 0 at or above ``high``, so :func:`bler` skips its libm calls there (most SINRs of
+    the paper's channels)."""
+    return ((1.0 - MARGIN) * _edge(blocklength, rate, lambda e: e < 1.0),
+            (1.0 + MARGIN) * _edge(blocklength, rate, lambda e: e == 0.0))
+
+
+@functools.cache
+def below_band(blocklength: float, rate: float, level: float) -> tuple[float, float]:
+    """SINRs ``(lo, hi)``: the error rate is ``>= level`` at or below ``lo`` and ``< level``
+    at or above ``hi``; in between, compute it."""
+    edge = _edge(blocklength, rate, lambda e: e < level)
+    return (1.0 - MARGIN) * edge, (1.0 + MARGIN) * edge
+
+
+@njit(cache=True)
+def bler(snr, blocklength, rate, low, high):
+    """core.bler.block_error_rate of one SINR, with its arithmetic in its order; ``low``,
+    ``high`` from :func:`saturation`."""
+    if snr >= high:
+        return 0.0
+    if snr <= low or not snr > 0:
+        return 1.0
+    log1p = math.log1p(snr)
+    capacity = log1p * LOG2E
+    dispersion = -math.expm1(-2.0 * log1p) * LOG2E_SQ
+    x = (capacity - rate) * math.sqrt(blocklength) / math.sqrt(dispersion)
+    return _ndtr(-x)
+
+
+@njit(cache=True)
+def _group_value(rx, w, real, k, noise, radio, log_ok, terms, scratch):
+    """``sum_i (1 - f_i) w_i`` of one channel's SIC group: ``rx``, ``w`` (real,) received
+    powers (watts) and weights in sensor order, as a group padded to k slots with empty ones.
+    The arithmetic of the numpy packing (tests/oracles.py ``pack_v2``): masked length-k sums
+    in slot order. ``radio`` is ``(blocklength, rate, low, high)`` (:func:`bler`'s
+    arguments)."""
+    sure = True  # every step succeeds surely: then every chain's log sum is a zero
+    for i in range(real):
+        if rx[i] > 0:
+            for j in range(real):  # j decoded after i (weaker; ties: higher index) interferes
+                later = rx[j] < rx[i] or (rx[j] == rx[i] and j > i)
+                scratch[j] = rx[j] if later else 0.0
+            eps = bler(rx[i] / (_np_sum(scratch, real, k) + noise), *radio)
+            log_ok[i] = -0.0 if eps == 0.0 else math.log1p(-eps)  # log1p(-0.0) is -0.0
+            sure &= eps == 0.0
+        else:
+            log_ok[i] = 0.0
+    for i in range(real):
+        if rx[i] > 0 and sure:
+            terms[i] = w[i]
+        elif rx[i] > 0:
+            for j in range(real):  # j decoded no later than i
+                first = rx[j] > rx[i] or (rx[j] == rx[i] and j <= i)
+                scratch[j] = log_ok[j] if first else 0.0
+            total = _np_sum(scratch, real, k)
+            # expm1 keeps the sign of a zero, and 0.0 - (+-0.0) is 0.0: a sure chain gives w.
+            terms[i] = w[i] if total == 0.0 else (1.0 - (0.0 - math.expm1(total))) * w[i]
+        else:
+            terms[i] = (1.0 - 1.0) * w[i]
+    return _np_sum(terms, real, k)
+
+
+@njit(cache=True)
+def pack(weight, csi, levels, allowed, order, noise, radio, tie):
+    """core.packing.pack on arrays: ``weight`` (B, N), ``csi`` (B, N, M), ``levels`` (B, N, L)
+    watts, ``allowed`` (B, N, M) bool, ``order`` (B, N) the visiting order (decreasing weight,
+    stable), ``radio`` as :func:`_group_value` has it. Returns channel (B, N) int64 (-1 =
+    none) and power (B, N) watts.
+
+    Candidate groups are padded to the batch's largest group + 1, as the numpy version's
+    (B, M, L, k) tensors were, because numpy's summation order depends on that length.
+    """
+    b, n, m = csi.shape
+    n_levels = levels.shape[-1]
+    members = np.full((b, m, n + 1), n, dtype=np.int64)  # ids per group, ascending; n = empty
+    received = np.zeros((b, m, n + 1))
+    count = np.zeros((b, m), dtype=np.int64)
+    value = np.zeros((b, m))
+    channel = np.full((b, n), -1, dtype=np.int64)
+    power = np.zeros((b, n))
+    rise = np.empty(m * n_levels)
+    rx = np.empty(n + 1)
+    w = np.empty(n + 1)
+    ids = np.empty(n + 1, dtype=np.int64)
+    log_ok = np.empty(n + 1)
+    terms = np.empty(n + 1)
+    scratch = np.empty(n + 1)
+    largest = 0
+    for rank in range(n):
+        k = largest + 1
+        for r in range(b):
+            s = order[r, rank]
+            for c in range(m):
+                if not allowed[r, s, c]:
+                    for lvl in range(n_levels):
+                        rise[c * n_levels + lvl] = -np.inf
+                    continue
+                _candidate(members[r, c], received[r, c], s, k, n, weight[r], ids, rx, w)
+                at = _slot_of(members[r, c], s, k)
+                for lvl in range(n_levels):
+                    rx[at] = csi[r, s, c] * levels[r, s, lvl]
+                    rise[c * n_levels + lvl] = (_group_value(
+                        rx, w, count[r, c] + 1, k, noise, radio, log_ok, terms, scratch)
+                        - value[r, c])
+            top = rise[0]
+            for i in range(1, rise.size):  # numpy's max: a NaN wins
+                if rise[i] > top or math.isnan(rise[i]):
+                    top = rise[i]
+            threshold = top - tie * weight[r, s]
+            best = 0
+            for i in range(rise.size):
+                if rise[i] >= threshold:
+                    best = i
+                    break
+            if not rise[best] > 0:
+                continue
+            c, lvl = best // n_levels, best % n_levels
+            _candidate(members[r, c], received[r, c], s, k, n, weight[r], ids, rx, w)
+            rx[_slot_of(members[r, c], s, k)] = csi[r, s, c] * levels[r, s, lvl]
+            members[r, c, :k] = ids[:k]
+            received[r, c, :k] = rx[:k]
+            count[r, c] += 1
+            value[r, c] += rise[best]
+            channel[r, s] = c
+            power[r, s] = levels[r, s, lvl]
+        largest = count.max()
+    return channel, power
+
+
+@njit(cache=True)
+def _slot_of(members, s, k):
+    """Where sensor ``s`` goes in a group's first k - 1 slots (ids ascending)."""
+    at = 0
+    for i in range(k - 1):
+        if members[i] < s:
+            at += 1
+    return at
+
+
+@njit(cache=True)
+def _candidate(members, received, s, k, n, weight, ids, rx, w):
+    """Fill ``ids``, ``rx``, ``w`` (k,) with the group plus sensor ``s`` in its id slot (its
+    received power left for the caller), empty slots weighing 0."""
+    at = _slot_of(members, s, k)
+    for i in range(k):
+        src = i if i < at else i - 1
+        if i == at:
+            ids[i] = s
+            rx[i] = 0.0
+        else:
+            ids[i] = members[src]
+            rx[i] = received[src]
+        w[i] = weight[ids[i]] if ids[i] < n else 0.0
+
+
+def bler_args(blocklength, rate) -> tuple[float, float, float, float]:
+    """``(blocklength, rate, low, high)``: :func:`bler`'s arguments after the SINR."""
+    blocklength, rate = float(blocklength), float(rate)
+    return (blocklength, rate, *saturation(blocklength, rate))
+
+
+@njit(cache=True)
+def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
+    """core.access.irc_sic_decoding's rounds, row by row: ``h`` (B, N, M) signatures in noise
+    units, ``radio`` as :func:`_group_value` has it, ``sure`` = (:func:`below_band` of the
+    sure level, the level), the other arguments core.access's constants. Returns ``step_eps`` (B, N) and
+    ``order`` (B, N) int64. Only the remaining sensors' rows of ``Y`` are kept up to date, and
+    an error rate is computed only where it is needed (a decoded step, an SINR in the band
+    where sure or not is not known from the SINR alone)."""
+    b, n, m = h.shape
+    sure_lo, sure_hi, sure_level = sure
+    step_eps = np.ones((b, n))
+    order = np.full((b, n), unscheduled, dtype=np.int64)
+    y = np.zeros((n, m))
+    s = np.zeros(n)
+    sinr = np.empty(n)
+    is_sure = np.empty(n, dtype=np.bool_)
+    u = np.empty(m)
+    terms = np.empty(m)
+    remaining = np.empty(n, dtype=np.bool_)
+    scheduled = np.empty(n, dtype=np.bool_)
+    for r in range(b):
+        hr = h[r]
+        for i in range(n):
+            scheduled[i] = False
+            for j in range(m):
+                scheduled[i] |= hr[i, j] > 0
+        remaining[:] = scheduled
+        well = m + (hr * hr).sum() < inverse_below  # trace of R = I + H^T H
+        decoded, alive, growth = 0, True, np.inf
+        while alive and remaining.any():
+            if well:
+                if growth > refresh_above:
+                    _signal_times_inverse(hr, remaining, y)
+                    growth = 1.0
+                for i in range(n):
+                    if remaining[i]:
+                        for j in range(m):
+                            terms[j] = y[i, j] * hr[i, j]
+                        s[i] = _np_sum(terms, m, m)
+                        sinr[i] = s[i] / max(1.0 - s[i], 1e-300)
+                    else:
+                        sinr[i] = -np.inf
+            else:
+                _irc_sinr(hr, remaining, sinr)
+            n_sure = 0
+            for i in range(n):
+                is_sure[i] = remaining[i] and (sinr[i] >= sure_hi or (
+                    sinr[i] > sure_lo and bler(max(sinr[i], 0.0), *radio) < sure_level))
+                n_sure += is_sure[i]
+            if n_sure:
+                # Block round: every sure signal at once, by decreasing SINR (ties: lower index).
+                ranked = np.argsort(np.where(is_sure, -sinr, np.inf), kind="mergesort")
+                for place in range(n_sure):
+                    i = ranked[place]
+                    order[r, i] = decoded + place
+                    step_eps[r, i] = bler(max(sinr[i], 0.0), *radio)
+                    remaining[i] = False
+                decoded += n_sure
+                growth = np.inf
+                continue
+            # Uncertain round: the first of the near-maxima, then a rank-one downdate of Y.
+            top = sinr.max() * (1.0 - tie)
+            p = 0
+            for i in range(n):
+                if sinr[i] >= top:
+                    p = i
+                    break
+            step_eps[r, p] = bler(max(sinr[p], 0.0), *radio)
+            order[r, p] = decoded
+            decoded += 1
+            remaining[p] = False
+            alive = step_eps[r, p] < 1.0  # after a sure failure nothing more is delivered
+            if well:
+                # R^-1 += u u^T / (1 - s_p) with u = R^-1 h_p = Y[p]
+                coef = 1.0 / max(1.0 - s[p], 1e-300)
+                u[:] = y[p]
+                for i in range(n):
+                    if remaining[i]:
+                        t = 0.0
+                        for j in range(m):
+                            t += y[i, j] * hr[p, j]
+                        t *= coef
+                        for j in range(m):
+                            y[i, j] += t * u[j]
+                growth *= max(coef, 1.0)
+        # Scheduled sensors behind a sure failure are decoded after it and fail: kept in the
+        # chain (step eps 1) so the order is complete.
+        for i in range(n):
+            if scheduled[i] and order[r, i] == unscheduled:
+                order[r, i] = n
+    return step_eps, order
+
+
+@njit(cache=True)
+def _signal_times_inverse(h, remaining, y):
+    """``Y = H R^-1`` with ``R = I + sum_{remaining i} h_i h_i^T`` (noise units), into the
+    remaining rows of ``y`` (N, M)."""
+    rows = np.flatnonzero(remaining)
+    hr = h[rows]
+    r = np.ascontiguousarray(hr.T) @ hr
+    for j in range(h.shape[1]):
+        r[j, j] += 1.0
+    y[rows] = hr @ np.linalg.inv(r)
+
+
+@njit(cache=True)
+def _irc_sinr(h, remaining, sinr):
+    """core.access's SVD form of the IRC SINRs (for R too ill-conditioned to invert) of one
+    row, into ``sinr`` (N,): ``s_n = sum_k U_nk^2 S_k^2 / (1 + S_k^2)``, ``1 - s_n =
+    sum_k U_nk^2 / (1 + S_k^2)`` (S padded with zeros), -inf where not remaining."""
+    n, m = h.shape
+    u, sv, _ = np.linalg.svd(h * remaining.reshape(-1, 1))
+    # Singular values under the SVD's own error are zero (numpy.linalg.matrix_rank's rule).
+    rtol = max(n, m) * np.finfo(np.float64).eps
+    s2 = np.zeros(n)
+    for k in range(sv.size):
+        s2[k] = sv[k] * sv[k] if sv[k] > rtol * sv[0] else 0.0
+    for i in range(n):
+        s, one_minus_s = 0.0, 0.0
+        for k in range(n):
+            w = u[i, k] * u[i, k]
+            s += w * (s2[k] / (1.0 + s2[k]))
+            one_minus_s += w / (1.0 + s2[k])
+        sinr[i] = s / max(one_minus_s, 1e-300) if remaining[i] else -np.inf
+
+
+@njit(cache=True)
+def sic(received, channel, noise, radio):
+    """core.access.sic_decoding's steps: ``received`` (B, N) watts (0 = not scheduled),
+    ``channel`` (B, N). Returns ``step_eps`` (B, N) and the position of each scheduled sensor
+    in its channel's chain (B, N) int64 (-1 where not scheduled), with its arithmetic (the
+    interference as numpy's length-N masked sum)."""
+    b, n = received.shape
+    step_eps = np.ones((b, n))
+    position = np.full((b, n), -1, dtype=np.int64)
+    scratch = np.empty(n)
+    for r in range(b):
+        rx, ch = received[r], channel[r]
+        for i in range(n):
+            if not rx[i] > 0:
+                continue
+            before = 0
+            for j in range(n):
+                same = ch[j] == ch[i] and rx[j] > 0 and j != i
+                first = rx[j] > rx[i] or (rx[j] == rx[i] and j < i)
+                before += same and first
+                scratch[j] = rx[j] if same and not first else 0.0  # decoded later: interferes
+            position[r, i] = before
+            step_eps[r, i] = bler(rx[i] / (_np_sum(scratch, n, n) + noise), *radio)
+    return step_eps, position
+
+
+@njit(cache=True)
+def chain_failure(step_eps, chain, order, unscheduled):
+    """core.access.Decoding.failure: (B, N) probability that a packet is not delivered, with
+    its arithmetic (log-domain products as numpy's length-N masked sums)."""
+    b, n = step_eps.shape
+    failure = np.ones((b, n))
+    log_ok = np.empty(n)
+    scratch = np.empty(n)
+    for r in range(b):
+        for j in range(n):
+            log_ok[j] = math.log1p(-step_eps[r, j]) if order[r, j] != unscheduled else 0.0
+        for i in range(n):
+            if order[r, i] == unscheduled:
+                continue
+            for j in range(n):
+                before = (chain[r, j] == chain[r, i] and order[r, j] <= order[r, i]
+                          and order[r, j] != unscheduled)
+                scratch[j] = log_ok[j] if before else 0.0
+            failure[r, i] = 0.0 - math.expm1(_np_sum(scratch, n, n))
+    return failure
+
+
+@njit(cache=True)
+def chain_delivery(step_eps, chain, order, uniforms, unscheduled):
+    """core.access.sample_delivery: (B, N) bool, delivered iff its own step and every earlier
+    step of its chain succeed (step j succeeds iff ``uniforms[j] >= step_eps[j]``)."""
+    b, n = step_eps.shape
+    delivered = np.zeros((b, n), dtype=np.bool_)
+    ok = np.empty(n, dtype=np.bool_)
+    for r in range(b):
+        for j in range(n):
+            ok[j] = uniforms[r, j] >= step_eps[r, j] and order[r, j] != unscheduled
+        for i in range(n):
+            if not ok[i]:
+                continue
+            delivered[r, i] = True
+            for j in range(n):
+                if (not ok[j] and chain[r, j] == chain[r, i] and order[r, j] <= order[r, i]
+                        and order[r, j] != unscheduled):
+                    delivered[r, i] = False
+                    break
+    return delivered
+
+
+@njit(cache=True)
+def markov_step(levels, uniforms, table, base, n_levels):
+    """core.channel.MarkovChannels.step: ``levels`` (B, K) int64 and ``uniforms`` (B, K) in
+    [0, 1) of K chains per row, chain k's alias rows from ``table[base[k]]`` on."""
+    out = np.empty_like(levels)
+    for r in range(levels.shape[0]):
+        for k in range(levels.shape[1]):
+            scaled = uniforms[r, k] * n_levels
+            column = min(int(scaled), n_levels - 1)
+            entry = table[base[k] + levels[r, k] * n_levels + column]
+            alias = int(entry)  # floor: entries are >= 0
+            out[r, k] = column if scaled - column < entry - alias else alias
+    return out
+
+
+def warm() -> None:
+    """Compile (first run after a change: about a minute) or load from the cache (about a
+    second) every kernel, on tiny inputs, so that no decision pays for it; ``python -m
+    core.kernels`` does this once after an install."""
+    radio = bler_args(200, 2.0)
+    one = np.ones((1, 2, 1))
+    pack(np.ones((1, 2)), one, one, np.ones((1, 2, 1), dtype=np.bool_),
+         np.zeros((1, 2), dtype=np.int64), 1.0, radio, 1e-9)
+    unscheduled = np.iinfo(np.int64).max
+    sure = (*below_band(200.0, 2.0, 1e-20), 1e-20)
+    for gain in (1.0, 1e30):  # both sides of the inverse/SVD switch
+        step_eps, order = irc_sic(gain * one, radio, sure, 1e3, 1e10, 1e-9, unscheduled)
+    chain = np.zeros((1, 2), dtype=np.int64)
+    chain_failure(step_eps, chain, order, unscheduled)
+    chain_delivery(step_eps, chain, order, np.zeros((1, 2)), unscheduled)
+    sic(np.ones((1, 2)), chain, 1.0, radio)
+    markov_step(chain, np.zeros((1, 2)), np.zeros(2), np.zeros(2, dtype=np.int64), 1)
+
+
+if __name__ == "__main__":
+    warm()
+
+
+def c_array(x, dtype=np.float64) -> np.ndarray:
+    """``x`` as the kernels' compiled argument type: C-contiguous, writeable, ``dtype`` (a
+    read-only view, e.g. from numpy.broadcast_to, would be a type of its own and compile
+    anew at its first decision)."""
+    x = np.asarray(x)
+    if x.dtype == dtype and x.flags.c_contiguous and x.flags.writeable:
+        return x
+    return np.array(x, dtype=dtype, order="C")  # a copy
