@@ -514,10 +514,6 @@ def warm() -> None:
     markov_step(chain, np.zeros((1, 2)), np.zeros(2), np.zeros(2, dtype=np.int64), 1)
 
 
-if __name__ == "__main__":
-    warm()
-
-
 def c_array(x, dtype=np.float64) -> np.ndarray:
     """``x`` as the kernels' compiled argument type: C-contiguous, writeable, ``dtype`` (a
     read-only view, e.g. from numpy.broadcast_to, would be a type of its own and compile
@@ -526,3 +522,7 @@ def c_array(x, dtype=np.float64) -> np.ndarray:
     if x.dtype == dtype and x.flags.c_contiguous and x.flags.writeable:
         return x
     return np.array(x, dtype=dtype, order="C")  # a copy
+
+
+if __name__ == "__main__":
+    warm()

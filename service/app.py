@@ -49,7 +49,7 @@ from starlette.responses import HTMLResponse, Response
 from starlette.staticfiles import StaticFiles
 from threadpoolctl import threadpool_limits
 
-from core import __version__
+from core import __version__, kernels
 from core.artifact import (TooManyModels, publish, remove_leftovers, remove_model,
                            staging_folder)
 from core.policies import POLICIES
@@ -599,6 +599,7 @@ async def lifespan(app: FastAPI):
     with contextlib.ExitStack() as stack:
         if settings.blas_threads is not None:
             stack.enter_context(threadpool_limits(settings.blas_threads, user_api="blas"))
+        kernels.warm()  # from numba's cache: no request pays for a compilation
         for name in remove_leftovers(settings.models_dir, 2 * settings.bake_timeout_s):
             log.warning("removed %s, left in the models folder by a process that died", name)
         app.state.registry = load_registry(settings)
