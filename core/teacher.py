@@ -193,7 +193,7 @@ class Teacher:
 
 def _flat(allocation: Allocation, rows: int) -> Allocation:
     """``allocation`` with its batch axes flattened to ``rows``."""
-    n = allocation.power.shape[-1] if allocation.channel is not None else None
-    if allocation.channel is not None:
+    if allocation.channel is not None:  # scenario 2: (..., N) channel and power
+        n = allocation.power.shape[-1]
         return Allocation(allocation.channel.reshape(rows, n), allocation.power.reshape(rows, n))
     return Allocation(None, allocation.power.reshape(rows, *allocation.power.shape[-2:]))
