@@ -226,7 +226,7 @@ BAKE_ERRORS = {**AUTH_ERRORS, **POST_ERRORS, **_error(404, "Unknown generalist."
                **_error(422, "Invalid request or system spec, a system above the bake size "
                              "settings, or a bake past bake_timeout_s (the message names the "
                              "field)."),
-               **_error(503, "Every bake slot stayed busy for bake_timeout_s."),
+               **_error(503, "Every bake worker stayed busy for bake_timeout_s."),
                **_error(507, "max_models baked models exist: DELETE one first.")}
 
 
@@ -239,8 +239,8 @@ async def bake_model(request: Request, registry: RegistryDep) -> Response:
     constants go into the generalist's graph (``core.bake``), in a bake worker process
     (``service.bakery``, reused between bakes) with a deadline (setting ``bake_timeout_s``)
     and size bounds (``bake_max_*``); the model folder appears whole or not at all, then the
-    registry loads it. The card is not evaluated here (``python -m training.export --generalist ...
-    --system ...`` evaluates it beside the baselines).
+    registry loads it. The card is not evaluated here (``python -m training.export
+    --generalist ... --system ...`` evaluates it beside the baselines).
     """
     app, settings = request.app, request.app.state.settings
     body = await request.body()
@@ -249,7 +249,7 @@ async def bake_model(request: Request, registry: RegistryDep) -> Response:
     staging = await run_in_threadpool(staging_folder, registry.models_dir, "bake")
     try:
         start = time.perf_counter()
-        model_id = await _bake_in_child(app, registry, staging, body)
+        model_id = await _bake_in_worker(app, registry, staging, body)
         bake_s = time.perf_counter() - start
         try:
             await run_in_threadpool(functools.partial(publish, staging, model_id,
@@ -276,7 +276,7 @@ def _too_many(limit: int) -> ApiError:
                                "with DELETE /v1/models/{id} first")
 
 
-async def _bake_in_child(app: FastAPI, registry: Registry, staging, body: bytes) -> str:
+async def _bake_in_worker(app: FastAPI, registry: Registry, staging, body: bytes) -> str:
     """Bake ``body`` in a bake worker; the new model's id, its files in ``staging``."""
     settings = app.state.settings
     generalists = {k: registry.models_dir / k for k in registry.generalists}
