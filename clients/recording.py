@@ -74,6 +74,18 @@ _TAB10 = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 10
           (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
 
 
+def viewer_command() -> str:
+    """How to start the rerun viewer from here: the one installed beside this Python (a venv's
+    ``bin/rerun``, relative to the working directory where it is below it), else ``rerun``."""
+    beside = Path(sys.executable).parent / "rerun"
+    if not beside.is_file():
+        return "rerun"
+    try:
+        return str(beside.relative_to(Path.cwd()))
+    except ValueError:
+        return str(beside)
+
+
 def label(name: str) -> str:
     """An entity-path-safe label for a policy name."""
     return re.sub(r"[^A-Za-z0-9_-]+", "_", name).strip("_") or "policy"
@@ -430,7 +442,8 @@ def open_recording(sink: str, target: str | None,
         if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
                                                      or os.environ.get("WAYLAND_DISPLAY")):
             raise ClientError("--spawn: no display here (DISPLAY is not set); use --save FILE "
-                              "and open it with `rerun FILE` where there is one", EXIT_VIEWER)
+                              f"and open it with `{viewer_command()} FILE` where there is one",
+                              EXIT_VIEWER)
         try:
             rec.spawn()
         except Exception as exc:  # the viewer binary missing, or failing to start

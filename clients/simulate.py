@@ -458,7 +458,8 @@ def _report(args, summary: dict, target: str | None, out) -> None:
     if args.connect:
         out.print(f"streamed to the rerun viewer at {target}", highlight=False)
     elif target and not args.spawn:
-        out.print(f"rerun recording: {target}\nopen it with:    rerun {target}",
+        from clients.recording import viewer_command
+        out.print(f"rerun recording: {target}\nopen it with:    {viewer_command()} {target}",
                   highlight=False)
 
 
