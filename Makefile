@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest tests
+	$(PY) -m pytest tests --durations=15
 
 test-fast: $(STAMP)  # everything but the tests marked slow (training, Ray, servers)
 	$(PY) -m pytest tests -m "not slow"
