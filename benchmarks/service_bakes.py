@@ -21,7 +21,6 @@ import http.client
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -34,14 +33,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from clients.demo import free_port  # noqa: E402
 from core.spec import generate  # noqa: E402
 from service.settings import Settings  # noqa: E402
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from tests.standin import costly_plant_bake, rss_mb  # noqa: E402
 
 
 def _post(port: int, path: str, body: bytes) -> tuple[int, float]:
@@ -52,14 +47,6 @@ def _post(port: int, path: str, body: bytes) -> tuple[int, float]:
     r.read()
     conn.close()
     return r.status, time.perf_counter() - start
-
-
-def _costly_plant() -> bytes:
-    spec = generate(1, 1, seed=0).model_dump(mode="json")
-    a = np.diag(np.r_[np.full(300, 1.01), np.full(300, 0.5)])
-    spec["plants"] = [{"A": a.tolist(), "C": [[1.0] * 600], "W": np.eye(600).tolist(),
-                       "V": [[1.0]]}]
-    return json.dumps({"generalist": "generalist-s3", "system": spec}).encode()
 
 
 def _bake(n: int, m: int) -> bytes:
@@ -76,18 +63,11 @@ def _batch(states: int) -> bytes:
             f'"csi": [{rows}]}}').encode()
 
 
-def _rss_mb(pid: int, key: str) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith(key + ":"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
-
-
 def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="bakes-"))
     for name in ("generalist-s3", "s2-n50-m25"):
         shutil.copytree(REPO / "models" / name, tmp / name)
-    port = _free_port()
+    port = free_port()
     server = subprocess.Popen([sys.executable, "-m", "service", "--port", str(port),
                                "--log-level", "warning"], cwd=REPO,
                               env={**os.environ, "ALLOCATOR_MODELS_DIR": str(tmp)})
@@ -120,12 +100,12 @@ def main() -> None:
         poller.start()
         most = Settings().max_batch_work // (50 * 25)
         batch = "/v1/models/s2-n50-m25/allocate/batch?policy=greedy"
-        requests = [("bake: 600 x 600 plant", "/v1/models", _costly_plant()),
+        requests = [("bake: 600 x 600 plant", "/v1/models", costly_plant_bake()),
                     ("bake: (20, 10)", "/v1/models", _bake(20, 10)),
                     ("bake: (100, 50)", "/v1/models", _bake(100, 50)),
                     ("batch: 3,000 states at (50, 25)", batch, _batch(3000)),
                     (f"batch: {most} states at (50, 25)", batch, _batch(most))]
-        rss0 = _rss_mb(server.pid, "VmRSS")
+        rss0 = rss_mb(server.pid, "VmRSS")
         print(f"{'request':<34} {'MB':>5} {'status':>6} {'s':>7} {'healthz p50':>12} "
               f"{'p99':>8} {'max ms':>8} {'n':>5}")
         for label, path, body in requests:
@@ -138,8 +118,8 @@ def main() -> None:
                   f"{p50:>12.1f} {p99:>8.1f} {top:>8.1f} {during.size:>5}")
         stop.set()
         poller.join(5)
-        print(f"\nserver RSS: {rss0:.0f} MB at the start, peak {_rss_mb(server.pid, 'VmHWM'):.0f}"
-              f" MB, {_rss_mb(server.pid, 'VmRSS'):.0f} MB at the end")
+        print(f"\nserver RSS: {rss0:.0f} MB at the start, peak {rss_mb(server.pid, 'VmHWM'):.0f}"
+              f" MB, {rss_mb(server.pid, 'VmRSS'):.0f} MB at the end")
     finally:
         server.terminate()
         server.wait(15)

@@ -33,13 +33,19 @@ CARD_FILE, ACTOR_FILE = "card.json", "actor.onnx"
 KIND = "generalist"  # the card's "kind" of a generalist artifact
 
 
-class Card(BaseModel):
-    """``card.json`` of a servable model: what every writer fills and every reader checks.
-
-    Extra keys are kept (a card is also a record of how the model was made).
-    """
+class _CardFile(BaseModel):
+    """A ``card.json``: extra keys are kept (a card is also a record of how the model was
+    made)."""
 
     model_config = ConfigDict(extra="allow")
+
+    def to_json(self) -> bytes:
+        """The card file's bytes (indented, as shipped)."""
+        return (self.model_dump_json(indent=2, exclude_none=True) + "\n").encode()
+
+
+class Card(_CardFile):
+    """``card.json`` of a servable model: what every writer fills and every reader checks."""
 
     id: str
     scenario: Literal[1, 2, 3]
@@ -59,15 +65,9 @@ class Card(BaseModel):
     version: Any = None
     format: Any = None
 
-    def to_json(self) -> bytes:
-        """The card file's bytes (indented, as shipped)."""
-        return (self.model_dump_json(indent=2, exclude_none=True) + "\n").encode()
 
-
-class GeneralistCard(BaseModel):
+class GeneralistCard(_CardFile):
     """``card.json`` of a generalist (``models/generalist-sS``): baked, never served itself."""
-
-    model_config = ConfigDict(extra="allow")
 
     id: str
     kind: Literal["generalist"]
@@ -76,9 +76,6 @@ class GeneralistCard(BaseModel):
     policy: str | None = None
     training: dict[str, Any] | None = None
     version: Any = None
-
-    def to_json(self) -> bytes:
-        return (self.model_dump_json(indent=2, exclude_none=True) + "\n").encode()
 
 
 def is_baked(card: dict) -> bool:

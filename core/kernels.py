@@ -8,7 +8,8 @@ Where a kernel must return the bits of its numpy version (the packing: its ``ris
 near-tie tests see rounding), it does the same arithmetic in the same order: the same libm
 ``log1p``/``expm1``, scipy's own ``ndtr`` (called through its C entry point), and numpy's
 summation order (:func:`_np_sum`). Compiled code is cached next to this file
-(``cache=True``), so only the first process after a change compiles.
+(``cache=True``), so only the first process after a change compiles; it runs without the GIL
+(``nogil=True``), so a decision in the service's worker threads leaves the event loop free.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ def _ndtr(typingctx, x):
     return types.float64(types.float64), codegen
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _np_sum(a, n, length):
     """``numpy.add.reduce`` of a contiguous run of ``length`` values, ``a[:n]`` then zeros, bit
     for bit: numpy's pairwise summation (sequential below 8 terms, 8 accumulators up to 128,
@@ -137,7 +138,7 @@ def below_band(blocklength: float, rate: float, level: float) -> tuple[float, fl
     return (1.0 - MARGIN) * edge, (1.0 + MARGIN) * edge
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def bler(snr, blocklength, rate, low, high):
     """core.bler.block_error_rate of one SINR, with its arithmetic in its order; ``low``,
     ``high`` from :func:`saturation`."""
@@ -152,7 +153,7 @@ def bler(snr, blocklength, rate, low, high):
     return _ndtr(-x)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _group_value(rx, w, real, k, noise, radio, log_ok, terms, scratch):
     """``sum_i (1 - f_i) w_i`` of one channel's SIC group: ``rx``, ``w`` (real,) received
     powers (watts) and weights in sensor order, as a group padded to k slots with empty ones.
@@ -185,7 +186,7 @@ def _group_value(rx, w, real, k, noise, radio, log_ok, terms, scratch):
     return _np_sum(terms, real, k)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def pack(weight, csi, levels, allowed, order, noise, radio, tie):
     """core.packing.pack on arrays: ``weight`` (B, N), ``csi`` (B, N, M), ``levels`` (B, N, L)
     watts, ``allowed`` (B, N, M) bool, ``order`` (B, N) the visiting order (decreasing weight,
@@ -252,7 +253,7 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
     return channel, power
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _slot_of(members, s, k):
     """Where sensor ``s`` goes in a group's first k - 1 slots (ids ascending)."""
     at = 0
@@ -262,7 +263,7 @@ def _slot_of(members, s, k):
     return at
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _candidate(members, received, s, k, n, weight, ids, rx, w):
     """Fill ``ids``, ``rx``, ``w`` (k,) with the group plus sensor ``s`` in its id slot (its
     received power left for the caller), empty slots weighing 0."""
@@ -284,7 +285,7 @@ def bler_args(blocklength, rate) -> tuple[float, float, float, float]:
     return (blocklength, rate, *saturation(blocklength, rate))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
     """core.access.irc_sic_decoding's rounds, row by row: ``h`` (B, N, M) signatures in noise
     units, ``radio`` as :func:`_group_value` has it, ``sure`` = (:func:`below_band` of the
@@ -377,7 +378,7 @@ def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
     return step_eps, order
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _signal_times_inverse(h, remaining, y):
     """``Y = H R^-1`` with ``R = I + sum_{remaining i} h_i h_i^T`` (noise units), into the
     remaining rows of ``y`` (N, M)."""
@@ -389,7 +390,7 @@ def _signal_times_inverse(h, remaining, y):
     y[rows] = hr @ np.linalg.inv(r)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _irc_sinr(h, remaining, sinr):
     """core.access's SVD form of the IRC SINRs (for R too ill-conditioned to invert) of one
     row, into ``sinr`` (N,): ``s_n = sum_k U_nk^2 S_k^2 / (1 + S_k^2)``, ``1 - s_n =
@@ -410,7 +411,7 @@ def _irc_sinr(h, remaining, sinr):
         sinr[i] = s / max(one_minus_s, 1e-300) if remaining[i] else -np.inf
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def sic(received, channel, noise, radio):
     """core.access.sic_decoding's steps: ``received`` (B, N) watts (0 = not scheduled),
     ``channel`` (B, N). Returns ``step_eps`` (B, N) and the position of each scheduled sensor
@@ -436,7 +437,7 @@ def sic(received, channel, noise, radio):
     return step_eps, position
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def chain_failure(step_eps, chain, order, unscheduled):
     """core.access.Decoding.failure: (B, N) probability that a packet is not delivered, with
     its arithmetic (log-domain products as numpy's length-N masked sums)."""
@@ -458,7 +459,7 @@ def chain_failure(step_eps, chain, order, unscheduled):
     return failure
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def chain_delivery(step_eps, chain, order, uniforms, unscheduled):
     """core.access.sample_delivery: (B, N) bool, delivered iff its own step and every earlier
     step of its chain succeed (step j succeeds iff ``uniforms[j] >= step_eps[j]``)."""
@@ -480,7 +481,7 @@ def chain_delivery(step_eps, chain, order, uniforms, unscheduled):
     return delivered
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def markov_step(levels, uniforms, table, base, n_levels):
     """core.channel.MarkovChannels.step: ``levels`` (B, K) int64 and ``uniforms`` (B, K) in
     [0, 1) of K chains per row, chain k's alias rows from ``table[base[k]]`` on."""

@@ -166,7 +166,7 @@ class CostTable:
         with np.errstate(divide="ignore", invalid="ignore"):
             # log(J(tau+1) - J(1)) = log J(tau+1) + log(1 - J(1)/J(tau+1)); J(tau+1) >= J(1).
             log_u = log_j + np.log1p(-np.exp(np.log(j_one) - log_j))
-        log_u = np.nan_to_num(log_u, nan=-np.inf, posinf=np.inf)
+        log_u = np.where(np.isnan(log_u), -np.inf, log_u)  # a zero-cost plant: weight 0
         out = urgency.copy()
         out[rows] = np.exp(log_u - log_u.max(-1, keepdims=True))
         return out

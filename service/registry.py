@@ -298,10 +298,6 @@ class Registry:
     def n_baked(self) -> int:
         return sum(is_baked(m.card_dict) for m in self.models.values())
 
-    def taken(self, model_id: str) -> bool:
-        """Whether ``model_id`` names a folder of the registry (served, skipped or generalist)."""
-        return any(model_id in d for d in (self.models, self.unavailable, self.generalists))
-
     def generalist(self, generalist_id: str) -> Generalist:
         """The generalist ``generalist_id``, or a 404 naming the ``generalist`` field."""
         found = self.generalists.get(generalist_id)

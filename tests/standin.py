@@ -218,3 +218,21 @@ def state(model_id: str, rng: np.random.Generator, batch: int | None = None) -> 
     levels = np.array([1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1])
     return {"aoi": rng.integers(0, 21, (*shape, n)).tolist(),
             "csi": levels[rng.integers(0, len(levels), (*shape, n, m))].tolist()}
+
+
+def costly_plant_bake() -> bytes:
+    """A hostile bake body: one 600-state plant, ``A`` diagonal with 300 eigenvalues >= 1,
+    ``C`` a row of ones (validating it took the service 121 s before the size bounds)."""
+    spec = generate(1, 1, seed=0).model_dump(mode="json")
+    a = np.diag(np.r_[np.full(300, 1.01), np.full(300, 0.5)])
+    spec["plants"] = [{"A": a.tolist(), "C": [[1.0] * 600], "W": np.eye(600).tolist(),
+                       "V": [[1.0]]}]
+    return json.dumps({"generalist": "generalist-s3", "system": spec}).encode()
+
+
+def rss_mb(pid: int, key: str = "VmRSS") -> float:
+    """A process's resident memory (``VmRSS``) or its peak (``VmHWM``), MB, from /proc."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return int(line.split()[1]) / 1024
+    raise KeyError(key)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from standin import GOOD, state
+from standin import GOOD, costly_plant_bake, rss_mb, state
 from test_service_uvicorn import _free_port, _serve
 
 from core.artifact import check_model_id
@@ -42,15 +42,6 @@ def models(tmp_path) -> Path:
 def _bake_body(spec: SystemSpec, model_id: str | None = None) -> dict:
     body = {"generalist": "generalist-s3", "system": spec.model_dump(mode="json")}
     return body if model_id is None else {**body, "id": model_id}
-
-
-def _costly_plant_body() -> bytes:
-    """Item 1 of the report: one 600-state plant, A diagonal with 300 eigenvalues >= 1."""
-    spec = generate(1, 1, seed=0).model_dump(mode="json")
-    a = np.diag(np.r_[np.full(300, 1.01), np.full(300, 0.5)])
-    eye = np.eye(600)
-    spec["plants"] = [{"A": a.tolist(), "C": [[1.0] * 600], "W": eye.tolist(), "V": [[1.0]]}]
-    return json.dumps({"generalist": "generalist-s3", "system": spec}).encode()
 
 
 def _post(port: int, path: str, body: bytes, method: str = "POST") -> tuple[int, dict]:
@@ -101,7 +92,7 @@ def test_healthz_stays_fast_during_hostile_and_valid_bakes(models):
 
         poller = threading.Thread(target=poll)
         poller.start()
-        status, out = _post(port, "/v1/models", _costly_plant_body())
+        status, out = _post(port, "/v1/models", costly_plant_bake())
         assert status == 422 and out["field"] == "system.plants.0.A", out
         assert "bake_max_state_dim" in out["detail"]
         valid = json.dumps(_bake_body(generate(20, 10, seed=3), "plant-20-10")).encode()
@@ -151,13 +142,6 @@ def test_bake_workers_are_reused_and_replaced_after_a_kill(models):
 
 
 # -- item 2: memory and work per request are bounded ----------------------------------------
-def _rss_mb(pid: int, key: str = "VmRSS") -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith(key + ":"):
-            return int(line.split()[1]) / 1024
-    raise AssertionError(key)
-
-
 def _server_pid(port: int) -> int:
     out = subprocess.run(["ss", "-Hltnp", f"sport = :{port}"], capture_output=True, text=True)
     return int(out.stdout.split("pid=")[1].split(",")[0])
@@ -181,12 +165,12 @@ def test_a_heavy_batch_is_refused_before_it_is_computed_and_memory_returns(tmp_p
         path = "/v1/models/s2-n50-m25/allocate/batch?policy=greedy"
         status, out = _post(port, path, _states(50, 25, 61))
         assert status == 422 and "max_batch_work" in out["detail"]
-        before = _rss_mb(pid)
+        before = rss_mb(pid)
         for seed in range(2):
             status, out = _post(port, path, _states(50, 25, 60, seed))
             assert status == 200 and len(out["channel"]) == 60
-        assert _rss_mb(pid) - before < 300
-        assert _rss_mb(pid, "VmHWM") - before < 1000  # the peak too: decided in chunks
+        assert rss_mb(pid) - before < 300
+        assert rss_mb(pid, "VmHWM") - before < 1000  # the peak too: decided in chunks
     finally:
         next(gen, None)
 
