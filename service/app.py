@@ -397,6 +397,9 @@ for _path, _endpoint, _response, _body in (
                      response_model=_response, responses=ALLOCATE_ERRORS,
                      openapi_extra=body_schema(_body), dependencies=JSON_BODY,
                      tags=["allocate"], route_class_override=AllocateRoute)
+# the allocate routes are matched first: every request walks the routes in order, and these
+# are the hot path (the other /v1 paths have other segment counts, so none can shadow them)
+v1.routes.sort(key=lambda route: not isinstance(route, AllocateRoute))
 
 
 async def _allocate(request: Request, model: LoadedModel, policy: str, batch: bool) -> Response:
@@ -654,11 +657,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.metrics = metrics_
+    keyed = [Depends(require_api_key)] if settings.api_key is not None else []
+    app.include_router(v1, dependencies=keyed)  # first: it holds the allocate routes
     app.include_router(root)
     app.include_router(docs)
     app.mount(ASSETS_URL, StaticFiles(directory=DOCS_ASSETS), name="docs-assets")
-    keyed = [Depends(require_api_key)] if settings.api_key is not None else []
-    app.include_router(v1, dependencies=keyed)
     app.include_router(metrics_router, dependencies=[] if settings.metrics_public else keyed)
     app.openapi = lambda: _openapi(app)
     return app
