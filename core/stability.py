@@ -22,6 +22,16 @@ of its principal block on the kept states, ``diag(psi_S) kron(P_{n,m}[:L+1, :L+1
 Kronecker structured, so it is applied factor by factor without forming it. Because ``Psi M_n``
 is entrywise non-negative, dropping the neglected psi can only lower lambda_n; the error is of
 the order of ``tol`` (1e-12 by default).
+
+Above :data:`MAX_STATES` kept states (``transition`` channels keep 4 levels: 4^M states, M > 11)
+lambda_n is bounded instead, with the same rigour as the power iteration's stopping rule. For a
+*product* vector ``x = kron(x_0, ..., x_{M-1})`` > 0 the Collatz-Wielandt ratios of
+``B = diag(psi) kron(P_m)`` are ``(B x)_i / x_i = psi(max_m i_m) prod_m r_m(i_m)`` with
+``r_m = (P_m x_m) / x_m``, so their min and max over all k^M states are found level by level in
+O(M k) (the largest or smallest product with at least one channel at level L and none above):
+``min_i <= lambda_n <= max_i``. The x_m tried are the Perron vectors of
+``diag(psi^w) P_m`` for a few exponents w (Hoelder's ``min_m psi(i_m) <= prod_m psi(i_m)^{w_m}``
+with weights summing to 1 gives the upper bound of each), and the best bounds are kept.
 """
 
 from __future__ import annotations
@@ -39,8 +49,9 @@ if TYPE_CHECKING:  # spec imports this module (generate keeps only stable system
     from core.spec import SystemSpec
 
 DEFAULT_TOLERANCE = 1e-12
-#: Largest number of kept channel states (per sensor) the power iteration accepts: one state
-#: vector is 32 MiB at this size, and one Kronecker matvec costs M small GEMMs over it.
+#: Largest number of kept channel states (per sensor) on which lambda_n is computed (one state
+#: vector is 32 MiB at this size, and one Kronecker matvec costs M small GEMMs over it); above
+#: it, lambda_n is bounded with product vectors (module docstring).
 MAX_STATES = 2**22
 #: At or below this many kept states lambda_n comes from dense eigenvalues.
 DENSE_MAX_STATES = 512
@@ -83,7 +94,7 @@ class StabilityReport(BaseModel):
 class ChannelLambdas:
     """lambda_n for every sensor, and how it was computed (see :func:`channel_lambdas`)."""
 
-    lam: np.ndarray  # (N,) best value: eigenvalue, or the CW upper bound of the power iteration
+    lam: np.ndarray  # (N,) best value: eigenvalue, or the CW upper bound (power iteration, bounds)
     lower: np.ndarray  # (N,) Collatz-Wielandt lower bound
     upper: np.ndarray  # (N,) Collatz-Wielandt upper bound
     iterations: np.ndarray  # (N,) power iterations (0 for dense eigenvalues)
@@ -205,6 +216,56 @@ def _power_iteration(blocks: np.ndarray, psi: np.ndarray, max_iter: int, rtol: f
     return hi, lo, max_iter, False
 
 
+def _perron_vectors(mats: np.ndarray) -> np.ndarray:
+    """(..., k, k) non-negative -> (..., k) their Perron vectors, entries >= the smallest
+    normal float (a positive test vector for the Collatz-Wielandt bounds)."""
+    values, vectors = np.linalg.eig(mats)
+    top = np.argmax(values.real, axis=-1)[..., None, None]
+    x = np.abs(np.take_along_axis(vectors, top, axis=-1)[..., 0].real)
+    return np.maximum(x / x.max(-1, keepdims=True), np.finfo(np.float64).tiny)
+
+
+def _exclusive_products(r: np.ndarray) -> np.ndarray:
+    """(..., M, k) -> (..., M, k): for each m, the product over the other channels m' != m."""
+    ones = np.ones_like(r[..., :1, :])
+    before = np.cumprod(np.concatenate([ones, r[..., :-1, :]], -2), -2)
+    after = np.cumprod(np.concatenate([ones, r[..., :0:-1, :]], -2), -2)[..., ::-1, :]
+    return before * after
+
+
+def product_bounds(blocks, psi) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds ``lower <= rho(diag(psi(max level)) kron(blocks[n])) <= upper`` per sensor, from
+    the Collatz-Wielandt ratios of product vectors (module docstring), in O(N M^2 k^3).
+
+    Parameters
+    ----------
+    blocks : (N, M, k, k) array_like
+        Non-negative per-channel blocks (the kept levels' transition probabilities).
+    psi : (k,) array_like
+        psi of a product state whose highest level is L, for L = 0..k-1.
+
+    Returns
+    -------
+    (lower (N,), upper (N,))
+        Equal to rho for M = 1 (the Perron vector itself is tried).
+    """
+    blocks = np.asarray(blocks, dtype=np.float64)
+    psi = np.asarray(psi, dtype=np.float64)
+    m = blocks.shape[1]
+    # exponents w (C, M): Hoelder's equal weights, each channel alone, psi on every channel
+    weights = np.concatenate([np.full((1, m), 1.0 / m), np.eye(m), np.ones((1, m))])
+    tilted = psi[:, None] ** weights[:, None, :, None, None] * blocks  # (C, N, M, k, k)
+    x = _perron_vectors(tilted)  # (C, N, M, k)
+    r = np.einsum("nmab,cnmb->cnma", blocks, x) / x
+    bounds = []
+    for reduce, accumulate, best in ((np.min, np.minimum, np.max), (np.max, np.maximum, np.min)):
+        running = accumulate.accumulate(r, axis=-1)  # (C, N, M, k): extreme over levels <= L
+        # at least one channel at level L, the others at levels <= L
+        at_level = reduce(r * _exclusive_products(running), axis=-2)  # (C, N, k)
+        bounds.append(best(reduce(psi * at_level, axis=-1), axis=0))  # (N,)
+    return bounds[0], bounds[1]
+
+
 def channel_lambdas(transitions, psi_levels, *, tol: float = DEFAULT_TOLERANCE,
                     max_states: int = MAX_STATES, dense_max_states: int = DENSE_MAX_STATES,
                     max_iter: int = 10_000, rtol: float = 1e-12) -> ChannelLambdas:
@@ -219,7 +280,8 @@ def channel_lambdas(transitions, psi_levels, *, tol: float = DEFAULT_TOLERANCE,
     tol : float
         States whose psi is ``<= tol`` are neglected (their psi set to 0).
     max_states : int
-        Refuse (ValueError) when more than this many product states remain per sensor.
+        Above this many kept product states per sensor, lambda_n is bounded
+        (:func:`product_bounds`; ``lam`` is then the upper bound).
     dense_max_states : int
         Up to this many kept states use dense ``numpy.linalg.eigvals``; above, power iteration.
     max_iter, rtol : int, float
@@ -241,12 +303,12 @@ def channel_lambdas(transitions, psi_levels, *, tol: float = DEFAULT_TOLERANCE,
     # the max also stays correct if they were not: dropped states then have psi <= tol anyway.
     k = int(above[-1]) + 1
     states = k**m  # Python int: no overflow at M = 25
-    if states > max_states:
-        raise ValueError(
-            f"lambda_n needs {k}^{m} = {states:.3g} channel states with psi > {tol:g} "
-            f"(levels 0..{k - 1} of {h}), above the limit of {max_states} states; the channels "
-            f"are too poor at full power for this M - raise tol or the state limit")
     blocks = t[:, :, :k, :k]  # (N, M, k, k): leading blocks of each per-channel matrix
+    if states > max_states:
+        low, up = product_bounds(blocks, psi_levels[:k])
+        return ChannelLambdas(up.copy(), low, up, np.zeros(n, dtype=np.int64), True, states,
+                              False, f"Collatz-Wielandt bounds with product vectors ({k}^{m} = "
+                                     f"{states:.3g} states, above {max_states})")
     psi = psi_levels[_max_level_grid(k, m)]  # (k**M,)
     exact = k == h
     if states <= dense_max_states:
@@ -283,7 +345,8 @@ def stability_report(spec: SystemSpec, tol: float = DEFAULT_TOLERANCE, *,
     -------
     StabilityReport
         ``method`` is ``"exact"`` when every product state was kept, otherwise
-        ``"restricted to K states with psi > tol"``; ``solver`` says how rho was computed.
+        ``"restricted to K states with psi > tol"`` (and ``"bounded"`` above ``max_states``:
+        ``lam`` is then the upper bound); ``solver`` says how rho was computed.
     """
     radio = spec.radio
     psi_levels = level_error_probabilities(spec.gain_levels_array, radio.p_max_w, radio.noise_w,
@@ -297,7 +360,9 @@ def stability_report(spec: SystemSpec, tol: float = DEFAULT_TOLERANCE, *,
     if res.exact:
         method = "exact"
     else:
-        method = f"restricted to {res.states_kept} states with psi > {tol:g}"
+        method = f"restricted to {res.states_kept:.6g} states with psi > {tol:g}"
+    if res.states_kept > max_states:
+        method += "; bounded (lambda_n is the upper bound)"
     return StabilityReport(
         rho=rho.tolist(), lam=res.lam.tolist(), lam_lower=res.lower.tolist(),
         lam_upper=res.upper.tolist(), psi_levels=psi_levels.tolist(),

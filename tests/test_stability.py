@@ -12,7 +12,8 @@ import pytest
 from core.bler import block_error_rate
 from core.spec import Channel, Plant, Radio, SystemSpec, generate
 from core.stability import (StabilityReport, _group_factors, _kron_matvec, channel_lambdas,
-                            format_report, level_error_probabilities, stability_report)
+                            format_report, level_error_probabilities, product_bounds,
+                            stability_report)
 
 RADIO = Radio()
 SNR_PER_GAIN = RADIO.p_max_w / RADIO.noise_w  # ~2e8
@@ -208,12 +209,54 @@ def test_no_state_above_tolerance_gives_zero_lambda():
     assert report.lam == [0.0] and report.states_kept == 0 and report.sufficient
 
 
-def test_too_many_states_is_a_clear_error():
-    # All 8 levels useless (psi ~ 1) on 8 channels: 8^8 = 16.7M states > 2^22.
+def test_too_many_states_are_bounded_not_refused():
+    # All 8 levels useless (psi ~ 1) on 8 channels: 8^8 = 16.7M states > 2^22. Every P = J/8
+    # (rank one), so lambda = (1/8^8) sum_i psi(max i) is known in closed form.
     gains = [1e-12 * (i + 1) for i in range(8)]
     trans = np.full((1, 8, 8, 8), 1 / 8)
-    with pytest.raises(ValueError, match="channel states with psi > 1e-12"):
-        stability_report(make_spec(trans, gains))
+    report = stability_report(make_spec(trans, gains))
+    psi = np.array(report.psi_levels)
+    at_most = np.arange(1, 9) ** 8.0  # states whose highest level is <= L
+    lam = float(psi @ np.diff(at_most, prepend=0.0)) / 8**8
+    assert report.lam_lower[0] <= lam * (1 + 1e-12) and lam <= report.lam_upper[0] * (1 + 1e-12)
+    assert report.lam == report.lam_upper and "bounded" in report.method
+    assert "product vectors" in report.solver
+
+
+@pytest.mark.parametrize("m,k", [(1, 4), (2, 3), (3, 4), (5, 3)])
+def test_product_bounds_bracket_the_exact_lambda(m, k):
+    """Against the dense eigenvalues of diag(psi) kron(P_m) (the oracle), random blocks."""
+    rng = np.random.default_rng(10 * m + k)
+    blocks = rng.dirichlet(np.ones(k + 2), size=(6, m, k))[..., :k]  # substochastic (6, m, k, k)
+    psi = np.sort(rng.uniform(1e-6, 1.0, k))[::-1]  # decreasing in the level, as eps is
+    lower, upper = product_bounds(blocks, psi)
+    grid = functools.reduce(np.maximum.outer, [np.arange(k)] * m).reshape(-1)
+    for n in range(6):
+        dense = psi[grid][:, None] * functools.reduce(np.kron, blocks[n])
+        lam = np.max(np.abs(np.linalg.eigvals(dense)))
+        assert lower[n] <= lam * (1 + 1e-10) and lam <= upper[n] * (1 + 1e-10)
+        if m == 1:  # the Perron vector itself is among the product vectors tried
+            assert lower[n] == pytest.approx(lam, rel=1e-9) == upper[n]
+
+
+def test_channel_lambdas_bounds_above_max_states_agree_with_exact_below():
+    rng = np.random.default_rng(3)
+    trans = rng.dirichlet(np.ones(4), size=(3, 4, 4))
+    psi = np.array([0.9, 0.3, 1e-3, 1e-6])
+    exact = channel_lambdas(trans, psi)
+    bounded = channel_lambdas(trans, psi, max_states=4**4 - 1)
+    assert exact.exact and exact.states_kept == bounded.states_kept == 256
+    assert (bounded.lower <= exact.lam * (1 + 1e-10)).all()
+    assert (exact.lam <= bounded.upper * (1 + 1e-10)).all()
+    np.testing.assert_array_equal(bounded.lam, bounded.upper)
+
+
+def test_transition_systems_generate_at_the_papers_scale():
+    """(50,25) on transition channels: 4^25 kept states per sensor, bounded in seconds."""
+    spec = generate(8, 25, seed=0, gain_levels="transition")
+    report = stability_report(spec)
+    assert report.sufficient and "bounded" in report.method
+    assert max(report.rho) ** 2 * max(report.lam_upper) == pytest.approx(report.sufficient_value)
 
 
 def test_channel_lambdas_uses_the_neglect_tolerance():

@@ -25,8 +25,8 @@ from training.ppo import EVAL_SEED, PPO, PPOConfig
 from training.runner import Run
 
 BC_DRAWS, VAL_DRAWS = 10_000_000, 20_000_000  # draw indices of the start and validation systems
-# Proposition 1's lambda on transition channels needs the product chain of the usable levels
-# (4^M states): above M = 8 generating one system takes from seconds to forever.
+# Proposition 1's lambda on transition channels is computed on the product chain of the usable
+# levels (4^M states) up to core.stability.MAX_STATES: at M = 9..11 one draw takes minutes.
 TRANSITION_MAX_CHANNELS = 8
 MAX_REDRAWS = 20
 
