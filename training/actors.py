@@ -13,11 +13,14 @@ what a per-pair rule needs and a flat MLP cannot easily compute, from the system
 - their sum, the log expected cost reduction of scheduling the pair alone (the OMA greedy's
   score).
 
-``PairNet`` embeds every pair with one shared MLP, pools the embeddings over sensors (per
-channel: mean and max) and over channels (per sensor: mean), and a second shared MLP reads each
-pair with its contexts. Its outputs per sensor and per pair are laid out in the virtual action
-of the mapping (``layout``). No weight depends on N or M: only the constants do, so one
-``PairActor`` can be trained across systems and given any system (the generalist).
+``PairNet`` costs O(N M H) per state, not an MLP per pair: a cheap per-pair embedding is
+pooled over sensors (per channel: mean and max) and over channels (per sensor: mean and max),
+MLPs turn the pools into per-channel and per-sensor embeddings (O((N + M) H^2)), and each pair's
+hidden state is the sum of its own linear embedding and projections of its sensor's and its
+channel's (an additive score). A last MLP reads each sensor's pooled pairs. Its outputs per
+sensor and per pair are laid out in the virtual action of the mapping (``layout``). No weight
+depends on N or M: only the constants do, so one ``PairActor`` can be trained across systems and
+given any system (the generalist).
 """
 
 from __future__ import annotations
@@ -126,27 +129,29 @@ class FlatFeatures(nn.Module):
 
 
 class PairNet(nn.Module):
-    """Shared per-pair trunk with sensor and channel contexts; see the module docstring.
+    """Sensor and channel embeddings combined per pair; see the module docstring.
 
-    ``forward`` returns per-pair hidden states (B, N, M, H) and per-sensor ones (B, N, H).
+    ``forward`` takes pair features (B, N, M, 5) and sensor features (B, N, 2) and returns
+    per-pair hidden states (B, N, M, H) and per-sensor ones (B, N, H).
     """
 
     def __init__(self, hidden: int = 64):
         super().__init__()
-        self.embed = mlp(PAIR_FEATURES + SENSOR_FEATURES, [hidden], hidden)
-        self.mix = mlp(4 * hidden, [hidden], hidden)
+        self.pair_embed = nn.Linear(PAIR_FEATURES, hidden)
+        self.pair_in = nn.Linear(PAIR_FEATURES, hidden)
+        self.sensor_in = mlp(SENSOR_FEATURES + 2 * hidden, [hidden], hidden)
+        self.channel_in = mlp(2 * hidden, [hidden], hidden)
+        self.sensor_to_pair = nn.Linear(hidden, hidden, bias=False)
+        self.channel_to_pair = nn.Linear(hidden, hidden, bias=False)
         self.sensor = mlp(3 * hidden, [hidden], hidden)
 
     def forward(self, pair: torch.Tensor, sensor: torch.Tensor):
-        m = pair.shape[2]
-        x = torch.cat([pair, sensor[:, :, None, :].expand(-1, -1, m, -1)], -1)
-        e = torch.relu(self.embed(x))  # (B, N, M, H)
-        per_channel_mean = e.mean(1, keepdim=True).expand_as(e)
-        per_channel_max = e.max(1, keepdim=True).values.expand_as(e)
-        per_sensor = e.mean(2, keepdim=True).expand_as(e)
-        h = torch.relu(self.mix(torch.cat([e, per_channel_mean, per_channel_max, per_sensor], -1)))
-        everything = h.mean((1, 2))[:, None].expand(-1, h.shape[1], -1)
-        s = torch.cat([h.mean(2), h.max(2).values, everything], -1)
+        e = torch.relu(self.pair_embed(pair))  # (B, N, M, H)
+        per_sensor = torch.relu(self.sensor_in(torch.cat([sensor, e.mean(2), e.amax(2)], -1)))
+        per_channel = torch.relu(self.channel_in(torch.cat([e.mean(1), e.amax(1)], -1)))
+        h = torch.relu(self.pair_in(pair) + self.sensor_to_pair(per_sensor)[:, :, None]
+                       + self.channel_to_pair(per_channel)[:, None])
+        s = torch.cat([h.mean(2), h.amax(2), per_sensor], -1)
         return h, torch.relu(self.sensor(s))
 
 
