@@ -58,11 +58,6 @@ def generalist_id(scenario: int) -> str:
     return f"generalist-s{scenario}"
 
 
-def recipe_of(cfg) -> str:
-    """"paper" for the paper's flat MLP trained from scratch, else "ours"."""
-    return "paper" if cfg.actor == "mlp" and cfg.expert == "none" else "ours"
-
-
 def is_hard(spec) -> bool:
     """Whether ``spec`` is on the ``transition`` channel family."""
     levels, hard = spec.gain_levels_array, np.asarray(TRANSITION_GAIN_LEVELS)
@@ -259,14 +254,25 @@ def open_run(out_dir, algo: str, cfg, spec: SystemSpec, resume: bool):
     return out, ckpt_path, log, ckpt, cfg, spec
 
 
+@dataclasses.dataclass
 class ConfigDict:
-    """``to_dict`` / ``from_dict`` for a hyperparameter dataclass with a ``finalize()``."""
+    """The base of the learners' hyperparameter dataclasses (each with a ``finalize()``): the
+    recipe that composed the run (``training.recipes``), ``to_dict`` and ``from_dict``."""
+
+    recipe: str = "paper"
+    """The recipe of ``training.recipes`` the run was composed from ("ours", "paper", "dqn");
+    it names the exported model (``model_id``) and is written on its card."""
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict):
-        """Rebuild (and finalise) from ``to_dict`` output; unknown keys are ignored."""
+        """Rebuild (and finalise) from ``to_dict`` output; unknown keys are ignored. A config
+        saved before ``recipe`` was a field gets the one its fields make (no actor field: the
+        DQN's; the paper's flat MLP from scratch: "paper"; else "ours")."""
         names = {f.name for f in dataclasses.fields(cls)}
+        if "recipe" not in d:
+            paper = d.get("actor", "mlp") == "mlp" and d.get("expert", "none") == "none"
+            d = {**d, "recipe": "dqn" if "actor" not in names else "paper" if paper else "ours"}
         return cls(**{k: v for k, v in d.items() if k in names}).finalize()

@@ -46,8 +46,9 @@ from core.features import TAU_CAP
 from core.policies import virtual_action_policy
 from core.spec import SystemSpec
 from training.common import (FORMAT_VERSION, generalist_id, is_hard,
-                             model_id, recipe_of,
+                             model_id,
                              set_torch_threads)
+from training import recipes
 
 TOLERANCE = 1e-5
 OPSET = 20
@@ -219,7 +220,7 @@ def export(checkpoint, models_dir="models", *, slots: int | None = None, seed: i
         _refuse_existing(models_dir, card.id, replace)
         return write_model(models_dir, card.id, generalist_onnx_bytes(actor), card.to_json(),
                            replace=replace)
-    recipe = recipe_of(cfg)
+    recipe = cfg.recipe
     mid = model_name or model_id(cfg.scenario, cfg.n_sensors, cfg.n_channels, cfg.mapping,
                                  recipe, is_hard(spec))
     _refuse_existing(models_dir, mid, replace)
@@ -370,7 +371,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", help="PPO checkpoint to export (else: train first)")
     p.add_argument("--generalist", metavar="SOURCE", help="bake this generalist (a models/"
                    "generalist-sS folder or a generalist checkpoint) for --system, no training")
-    p.add_argument("--system", help="with --generalist: the system spec JSON to bake for")
     p.add_argument("--models", default="models", help="models folder")
     p.add_argument("--id", dest="model_name", help="model id (default: DESIGN's id)")
     p.add_argument("--force", action="store_true", help="replace a model of that id (by "
@@ -380,31 +380,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-eval", action="store_true", help="skip the card's evaluation")
     p.add_argument("--baseline-cache", default="runs/baseline_cache.json",
                    help="JSON cache of baseline evaluations shared between exports ('' = off)")
-    p.add_argument("--run-dir", help="training run folder when training (default runs/<id>)")
+    train = p.add_argument_group(
+        "training first (no --checkpoint: a PPO run of python -m training.train, resumed if "
+        "its folder has a checkpoint; --scenario and --system also serve --generalist)")
+    train.add_argument("--run-dir", help="the training run folder (default runs/<id>)")
+    recipes.add_run_options(train, scenario_required=False, generalist=False, system_help=(
+        "system spec JSON to train on (default: core.spec.generate), or to bake for with "
+        "--generalist"))
     return p
 
 
 def main(argv=None) -> Path:
-    """Export ``--checkpoint``, or train first with ``python -m training.train``'s options
-    (any option not listed here goes to it, e.g. ``--scenario 3 --time-budget 10``)."""
-    args, train_argv = build_parser().parse_known_args(argv)
+    """Export ``--checkpoint``, bake ``--generalist`` for ``--system``, or train first with
+    the training options (``python -m training.train``'s, e.g. ``--scenario 3 --time-budget
+    10``) and export that run."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.checkpoint and args.scenario is not None and not args.generalist:
+        raise SystemExit(f"{parser.prog}: error: --scenario: the training options train a run "
+                         "to export; not with --checkpoint")
     with user_errors(args.system):
         if args.generalist:
-            return _bake_main(args, train_argv)
-        return _export_main(args, train_argv)
+            return _bake_main(args, parser)
+        return _export_main(args, parser)
 
 
-def _export_main(args, train_argv) -> Path:
+def _export_main(args, parser) -> Path:
     checkpoint = args.checkpoint
     if checkpoint is None:
-        from training import train as tr
-        if not train_argv:
-            raise SystemExit("give --checkpoint, or the training options (at least --scenario)")
-        targs = tr.build_parser().parse_args(train_argv)
-        if args.run_dir:
-            targs.out = args.run_dir
-        targs.resume = True  # an interrupted export picks up where it stopped
-        result = tr.run(targs)
+        from training.train import train_run
+        if args.scenario is None:
+            raise SystemExit(f"{parser.prog}: error: give --checkpoint, or the training "
+                             "options (at least --scenario)")
+        # an interrupted export picks up where it stopped
+        result = train_run(recipes.from_args(args), args.run_dir, resume=True,
+                           time_budget=args.time_budget, progress=not args.no_progress)
         checkpoint = str(Path(result["out"]) / "checkpoint.pt")
     folder = export(checkpoint, args.models, slots=args.slots, seed=args.eval_seed,
                     evaluate=not args.no_eval, baseline_cache=args.baseline_cache or None,
@@ -416,13 +426,11 @@ def _export_main(args, train_argv) -> Path:
     return folder
 
 
-def _bake_main(args, rest) -> Path:
+def _bake_main(args, parser) -> Path:
     if not args.system:
-        raise SystemExit("error: --generalist needs --system FILE (the spec to bake for)")
-    extra = argparse.ArgumentParser(prog="python -m training.export --generalist")
-    extra.add_argument("--scenario", type=int, choices=(1, 2, 3))
-    scenario = extra.parse_args(rest).scenario
-    folder = bake_model(args.generalist, args.system, args.models, scenario=scenario,
+        raise SystemExit(f"{parser.prog}: error: --generalist needs --system FILE (the spec "
+                         "to bake for)")
+    folder = bake_model(args.generalist, args.system, args.models, scenario=args.scenario,
                         model_name=args.model_name, evaluate=not args.no_eval,
                         slots=args.slots, seed=args.eval_seed,
                         baseline_cache=args.baseline_cache or None, replace=args.force)
