@@ -36,17 +36,14 @@ from core.policies import BASELINES, make_policy, virtual_action_policy  # noqa:
 from core.spec import SystemSpec, generate  # noqa: E402
 from training.evaluate import onnx_mean_fn, torch_mean_fn  # noqa: E402
 from training.expert import clone  # noqa: E402
-from training.ppo import PPOConfig, make_actor  # noqa: E402
+from training.ppo import make_actor  # noqa: E402
+from training.recipes import config, recipe_fields  # noqa: E402
 
 SEED = 4242  # evaluation streams of the ablation (distinct from training and the cards)
+#: Rows 2-5: the paper's recipe with the greedy's expert start, the actor and the mapping of
+#: the named recipe (its cloning by PPOConfig's default rounds, no PPO).
 CLONED = [("+ expert start", "mlp", "paper"), ("+ features", "features", "paper"),
           ("+ structure", "pairs", "paper"), ("+ new mapping", "pairs", "ours")]
-
-
-def _mapping(kind: str, scenario: int) -> str:
-    if kind == "paper":
-        return "proposed"
-    return "assign" if scenario == 1 else "pack"
 
 
 def _shipped(models: Path, mid: str):
@@ -79,10 +76,10 @@ def run_case(n: int, m: int, scenario: int, slots: int, models: Path) -> list[di
     shipped = _shipped(models, f"paper-s{scenario}-n{n}-m{m}")
     if shipped is not None and shipped[3].to_json() == spec.to_json():
         add("paper", shipped[0], shipped[1], shipped[2])
-    for row, actor_kind, mapping_kind in CLONED:
-        mapping = _mapping(mapping_kind, scenario)
-        cfg = PPOConfig(scenario=scenario, n_sensors=n, n_channels=m, mapping=mapping,
-                        actor=actor_kind, expert="greedy", init_std=0.05).finalize()
+    for row, actor_kind, mapping_of in CLONED:
+        mapping = recipe_fields(mapping_of, scenario)["mapping"]
+        cfg = config("paper", scenario, n, m, mapping=mapping, actor=actor_kind,
+                     expert="greedy", init_std=0.05).finalize()
         torch.manual_seed(0)
         actor = make_actor(cfg, spec)
         t0 = time.perf_counter()

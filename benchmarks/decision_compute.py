@@ -21,7 +21,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from training.sweep import decision_times  # noqa: E402
+from core.timing import decision_times  # noqa: E402
 
 DEFAULT_MODELS = ("s1-n50-m25", "s2-n50-m25", "s3-n50-m25")
 

@@ -1,4 +1,5 @@
-"""training.sweep: the smoke grid on a local Ray, resume, selection, tables and the estimate."""
+"""training.sweep, training.grid and training.tables: the smoke grid on a local Ray, resume,
+selection, tables and the estimate."""
 
 import csv
 import io
@@ -7,7 +8,10 @@ import re
 
 import pytest
 
+from training import grid as gr
 from training import sweep as sw
+from training import tables as tb
+from training.common import paper_episodes
 
 pytestmark = pytest.mark.slow  # trains, runs Ray or starts servers
 
@@ -24,10 +28,10 @@ def smoke(tmp_path_factory):
 
 def test_smoke_grid_runs_every_cell_on_local_ray(smoke):
     out, written = smoke
-    cells = sw.grid_cells(sw.GRIDS["smoke"])
+    cells = gr.grid_cells(gr.GRIDS["smoke"])
     assert sorted(r["column"] for r in written) == sorted(c.name for _, c in cells)
     for _, col in cells:
-        record = json.loads(sw.cell_path(out, ROW, col.name, 1.0).read_text())
+        record = json.loads(gr.cell_path(out, ROW, col.name, 1.0).read_text())
         assert record["row"] == list(ROW) and record["budget_scale"] == 1.0
         if col.kind == "baselines":
             assert set(record["results"]) == {"round_robin", "greedy", "persistent"}
@@ -36,7 +40,7 @@ def test_smoke_grid_runs_every_cell_on_local_ray(smoke):
             assert record["episodes"] == 16 and record["updates"] == 16 // envs
         if col.kind == "ppo":
             assert (out / "models" / record["model"] / "actor.onnx").is_file()
-    loaded = sw.load_cells(out)
+    loaded = tb.load_cells(out)
     # our recipe starts exactly at the greedy and keeps its start unless it beats it
     for s in (1, 2, 3):
         greedy = loaded[(ROW, f"baselines-s{s}")]["results"]["greedy"]["mean"]
@@ -46,7 +50,7 @@ def test_smoke_grid_runs_every_cell_on_local_ray(smoke):
 def test_finished_cells_are_skipped_and_a_lost_cell_resumes(smoke):
     out, _ = smoke
     assert sw.sweep("smoke", out, cpus=2, log=lambda *_: None) == []  # no Ray started
-    path = sw.cell_path(out, ROW, "paper-s2", 1.0)
+    path = gr.cell_path(out, ROW, "paper-s2", 1.0)
     before = json.loads(path.read_text())
     path.unlink()  # as if the sweep was killed before writing it
     [again] = sw.sweep("smoke", out, cpus=2, cells=["paper-s2"], log=lambda *_: None)
@@ -56,14 +60,14 @@ def test_finished_cells_are_skipped_and_a_lost_cell_resumes(smoke):
 
 def test_tables_and_figures_from_the_cells(smoke):
     out, _ = smoke
-    files = sw.write_tables("smoke", out)
+    files = tb.write_tables("smoke", out)
     names = {p.name for p in files}
     assert names == {"table3.md", "table3.csv", "table4.md", "estimate.md", "fig5a.png",
                      "fig5b.png"}
     table3 = (out / "table3.md").read_text()
     assert "| (4, 2, 2) |" in table3 and "not run" not in table3
     rows = list(csv.DictReader(io.StringIO((out / "table3.csv").read_text())))
-    assert len(rows) == len(sw.grid_cells(sw.GRIDS["smoke"]))
+    assert len(rows) == len(gr.grid_cells(gr.GRIDS["smoke"]))
     for r in rows:
         assert r["status"] == "done" and float(r["ratio_to_bound"]) >= 1 - 1e-9
     assert "not run" not in (out / "table4.md").read_text()
@@ -74,7 +78,7 @@ def test_tables_and_figures_from_the_cells(smoke):
 
 
 def test_unrun_cells_say_so(tmp_path):
-    sw.write_tables("paper", tmp_path, timing=False)
+    tb.write_tables("paper", tmp_path, timing=False)
     table3 = (tmp_path / "table3.md").read_text()
     assert len(re.findall(r"^\| \(\d+, \d+, [\d.]+\) \|", table3, re.M)) == 3 * 16
     assert "not enumerable" in table3 and "46.62" in table3  # the paper's DQN at (6,3)
@@ -83,21 +87,21 @@ def test_unrun_cells_say_so(tmp_path):
 
 
 def test_dqn_cells_only_where_enumerable():
-    rows = {r for r, c in sw.grid_cells(sw.GRIDS["paper"]) if c.kind == "dqn"}
+    rows = {r for r, c in gr.grid_cells(gr.GRIDS["paper"]) if c.kind == "dqn"}
     assert rows == {(6, 3), (10, 5), (10, 4)}  # 120, 30240 and 5040 actions; (15,5): 360360
 
 
 def test_cells_selection_narrows_and_names_mistakes():
-    cells = sw.grid_cells(sw.GRIDS["paper"])
-    picked = sw.select(cells, ["n10-m5,n20-m10", "paper-s1,baselines-s1"])
-    assert {(sw.row_name(r), c.name) for r, c in picked} == {
+    cells = gr.grid_cells(gr.GRIDS["paper"])
+    picked = gr.select(cells, ["n10-m5,n20-m10", "paper-s1,baselines-s1"])
+    assert {(gr.row_name(r), c.name) for r, c in picked} == {
         ("n10-m5", "paper-s1"), ("n10-m5", "baselines-s1"), ("n20-m10", "paper-s1"),
         ("n20-m10", "baselines-s1")}
-    one = sw.select(cells, ["n6-m3/dqn-s1,n20-m10/ours-s2"])
-    assert {(sw.row_name(r), c.name) for r, c in one} == {("n6-m3", "dqn-s1"),
+    one = gr.select(cells, ["n6-m3/dqn-s1,n20-m10/ours-s2"])
+    assert {(gr.row_name(r), c.name) for r, c in one} == {("n6-m3", "dqn-s1"),
                                                            ("n20-m10", "ours-s2")}
     with pytest.raises(ValueError, match="--cells: unknown \\['n7-m3'\\]"):
-        sw.select(cells, ["n7-m3"])
+        gr.select(cells, ["n7-m3"])
 
 
 def test_bad_options_exit_with_one_line():
@@ -116,29 +120,29 @@ def _baseline(row, wall_s, scale=1.0, mean=10.0):
 
 def test_the_largest_budget_of_a_cell_is_the_one_shown(tmp_path):
     for scale, mean in ((0.1, 30.0), (1.0, 20.0), (0.5, 25.0)):
-        path = sw.cell_path(tmp_path, ROW, "baselines-s1", scale)
+        path = gr.cell_path(tmp_path, ROW, "baselines-s1", scale)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(_baseline(ROW, 1.0, scale, mean)))
-    [record] = sw.load_cells(tmp_path).values()
+    [record] = tb.load_cells(tmp_path).values()
     assert record["budget_scale"] == 1.0 and record["results"]["greedy"]["mean"] == 20.0
 
 
 def test_estimate_scales_measured_cells_by_the_input_size():
-    grid = sw.Grid(((4, 2), (8, 4)))
+    grid = gr.Grid(((4, 2), (8, 4)))
     cells = {((4, 2), "baselines-s1"): _baseline((4, 2), wall_s=36.0)}
-    total, longest, count, unknown = sw.estimate_seconds(grid, cells)
+    total, longest, count, unknown = tb.estimate_seconds(grid, cells)
     assert (total, longest, count) == (144.0, 144.0, 1)  # (8,4): 4x the inputs of (4,2)
     assert "n8-m4 paper-s1" in unknown and "n4-m2 baselines-s1" not in unknown
-    assert "| 2 | 0.0 h |" in sw.estimate(grid, cells, machines=(2,), cores=1)
+    assert "| 2 | 0.0 h |" in tb.estimate(grid, cells, machines=(2,), cores=1)
 
 
 def test_estimate_of_a_cell_run_at_a_smaller_budget_uses_its_own_cost():
-    grid = sw.Grid(((6, 3),))
-    e = sw.paper_episodes(6, 3)  # 2122
+    grid = gr.Grid(((6, 3),))
+    e = paper_episodes(6, 3)  # 2122
     dqn = {"row": [6, 3], "column": "dqn-s1", "kind": "dqn", "scenario": 1,
            "budget_scale": 0.1, "slots": 212 * 128, "train_s": 212.0, "eval_s": 30.0,
            "lower_bounds": {"floor": 1.0}}
-    total, _, count, unknown = sw.estimate_seconds(grid, {((6, 3), "dqn-s1"): dqn})
+    total, _, count, unknown = tb.estimate_seconds(grid, {((6, 3), "dqn-s1"): dqn})
     assert count == 1 and total == pytest.approx(e + 30.0)  # 1 s per episode, then the eval
     assert "n6-m3 dqn-s1" not in unknown and "n6-m3 paper-s1" in unknown
 
@@ -148,9 +152,9 @@ def test_the_bound_comes_from_any_cell_of_the_row_and_scenario():
                "budget_scale": 0.5, "mean": 30.0, "ci95": [29.0, 31.0],
                "lower_bounds": {"floor": 12.0}}
     cells = {((4, 2), "paper-s3"): learner}
-    assert sw.bound(cells, (4, 2), 3) == 12.0
-    assert sw.bound(cells, (4, 2), 2) is None
-    assert sw._mark(cells, (4, 2), "paper-s3") == "30.00 (2.50x) [budget x0.5]"
+    assert tb.bound(cells, (4, 2), 3) == 12.0
+    assert tb.bound(cells, (4, 2), 2) is None
+    assert tb._mark(cells, (4, 2), "paper-s3") == "30.00 (2.50x) [budget x0.5]"
 
 
 def test_a_diverged_actor_is_reported_not_a_crash():
@@ -158,23 +162,30 @@ def test_a_diverged_actor_is_reported_not_a_crash():
               "budget_scale": 1.0, "mean": "inf", "ci95": ["nan", "inf"], "episodes": 16,
               "lower_bounds": {"floor": 10.0}}
     assert sw._summary(record) == "inf after 16 episodes"
-    assert sw._mark({((4, 2), "paper-s1"): record}, (4, 2), "paper-s1") == "inf"
+    assert tb._mark({((4, 2), "paper-s1"): record}, (4, 2), "paper-s1") == "inf"
 
 
 def test_the_hard_grid_draws_transition_channels_and_names_its_models():
     from training.common import is_hard
-    assert is_hard(sw.system(sw.GRIDS["hard"], ROW))
-    assert not is_hard(sw.system(sw.GRIDS["paper"], ROW))
-    assert sw.GRIDS["hard"].rows == sw.GRIDS["paper"].rows
-    hard, paper = (sw.table3_markdown(sw.GRIDS[g], {}) for g in ("hard", "paper"))
+    assert is_hard(gr.system(gr.GRIDS["hard"], ROW))
+    assert not is_hard(gr.system(gr.GRIDS["paper"], ROW))
+    assert gr.GRIDS["hard"].rows == gr.GRIDS["paper"].rows
+    hard, paper = (tb.table3_markdown(gr.GRIDS[g], {}) for g in ("hard", "paper"))
     assert "46.62" in paper and "46.62" not in hard  # the paper's numbers: paper channels only
 
 
 def test_a_failing_cell_is_reported_and_left_for_the_next_run(tmp_path, monkeypatch):
     """A cell whose task raises (a grid only the driver knows) is written nowhere, and the
     command exits non-zero naming it."""
-    monkeypatch.setitem(sw.GRIDS, "broken", sw.Grid(((4, 2),)))
+    monkeypatch.setitem(gr.GRIDS, "broken", gr.Grid(((4, 2),)))
     with pytest.raises(SystemExit, match="1 cells failed \\(n4-m2/baselines-s1\\)"):
         sw.main(["--grid", "broken", "--out", str(tmp_path), "--cpus", "1",
                  "--cells", "n4-m2/baselines-s1", "--no-timing"])
-    assert not sw.cell_path(tmp_path, (4, 2), "baselines-s1", 1.0).exists()
+    assert not gr.cell_path(tmp_path, (4, 2), "baselines-s1", 1.0).exists()
+
+
+def test_a_cell_line_prints_its_mean_as_the_tables_do():
+    record = {"kind": "ppo", "mean": 1.5483760840580157e25, "episodes": 16}
+    assert sw._summary(record) == "1.55e+25 after 16 episodes"
+    baselines = {"kind": "baselines", "best": "greedy", "results": {"greedy": {"mean": 22.6949}}}
+    assert sw._summary(baselines) == "best baseline greedy 22.69"

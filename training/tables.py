@@ -1,0 +1,289 @@
+"""The sweep's tables and figures from its finished cells: ``OUT/table3.md`` and ``.csv``
+(ours beside the paper's numbers, the baselines, the ratio to the bound), ``OUT/table4.md``
+(decision time per slot: the actor's onnxruntime call and the service's whole decision beside
+the greedy's, ``core.timing``), ``OUT/fig5a.png`` and ``OUT/fig5b.png`` (training curves),
+``OUT/estimate.md`` (what the rest would take). ``python -m training.sweep --tables-only``
+rewrites them.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import sys
+from pathlib import Path
+
+from core.files import atomic_write_bytes
+from core.timing import decision_times
+from training.common import atomic_write_json
+from training.grid import (COLUMN, COLUMNS, EPISODE_SLOTS, EVAL_SEED, GRIDS, PAPER_COLUMNS,
+                           PAPER_TABLE3, PAPER_TABLE4, SYSTEM_SEED, Grid, cell_name,
+                           enumerable, full_episodes, grid_cells, row_name)
+
+
+def load_cells(out) -> dict:
+    """{(row, column): record} of every finished cell, the largest budget scale of each."""
+    found: dict = {}
+    for path in sorted(Path(out).glob("cells/*/*.json")):
+        r = json.loads(path.read_text())
+        key = (tuple(r["row"]), r["column"])
+        if key not in found or r["budget_scale"] > found[key]["budget_scale"]:
+            found[key] = r
+    return found
+
+
+# ----------------------------------------------------------------------------- Table III
+
+
+def bound(cells: dict, row, scenario: int) -> float | None:
+    """The largest lower bound of ``row`` in ``scenario``, from any finished cell of it."""
+    for (r, column), record in cells.items():
+        if r == tuple(row) and COLUMN[column].scenario == scenario:
+            return max(record["lower_bounds"].values())
+    return None
+
+
+def _value(cells: dict, row, column: str) -> float | None:
+    r = cells.get((row, column))
+    if r is None:
+        return None
+    if r["kind"] == "baselines":
+        return float(r["results"][r["best"]]["mean"])
+    return float(r["mean"])
+
+
+def fmt(x: float | None) -> str:
+    """A table's number: 2 decimals, 3 significant digits from 1e6 (and "-" for none)."""
+    if x is None:
+        return "-"
+    return f"{x:.2f}" if abs(x) < 1e6 else f"{x:.3g}"
+
+
+def _mark(cells: dict, row, column: str) -> str:
+    """A cell's table text: value (ratio to the bound), its budget if scaled, or why not."""
+    if column == "dqn-s1" and not enumerable(row):
+        return "not enumerable"
+    r = cells.get((row, column))
+    if r is None:
+        return "not run"
+    v, b = _value(cells, row, column), bound(cells, row, COLUMN[column].scenario)
+    text = fmt(v) + (f" ({fmt(v / b)}x)" if b and math.isfinite(v) else "")
+    if r["kind"] == "baselines":
+        text = f"{r['best'].replace('_', ' ')} {text}"
+    return text + (f" [budget x{r['budget_scale']:g}]" if r["budget_scale"] != 1 else "")
+
+
+SCENARIO_TABLES = {
+    1: (("dqn-s1", "DQN"), ("paper-s1", "paper recipe"), ("ours-s1", "ours"),
+        ("baselines-s1", "best baseline")),
+    2: (("s2naive", "naive mapping"), ("paper-s2", "paper recipe"), ("ours-s2", "ours"),
+        ("baselines-s2", "best baseline")),
+    3: (("paper-s3", "paper recipe"), ("ours-s3", "ours"), ("baselines-s3", "best baseline")),
+}
+
+
+def table3_markdown(grid: Grid, cells: dict) -> str:
+    lines = []
+    for scenario, columns in SCENARIO_TABLES.items():
+        head = ["(N, M, SCR)"]
+        for name, label in columns:
+            if name in PAPER_COLUMNS:
+                head.append(f"{label}: paper")
+            head.append(f"{label}: here")
+        head.append("lower bound")
+        lines += [f"### Scenario {scenario}", "", "| " + " | ".join(head) + " |",
+                  "|" + "---|" * len(head)]
+        for row in grid.rows:
+            texts = [f"({row[0]}, {row[1]}, {row[0] / row[1]:g})"]
+            for name, _ in columns:
+                if name in PAPER_COLUMNS:
+                    texts.append(fmt(_paper(grid, row, name)))
+                texts.append(_mark(cells, row, name))
+            texts.append(fmt(bound(cells, row, scenario)))
+            lines.append("| " + " | ".join(texts) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _paper(grid: Grid, row, column: str) -> float | None:
+    """The paper's Table III value of a cell (paper channels only: the paper's were those)."""
+    values = PAPER_TABLE3.get(tuple(row))
+    if values is None or column not in PAPER_COLUMNS or grid.channels != "paper":
+        return None
+    return values[PAPER_COLUMNS.index(column)]
+
+
+CSV_FIELDS = ("n_sensors", "n_channels", "scr", "column", "scenario", "status", "paper",
+              "mean", "ci95_lo", "ci95_hi", "best_baseline", "lower_bound", "ratio_to_bound",
+              "budget_scale", "episodes", "train_s", "eval_s", "wall_s", "model")
+
+
+def table3_csv(grid: Grid, cells: dict) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, lineterminator="\n")
+    w.writeheader()
+    for row, col in grid_cells(grid):
+        r = cells.get((row, col.name))
+        b = bound(cells, row, col.scenario)
+        line = {"n_sensors": row[0], "n_channels": row[1], "scr": f"{row[0] / row[1]:g}",
+                "column": col.name, "scenario": col.scenario, "lower_bound": b,
+                "status": "not run" if r is None else "done",
+                "paper": _paper(grid, row, col.name)}
+        if r is not None:
+            v = _value(cells, row, col.name)
+            ci = (r["results"][r["best"]] if r["kind"] == "baselines" else r)["ci95"]
+            line.update(mean=v, ci95_lo=ci[0], ci95_hi=ci[1],
+                        best_baseline=r.get("best"), budget_scale=r["budget_scale"],
+                        ratio_to_bound=v / b if b else None, wall_s=r["wall_s"],
+                        **{k: r.get(k) for k in ("episodes", "train_s", "eval_s", "model")})
+        w.writerow(line)
+    return buf.getvalue()
+
+
+# ------------------------------------------------------------------------------ Table IV
+
+
+def timings(cells: dict, out: Path, states: int = 60) -> dict:
+    """{model id: decision_times} for every exported actor of ``cells``, cached in
+    ``OUT/timing.json`` (measured once per model, in the driver, after the sweep's cells)."""
+    path = out / "timing.json"
+    cache = json.loads(path.read_text()) if path.exists() else {}
+    for r in cells.values():
+        model = r.get("model")
+        if model and model not in cache and (out / "models" / model).is_dir():
+            cache[model] = decision_times(out / "models" / model, states)
+            atomic_write_json(path, cache)
+    return cache
+
+
+def table4_markdown(grid: Grid, cells: dict, times: dict) -> str:
+    head = ["(N, M, SCR)"]
+    for s in (1, 2, 3):
+        head += [f"S{s} paper", f"S{s} paper recipe: onnx / decision",
+                 f"S{s} ours: onnx / decision", f"S{s} greedy decision"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in grid.rows:
+        texts = [f"({row[0]}, {row[1]}, {row[0] / row[1]:g})"]
+        for s in (1, 2, 3):
+            paper = PAPER_TABLE4.get(tuple(row))
+            texts.append(f"{paper[s - 1]:.3f}" if paper else "-")
+            greedy = "not run"
+            for column in (f"paper-s{s}", f"ours-s{s}"):
+                t = times.get((cells.get((row, column)) or {}).get("model"))
+                texts.append("not run" if t is None else f"{t['onnx']:.3f} / {t['actor']:.3f}")
+                greedy = greedy if t is None else f"{t['greedy']:.3f}"
+            texts.append(greedy)
+        lines.append("| " + " | ".join(texts) + " |")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------- figures and estimate
+
+
+def figures(grid: Grid, cells: dict, out: Path) -> list[Path]:
+    """Fig. 5a (every learner of the largest row that trained, the paper's (51,17)) and
+    Fig. 5b (the paper recipe's Scenario 1 at each SCR: the largest row at full budget, else
+    the largest at any); a scaled budget is named in the title or the legend's row."""
+    runs = {key: (out / "runs" / row_name(key[0]) / cell_name(key[1], r["budget_scale"]),
+                  r["budget_scale"]) for key, r in cells.items() if r["kind"] != "baselines"}
+    written = []
+    trained = [row for row in grid.rows if any((row, c) in runs for c in COLUMN)]
+    if trained:
+        row = max(trained, key=lambda r: r[0] * r[1])
+        written += _figure([runs[(row, c.name)] for c in COLUMNS if (row, c.name) in runs],
+                           out / "fig5a.png", f"Fig. 5a: ({row[0]},{row[1]}), every learner{{}}",
+                           " [budget x{}]")
+    per_scr: dict = {}  # SCR -> (full budget?, N M, row)
+    for row in grid.rows:
+        if (row, "paper-s1") in runs:
+            rank = (runs[(row, "paper-s1")][1] == 1, row[0] * row[1], row)
+            per_scr[row[0] / row[1]] = max(per_scr.get(row[0] / row[1], rank), rank)
+    if per_scr:
+        written += _figure([runs[(per_scr[s][2], "paper-s1")] for s in sorted(per_scr)],
+                           out / "fig5b.png", "Fig. 5b: Scenario 1 (paper recipe) per SCR{}",
+                           " (some at budget x{})")
+    return written
+
+
+def _figure(picked: list, path: Path, title: str, scaled: str) -> list[Path]:
+    """``[path]``, the curves of the runs ``picked`` ((folder, budget scale) pairs), the
+    scaled budgets named by ``scaled`` in ``title``; ``[]`` (the figure left as it is) where
+    a run's log is missing: run folders are not committed, so tables rebuilt from a clone's
+    ``results/`` keep its figures."""
+    from training.plot import plot
+    if not all((folder / "metrics.jsonl").exists() for folder, _ in picked):
+        print(f"{path}: kept (a run's metrics.jsonl is not in {path.parent / 'runs'})",
+              file=sys.stderr)
+        return []
+    budgets = sorted({s for _, s in picked if s != 1})
+    note = scaled.format(", x".join(f"{s:g}" for s in budgets)) if budgets else ""
+    return [plot([f for f, _ in picked], path, smooth=20, log=True, title=title.format(note))]
+
+
+def estimate_seconds(grid: Grid, cells: dict) -> tuple[float, float, int, list[str]]:
+    """(total CPU seconds, longest cell, cells estimated, cells without an estimate) of the
+    cells not run at full budget, from the measured ones.
+
+    A cell run at a smaller budget gives its own cost per training slot (its evaluation does
+    not scale). Otherwise a column's cost per slot and its evaluation (or a baseline cell)
+    come from its largest full-budget row, scaled linearly in N M (the input size: the
+    networks' widths and the env step grow about so); not so the DQN, whose output layer
+    grows with N!/(N-M)!: it needs a measured cell of its own row."""
+    measured: dict = {}  # column -> (row, record) of its largest full-budget row
+    for (row, column), r in sorted(cells.items(), key=lambda kv: kv[0][0][0] * kv[0][0][1]):
+        if r["budget_scale"] == 1:
+            measured[column] = (row, r)
+    total, longest, count, unknown = 0.0, 0.0, 0, []
+    for row, col in grid_cells(grid):
+        r = cells.get((row, col.name))
+        if r is not None and r["budget_scale"] == 1:
+            continue
+        slots = full_episodes(grid, row, col) * EPISODE_SLOTS
+        if r is not None:
+            seconds = r["train_s"] / r["slots"] * slots + r["eval_s"]
+        elif col.name in measured and col.kind != "dqn":
+            r0, m0 = measured[col.name]
+            size = row[0] * row[1] / (r0[0] * r0[1])
+            seconds = size * (m0["wall_s"] if col.kind == "baselines" else
+                              m0["train_s"] / m0["slots"] * slots + m0["eval_s"])
+        else:
+            unknown.append(f"{row_name(row)} {col.name}")
+            continue
+        total, longest, count = total + seconds, max(longest, seconds), count + 1
+    return total, longest, count, unknown
+
+
+def estimate(grid: Grid, cells: dict, machines=(1, 4, 16), cores: int = 16) -> str:
+    """Markdown: :func:`estimate_seconds` and the wall time on k machines of ``cores`` cores,
+    about max(total / (k cores), longest cell) (one CPU per cell)."""
+    total, longest, count, unknown = estimate_seconds(grid, cells)
+    lines = [f"Cells not run at full budget: {count} estimated, {len(unknown)} without a "
+             "measured cell of their column.", "",
+             f"Estimated CPU time of the rest: {total / 3600:.1f} core-hours; the longest cell "
+             f"{longest / 3600:.1f} h.", "",
+             f"| machines ({cores} cores each) | wall time |", "|---|---|"]
+    for k in machines:
+        lines.append(f"| {k} | {max(total / (k * cores), longest) / 3600:.1f} h |")
+    if unknown:
+        lines += ["", "No estimate (no measured cell of the column): " + ", ".join(unknown)]
+    return "\n".join(lines)
+
+
+def write_tables(grid_name: str, out, *, timing: bool = True) -> list[Path]:
+    """Table III (md, csv), Table IV, the figures and the estimate from the finished cells."""
+    grid, out = GRIDS[grid_name], Path(out)
+    cells = load_cells(out)
+    header = (f"<!-- python -m training.sweep --grid {grid_name}: {len(cells)} finished cells; "
+              f"{grid.channels} channels, generate(N, M, seed={SYSTEM_SEED}), evaluation "
+              f"{grid.eval_slots} slots x {grid.eval_envs} runs, seed {EVAL_SEED} -->\n\n")
+    files = {out / "table3.md": header + table3_markdown(grid, cells),
+             out / "table3.csv": table3_csv(grid, cells),
+             out / "estimate.md": header + estimate(grid, cells) + "\n"}
+    if timing:
+        files[out / "table4.md"] = header + table4_markdown(grid, cells,
+                                                           timings(cells, out)) + "\n"
+    for path, text in files.items():
+        atomic_write_bytes(path, text.encode())
+    return [*files, *figures(grid, cells, out)]
