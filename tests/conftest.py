@@ -1,5 +1,6 @@
 """Fixtures shared by several test files."""
 
+import shutil
 import warnings
 from pathlib import Path
 
@@ -26,3 +27,20 @@ def one_blas_thread():
 def models_dir(tmp_path_factory) -> Path:
     """The good and broken stand-in folders of :func:`standin.build_models`, built once."""
     return build_models(tmp_path_factory.mktemp("models"))
+
+
+@pytest.fixture(scope="module")
+def client(models_dir):
+    """A service on :func:`models_dir`, through ``with TestClient(app)`` (one per module)."""
+    from service.app import create_app
+    from service.settings import Settings
+    with fastapi.testclient.TestClient(create_app(Settings(models_dir=models_dir))) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def one_model_dir(models_dir, tmp_path_factory):
+    """A models folder holding only ``s2-n4-m2``."""
+    root = tmp_path_factory.mktemp("one")
+    shutil.copytree(models_dir / "s2-n4-m2", root / "s2-n4-m2")
+    return root

@@ -21,7 +21,9 @@ import numpy as np
 from core import __version__
 from core.artifact import Card
 from core.mapping import virtual_dim
-from core.spec import generate
+from core.plant import MAX_AOI
+from core.policies import BASELINES
+from core.spec import SystemSpec, generate
 
 OPSET = 17
 
@@ -236,3 +238,46 @@ def rss_mb(pid: int, key: str = "VmRSS") -> float:
         if line.startswith(key + ":"):
             return int(line.split()[1]) / 1024
     raise KeyError(key)
+
+
+# ------------------------------------------------------------- the service tests' requests
+
+JSON = {"content-type": "application/json"}
+POLICIES = ("actor", *BASELINES)  # spelled out: core.policies.POLICIES is under test
+
+
+def card_of(models_dir, model_id) -> dict:
+    return json.loads((Path(models_dir) / model_id / "card.json").read_text())
+
+
+def spec_of(models_dir, model_id) -> SystemSpec:
+    return SystemSpec.model_validate(card_of(models_dir, model_id)["system"])
+
+
+def good_body() -> dict:
+    """A valid allocate body for ``s2-n4-m2``."""
+    return state("s2-n4-m2", np.random.default_rng(9))
+
+
+#: (the field a 422 must name, a change that makes :func:`good_body` wrong there)
+BAD_BODIES = [
+    ("aoi", lambda b: {**b, "aoi": b["aoi"][:3]}),  # wrong N
+    ("aoi", lambda b: {**b, "aoi": b["aoi"] + [1]}),
+    ("csi", lambda b: {**b, "csi": b["csi"][:3]}),
+    ("csi[2]", lambda b: {**b, "csi": b["csi"][:2] + [[1e-3]] + b["csi"][3:]}),  # wrong M
+    ("csi[0]", lambda b: {**b, "csi": [[1e-3, 1e-3, 1e-3]] + b["csi"][1:]}),
+    ("aoi[1]", lambda b: {**b, "aoi": [1, -1, 2, 3]}),  # negative AoI
+    ("aoi[0]", lambda b: {**b, "aoi": [MAX_AOI + 1, 1, 2, 3]}),
+    ("aoi[2]", lambda b: {**b, "aoi": [1, 2, 2.5, 3]}),  # wrong types
+    ("aoi[0]", lambda b: {**b, "aoi": ["1", 2, 3, 4]}),
+    ("aoi[3]", lambda b: {**b, "aoi": [1, 2, 3, True]}),
+    ("aoi", lambda b: {**b, "aoi": "1,2,3,4"}),
+    ("csi[1][0]", lambda b: {**b, "csi": [b["csi"][0], [0.0, 1e-3]] + b["csi"][2:]}),
+    ("csi[1][1]", lambda b: {**b, "csi": [b["csi"][0], [1e-3, -1e-3]] + b["csi"][2:]}),
+    ("csi[0][0]", lambda b: {**b, "csi": [["x", 1e-3]] + b["csi"][1:]}),
+    ("csi[0]", lambda b: {**b, "csi": [1e-3] + b["csi"][1:]}),
+    ("slot", lambda b: {**b, "slot": -1}),
+    ("slot", lambda b: {**b, "slot": "3"}),
+    ("aoi", lambda b: {"csi": b["csi"]}),  # missing field
+    ("extra", lambda b: {**b, "extra": 1}),  # unknown field (typo of a real one, say)
+]
