@@ -12,6 +12,9 @@ markdown_extensions:
       permalink: true
   - admonition
   - pymdownx.superfences
+  - pymdownx.snippets:  # docs/results.md includes the generated tables of results/
+      base_path: [.]
+      check_paths: true
 nav:
   - Home: index.md
   - Design and physics: design.md

@@ -2,7 +2,8 @@
 
 One row per ``models/<id>/card.json``: the actor's average sum MSE (10,000 slots, CRN), every
 baseline on the same seeds, the lower bounds, the actor's ratio to the best baseline, and how it
-was trained (recipe, mapping, minutes).
+was trained (recipe, mapping, minutes). ``--out results/shipped.md`` also writes it where the
+docs' results page includes it from (``tests/test_results_current.py`` checks it is current).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import sys
 from pathlib import Path
 
 from core.cli import user_errors
+from core.files import atomic_write_bytes
 
 
 def rows(models_dir="models") -> list[dict]:
@@ -64,11 +66,14 @@ def markdown(models_dir="models") -> str:
 def main(argv=None) -> str:
     p = argparse.ArgumentParser(prog="python -m training.report", description=__doc__)
     p.add_argument("--models", default="models")
+    p.add_argument("--out", help="also write the table to this file (e.g. results/shipped.md)")
     args = p.parse_args(argv)
     with user_errors():
         if not Path(args.models).is_dir():
             raise ValueError(f"--models: {args.models} is not a folder")
         text = markdown(args.models)
+        if args.out:
+            atomic_write_bytes(args.out, (text + "\n").encode())
     print(text)
     return text
 

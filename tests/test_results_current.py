@@ -1,0 +1,38 @@
+"""The results page's generated tables are current: ``python -m training.report`` over the
+shipped cards and ``python -m training.sweep --tables-only`` over the committed cells give the
+committed text that docs/results.md includes (no training, no timing: read from
+``results/timing.json``)."""
+
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+
+from training import report, tables
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "results"
+SWEEP_FILES = ("table3.md", "table3.csv", "table4.md", "estimate.md")
+
+
+def test_the_shipped_models_table_is_the_report_of_their_cards():
+    assert (RESULTS / "shipped.md").read_text() == report.markdown(REPO / "models") + "\n", \
+        "rerun: python -m training.report --out results/shipped.md"
+
+
+def test_the_sweep_tables_are_what_the_committed_cells_give(tmp_path, capsys):
+    shutil.copytree(RESULTS / "cells", tmp_path / "cells")
+    shutil.copy(RESULTS / "timing.json", tmp_path / "timing.json")
+    written = tables.write_tables("paper", tmp_path)  # no runs/: the figures are kept
+    assert {p.name for p in written} == set(SWEEP_FILES)
+    assert "fig5a.png: kept" in capsys.readouterr().err
+    for name in SWEEP_FILES:
+        assert (tmp_path / name).read_text() == (RESULTS / name).read_text(), \
+            f"rerun: python -m training.sweep --grid paper --tables-only ({name})"
+
+
+@pytest.mark.parametrize("name", ["shipped.md", "table3.md", "table4.md"])
+def test_the_results_page_includes_the_generated_file(name):
+    page = (REPO / "docs" / "results.md").read_text()
+    assert re.search(rf'^--8<-- "results/{re.escape(name)}"$', page, re.M)
