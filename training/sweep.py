@@ -11,9 +11,9 @@
 
 A grid (``training.grid``) is rows (N, M) with one generated system each and, per row, the
 columns: the baselines and lower bounds per scenario, our recipe, the paper's recipe and the
-DQN where its actions are enumerable. A cell is one Ray task that
-declares one CPU (every learner runs torch on one thread): it trains in
-``OUT/runs/<row>/<column>`` (resumable), exports the actor to ``OUT/models/<id>``, and
+DQN where its actions are enumerable (``training.recipes`` composes each learner's run). A
+cell is one Ray task that declares one CPU (every learner runs torch on one thread): it trains
+in ``OUT/runs/<row>/<column>`` (resumable), exports the actor to ``OUT/models/<id>``, and
 evaluates it on the grid's slots and seed (common random numbers with the baselines). The
 driver writes each finished cell to ``OUT/cells/<row>/<column>.json`` atomically and skips
 finished cells on a rerun, so a killed sweep resumes (cells in flight continue from their last
