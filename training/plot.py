@@ -35,7 +35,8 @@ def _label(run: Path) -> str:
         tag += " (naive mapping)"
     envs = f", {cfg['num_envs']} envs" if cfg.get("num_envs", 8) != 8 and algo == "PPO" else ""
     if algo == "PPO":
-        algo += ", our recipe" if cfg.get("actor") == "pairs" else ", paper recipe"
+        recipe = cfg.get("recipe") or ("ours" if cfg.get("actor") == "pairs" else "paper")
+        algo += ", our recipe" if recipe == "ours" else ", paper recipe"
     return f"{tag}, {algo} ({cfg['n_sensors']},{cfg['n_channels']}){envs}"
 
 
