@@ -28,8 +28,7 @@ from typing import Callable
 
 from core.mapping import MAPPINGS
 from core.spec import GAIN_LEVEL_PRESETS, SystemSpec
-from training.common import (generalist_id, is_hard, load_or_generate, model_id,
-                             paper_episodes)
+from training.common import generalist_id, is_hard, load_or_generate, model_id, paper_episodes
 
 RECIPES = ("ours", "paper", "dqn")
 CLI_RECIPES = ("ours", "paper")  # --recipe; the DQN's is --algo dqn
