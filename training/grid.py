@@ -7,7 +7,8 @@ the paper's recipe (``paper-s1``, ``paper-s2``, ``s2naive``, ``paper-s3``: flat 
 paper's mappings, Table II PPO for the paper's E episodes) and the DQN (``dqn-s1``) where its
 N!/(N-M)! actions are enumerable (``training.dqn.MAX_ACTIONS``); the recipes are
 ``training.recipes``'. Here too: the paper's Tables III and IV (its numbers, beside ours in
-``training.tables``), the ``--cells`` selection and where a finished cell is stored.
+``training.tables``), the ``--cells`` selection, where a finished cell is stored and the id
+of its exported actor (``cell_model_id``: ``t3-n10-m5-ours-s1``, never a shipped model's id).
 ``training.sweep`` runs the cells.
 """
 
@@ -17,6 +18,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from core.artifact import check_model_id
 from core.spec import SystemSpec, generate
 from training.recipes import default_episodes
 
@@ -108,6 +110,16 @@ def row_name(row) -> str:
 
 def cell_name(column: str, scale: float) -> str:
     return column if scale == 1 else f"{column}-x{scale:g}"
+
+
+def cell_model_id(grid_name: str, row, column: str, scale: float) -> str:
+    """The id of a cell's exported actor, the one place it is made: ``t3-`` (Table III; the
+    grid's name after it for the others: ``t3hard-``, ``t3smoke-``), then the cell as its
+    file names it: ``t3-n10-m5-ours-s1``, ``t3-n51-m17-paper-s1-x0.05``. No shipped id
+    (``training.common.model_id``'s ``[hard-][paper-]sS[naive]-nN-mM``, ``generalist-sS``)
+    starts so, so a cell's actor never shares an id with a model in ``models/``."""
+    prefix = "t3" if grid_name == "paper" else f"t3{grid_name}"
+    return check_model_id(f"{prefix}-{row_name(row)}-{cell_name(column, scale)}")
 
 
 def enumerable(row) -> bool:

@@ -13,12 +13,14 @@ A grid (``training.grid``) is rows (N, M) with one generated system each and, pe
 columns: the baselines and lower bounds per scenario, our recipe, the paper's recipe and the
 DQN where its actions are enumerable (``training.recipes`` composes each learner's run). A
 cell is one Ray task that declares one CPU (every learner runs torch on one thread): it trains
-in ``OUT/runs/<row>/<column>`` (resumable), exports the actor to ``OUT/models/<id>``, and
-evaluates it on the grid's slots and seed (common random numbers with the baselines). The
+in ``OUT/runs/<row>/<column>`` (resumable), exports the actor to ``OUT/models/t3-<row>-<column>``
+(``training.grid.cell_model_id``; ``t3hard-`` on the hard grid: never a shipped model's id),
+and evaluates it on the grid's slots and seed (common random numbers with the baselines). The
 driver writes each finished cell to ``OUT/cells/<row>/<column>.json`` atomically and skips
 finished cells on a rerun, so a killed sweep resumes (cells in flight continue from their last
 checkpoint). ``--budget-scale s`` multiplies every training budget; such cells are stored
-under ``<column>-x<s>`` and marked in the tables.
+under ``<column>-x<s>`` (their actors too: ``t3-<row>-<column>-x<s>``) and marked in the
+tables.
 
 On a cluster (``--address``), the nodes need this package's dependencies installed and
 ``OUT`` on storage every node sees; the code of this checkout is shipped as the job's
@@ -41,8 +43,9 @@ from pathlib import Path
 
 from core.cli import user_errors
 from training.common import atomic_write_json, read_jsonl
-from training.grid import (COLUMN, EPISODE_SLOTS, EVAL_SEED, GRIDS, Column, Grid, cell_name,
-                           cell_path, full_episodes, grid_cells, row_name, select, system)
+from training.grid import (COLUMN, EPISODE_SLOTS, EVAL_SEED, GRIDS, Column, Grid,
+                           cell_model_id, cell_name, cell_path, full_episodes, grid_cells,
+                           row_name, select, system)
 from training.tables import fmt, write_tables
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,7 +66,7 @@ def run_cell(grid_name: str, row, column: str, scale: float, out: str) -> dict:
     if col.kind == "baselines":
         record.update(_baselines(grid, spec, col.scenario))
     else:
-        record.update(_learner(grid, spec, row, col, scale, Path(out)))
+        record.update(_learner(grid_name, spec, row, col, scale, Path(out)))
     record["wall_s"] = round(time.perf_counter() - t0, 1)
     record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     return record
@@ -84,8 +87,9 @@ def _baselines(grid: Grid, spec, scenario: int) -> dict:
             "best": report["best_baseline"], "lower_bounds": report["lower_bounds"]}
 
 
-def _learner(grid: Grid, spec, row, col: Column, scale: float, out: Path) -> dict:
+def _learner(grid_name: str, spec, row, col: Column, scale: float, out: Path) -> dict:
     from training.recipes import compose
+    grid = GRIDS[grid_name]
     run_dir = out / "runs" / row_name(row) / cell_name(col.name, scale)
     ckpt = run_dir / "checkpoint.pt"
     overrides = {k: v for k, v in grid.overrides.get(col.recipe, {}).items() if k != "episodes"}
@@ -104,7 +108,7 @@ def _learner(grid: Grid, spec, row, col: Column, scale: float, out: Path) -> dic
         from core.policies import virtual_action_policy
         from training.evaluate import onnx_mean_fn
         from training.export import export
-        mapping, model = run.cfg.mapping, cell_name(run.id, scale)
+        mapping, model = run.cfg.mapping, cell_model_id(grid_name, row, col.name, scale)
         folder = export(ckpt, out / "models", evaluate=False, model_name=model, replace=True)
         policy = virtual_action_policy(onnx_mean_fn(folder / "actor.onnx"), spec,
                                        col.scenario, mapping)
