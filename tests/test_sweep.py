@@ -5,13 +5,15 @@ import csv
 import io
 import json
 import re
+from pathlib import Path
 
 import pytest
 
+from core.artifact import Card, check_model_id
 from training import grid as gr
 from training import sweep as sw
 from training import tables as tb
-from training.common import paper_episodes
+from training.common import generalist_id, model_id, paper_episodes
 
 pytestmark = pytest.mark.slow  # trains, runs Ray or starts servers
 
@@ -39,7 +41,10 @@ def test_smoke_grid_runs_every_cell_on_local_ray(smoke):
             envs = 4 if col.kind == "dqn" else 8
             assert record["episodes"] == 16 and record["updates"] == 16 // envs
         if col.kind == "ppo":
+            assert record["model"] == f"t3smoke-n4-m2-{col.name}"
             assert (out / "models" / record["model"] / "actor.onnx").is_file()
+            card = (out / "models" / record["model"] / "card.json").read_text()
+            assert Card.model_validate_json(card).id == record["model"]
     loaded = tb.load_cells(out)
     # our recipe starts exactly at the greedy and keeps its start unless it beats it
     for s in (1, 2, 3):
@@ -89,6 +94,33 @@ def test_unrun_cells_say_so(tmp_path):
 def test_dqn_cells_only_where_enumerable():
     rows = {r for r, c in gr.grid_cells(gr.GRIDS["paper"]) if c.kind == "dqn"}
     assert rows == {(6, 3), (10, 5), (10, 4)}  # 120, 30240 and 5040 actions; (15,5): 360360
+
+
+SHIPPED_STYLE = re.compile(r"(hard-)?(paper-)?s\d(naive)?-n\d+-m\d+|generalist-s\d+")
+
+
+def test_a_cells_actor_id_names_its_cell_and_is_never_a_shipped_models():
+    """One id for one actor: ``cell_model_id`` is one id per (grid, cell, budget), valid, and
+    none is an id ``training.common.model_id`` makes or a folder in models/."""
+    shipped = {p.name for p in (Path(__file__).resolve().parents[1] / "models").iterdir()}
+    assert shipped and all(SHIPPED_STYLE.fullmatch(m) for m in shipped if "-n" in m
+                           or m.startswith("generalist-"))  # the pattern is the shipped one
+    ids, count = set(), 0
+    for name, grid in gr.GRIDS.items():
+        for row, col in gr.grid_cells(grid):
+            made = {model_id(s, *row, mapping, recipe, hard) for s in (1, 2, 3)
+                    for mapping in ("proposed", "naive") for recipe in ("ours", "paper")
+                    for hard in (False, True)} | {generalist_id(s) for s in (1, 2, 3)}
+            for scale in (1.0, 0.5, 0.05):
+                mid = gr.cell_model_id(name, row, col.name, scale)
+                assert check_model_id(mid) == mid and mid.startswith("t3")
+                assert not SHIPPED_STYLE.fullmatch(mid) and mid not in made | shipped
+                ids.add(mid)
+                count += 1
+    assert len(ids) == count  # no two cells share one
+    assert gr.cell_model_id("paper", (10, 5), "ours-s1", 1.0) == "t3-n10-m5-ours-s1"
+    assert gr.cell_model_id("paper", (51, 17), "paper-s1", 0.05) == "t3-n51-m17-paper-s1-x0.05"
+    assert gr.cell_model_id("hard", (6, 3), "s2naive", 1.0) == "t3hard-n6-m3-s2naive"
 
 
 def test_cells_selection_narrows_and_names_mistakes():
