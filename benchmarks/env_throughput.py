@@ -1,21 +1,24 @@
 """Slots/s of the vector env (64 envs) and of the exact failure-probability kernels.
 
-    python benchmarks/env_throughput.py [--seconds 1.5]
+    python benchmarks/env_throughput.py [--seconds 1.5] [--scales 50x25 10x5]
+    python benchmarks/env_throughput.py --baseline /tmp/base   # another checkout, same table
 
 Each cell runs for about ``--seconds`` of wall time (bounded), with random virtual actions
-(the hot path of PPO rollouts) on a generated system of each scale.
+(the hot path of PPO rollouts) on a generated system of each scale. ``--baseline DIR`` runs
+the same env cell of the checkout in DIR (e.g. ``git worktree add /tmp/base 7e6e823``) in a
+second process right after this one's, cell by cell, and prints both rates and their ratio:
+on a noisy machine the ratios of one run are what count.
 """
 
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
-
-from core.access import decode
-from core.env import RemoteEstimationVectorEnv
-from core.spec import generate
 
 SCALES = [(6, 3), (20, 10), (50, 25)]
 NUM_ENVS = 64
@@ -30,28 +33,75 @@ def rate(fn, seconds: float, per_call: int) -> float:
     return calls * per_call / (time.perf_counter() - start)
 
 
+def env_rate(n: int, m: int, scenario: int, seconds: float, kernel: bool = False):
+    """Slots/s of ``RemoteEstimationVectorEnv.step`` (and, with ``kernel``, of
+    ``decode(...).failure()`` alone) at (n, m), whatever checkout ``core`` is imported from."""
+    from core.access import decode
+    from core.env import RemoteEstimationVectorEnv
+    from core.spec import generate
+
+    spec = generate(n, m, seed=0)
+    env = RemoteEstimationVectorEnv(spec, scenario, NUM_ENVS, episode_length=128, seed=0)
+    env.reset()
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (32, *env.action_space.shape)).astype(np.float32)
+    i = iter(range(10**9))
+    env_slots = rate(lambda: env.step(actions[next(i) % 32]), seconds, NUM_ENVS)
+    if not kernel:
+        return env_slots, None
+    alloc = env.sim.to_allocation(actions[0])
+    gains = env.sim.gains
+    kernel_slots = rate(lambda: decode(scenario, gains, alloc, spec.radio).failure(), seconds,
+                        NUM_ENVS)
+    return env_slots, kernel_slots
+
+
+def worker(root: str) -> None:
+    """Answer ``n m scenario seconds`` lines on stdin with env slots/s, importing core from
+    ``root``."""
+    sys.path.insert(0, str(Path(root).resolve()))
+    for line in sys.stdin:
+        n, m, scenario, seconds = line.split()
+        print(env_rate(int(n), int(m), int(scenario), float(seconds))[0], flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=1.5)
+    parser.add_argument("--scales", nargs="+", default=[f"{n}x{m}" for n, m in SCALES],
+                        help="NxM sizes (default: %(default)s)")
+    parser.add_argument("--scenarios", nargs="+", type=int, default=[1, 2, 3])
+    parser.add_argument("--baseline", metavar="DIR", help="a second checkout to compare with")
+    parser.add_argument("--worker", metavar="ROOT", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.worker:
+        return worker(args.worker)
+    base = None
+    if args.baseline:
+        base = subprocess.Popen([sys.executable, __file__, "--worker", args.baseline],
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                                cwd=args.baseline)
     rows = []
-    for n, m in SCALES:
-        spec = generate(n, m, seed=0)
-        for scenario in (1, 2, 3):
-            env = RemoteEstimationVectorEnv(spec, scenario, NUM_ENVS, episode_length=128, seed=0)
-            env.reset()
-            rng = np.random.default_rng(0)
-            actions = rng.uniform(-1, 1, (32, *env.action_space.shape)).astype(np.float32)
-            i = iter(range(10**9))
-            env_rate = rate(lambda: env.step(actions[next(i) % 32]), args.seconds, NUM_ENVS)
-            alloc = env.sim.to_allocation(actions[0])
-            gains = env.sim.gains
-            kernel = rate(lambda: decode(scenario, gains, alloc, spec.radio).failure(),
-                          args.seconds, NUM_ENVS)
-            rows.append((f"({n},{m})", scenario, env_rate, kernel))
-    print(f"{'scale':>8} {'scenario':>8} {'env slots/s':>12} {'kernel slots/s':>15}")
-    for scale, scenario, env_rate, kernel in rows:
-        print(f"{scale:>8} {scenario:>8} {env_rate:>12,.0f} {kernel:>15,.0f}")
+    for scale in args.scales:
+        n, m = (int(x) for x in scale.split("x"))
+        for scenario in args.scenarios:
+            env_slots, kernel = env_rate(n, m, scenario, args.seconds, kernel=True)
+            before = None
+            if base is not None:
+                base.stdin.write(f"{n} {m} {scenario} {args.seconds}\n")
+                base.stdin.flush()
+                before = float(base.stdout.readline())
+            rows.append((f"({n},{m})", scenario, env_slots, kernel, before))
+    if base is not None:
+        base.stdin.close()
+        base.wait()
+    head = f"{'scale':>8} {'scenario':>8} {'env slots/s':>12} {'kernel slots/s':>15}"
+    print(head + (f" {'baseline env':>13} {'speed-up':>9}" if base is not None else ""))
+    for scale, scenario, env_slots, kernel, before in rows:
+        line = f"{scale:>8} {scenario:>8} {env_slots:>12,.0f} {kernel:>15,.0f}"
+        if before is not None:
+            line += f" {before:>13,.0f} {env_slots / before:>8.2f}x"
+        print(line)
 
 
 if __name__ == "__main__":

@@ -188,14 +188,20 @@ def irc_sic_decoding(gains, power, noise, blocklength=200, rate=2.0) -> Decoding
     n_sensors, n_channels = gains.shape[-2:]
     # Noise units: R = I + H^T H.
     h = kernels.c_array(np.sqrt(power * gains / noise).reshape(-1, n_sensors, n_channels))
-    radio = kernels.bler_args(blocklength, rate)
-    step_eps, order = kernels.irc_sic(h, radio, (*kernels.below_band(*radio[:2], _SURE), _SURE),
-                                      _REFRESH_ABOVE, _INVERSE_BELOW, _TIE, UNSCHEDULED)
+    step_eps, order = irc_sic_rows(h, kernels.bler_args(blocklength, rate))
     return Decoding(
         step_eps=step_eps.reshape(*batch, n_sensors),
         chain=np.zeros((*batch, n_sensors), dtype=np.int64),
         order=order.reshape(*batch, n_sensors),
     )
+
+
+def irc_sic_rows(h, radio) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`irc_sic_decoding`'s rounds on signatures ``h`` (B, N, M) float64 C-contiguous in
+    noise units, ``radio`` from :func:`core.kernels.bler_args`: step_eps (B, N) and order
+    (B, N) int64 (no checks: for callers whose ``h`` is valid by construction)."""
+    return kernels.irc_sic(h, radio, (*kernels.below_band(*radio[:2], _SURE), _SURE),
+                           _REFRESH_ABOVE, _INVERSE_BELOW, _TIE, UNSCHEDULED)
 
 
 def oma_failure(gains, channel, p_max, noise, blocklength=200, rate=2.0) -> np.ndarray:

@@ -53,6 +53,7 @@ class MarkovChannels:
         self._table = (alias + np.where(keep >= 1.0, 0.0, keep)).ravel()
         # flat index of row (n, m, level = 0), in units of table entries
         self._base = (np.arange(n * m) * h * h).reshape(n, m)
+        self._flat_base = self._base.ravel()
 
     def initial(self, uniforms) -> np.ndarray:
         """Levels (..., N, M) drawn uniformly at random from ``uniforms`` in [0, 1)."""
@@ -68,8 +69,21 @@ class MarkovChannels:
         chains = self._base.size
         levels = kernels.c_array(np.broadcast_to(levels, shape).reshape(-1, chains), np.int64)
         uniforms = kernels.c_array(np.broadcast_to(uniforms, shape).reshape(-1, chains))
-        return kernels.markov_step(levels, uniforms, self._table, self._base.ravel(),
-                                   self.n_levels).reshape(shape)
+        out = np.empty_like(levels)
+        self._advance(levels, uniforms, out, np.empty(levels.shape))
+        return out.reshape(shape)
+
+    def advance(self, levels: np.ndarray, uniforms: np.ndarray, gains: np.ndarray) -> None:
+        """:meth:`step` in place, for a simulator's own arrays: ``levels`` (B, N, M) int64
+        C-contiguous becomes the next levels and ``gains`` (B, N, M) float64 C-contiguous their
+        power gains; ``uniforms`` (B, N M) or (B, N, M) float64, any strides."""
+        b = levels.shape[0]
+        self._advance(levels.reshape(b, -1), uniforms.reshape(b, -1), levels.reshape(b, -1),
+                      gains.reshape(b, -1))
+
+    def _advance(self, levels, uniforms, out, gains) -> None:
+        kernels.markov_step(levels, uniforms, self._table, self._flat_base, self.n_levels,
+                            self.gain_levels, out, gains)
 
     def gains(self, levels: np.ndarray) -> np.ndarray:
         """Power gains (..., N, M) of the levels."""

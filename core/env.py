@@ -23,9 +23,10 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from core import access, kernels
 from core.access import decode, sample_delivery
 from core.channel import MarkovChannels
-from core.mapping import Allocation, to_allocation, virtual_dim
+from core.mapping import Allocation, channel_bits, to_allocation, virtual_dim
 from core.plant import CostTable
 from core.spec import SystemSpec, generate
 from core.streams import BlockDraws, stream_seeds
@@ -78,6 +79,8 @@ class Simulator:
         self.aoi = np.ones((num_envs, self.n_sensors), dtype=np.int64)
         self.levels = np.zeros((num_envs, self.n_sensors, self.n_channels), dtype=np.int64)
         self._gains = self.channels.gains(self.levels)
+        self._radio_args = kernels.bler_args(self.radio.blocklength, self.radio.rate)
+        self._zeros = np.zeros((num_envs, self.n_sensors), dtype=np.int64)  # S3's one chain
         self.seed(None)
 
     def seed(self, seed) -> None:
@@ -120,11 +123,40 @@ class Simulator:
     def step(self, allocation: Allocation):
         """Apply a real allocation; returns (cost (num_envs,), delivered (num_envs, N) bool)."""
         decoding = decode(self.scenario, self.gains, allocation, self.radio)
-        delivered = sample_delivery(decoding, self._decode_draws.next())
+        return self._advance(sample_delivery(decoding, self._decode_draws.next()))
+
+    def step_virtual(self, actions):
+        """:meth:`step` of :meth:`to_allocation` (``actions`` (num_envs, D)), the same numbers
+        in fewer calls: the Scenario-2 ``proposed`` and Scenario-3 mappings, the decoding and
+        the draws run as compiled loops over the batch (core.kernels), without the checks a
+        caller's allocation needs (the mapping's own output is valid by construction)."""
+        actions = np.asarray(actions)
+        fast = (actions.dtype in (np.float32, np.float64) and actions.ndim == 2
+                and actions.shape == (self.num_envs, self.action_dim)
+                and (self.scenario == 3 or (self.scenario == 2 and self.mapping == "proposed")))
+        if not fast:
+            return self.step(self.to_allocation(actions))
+        actions = kernels.c_array(actions, actions.dtype)
+        radio, n, m = self.radio, self.n_sensors, self.n_channels
+        uniforms = self._decode_draws.next()
+        if self.scenario == 2:
+            channel, power = kernels.map_sic_proposed(actions, n, channel_bits(m), m,
+                                                      float(radio.p_max_w))
+            delivered = kernels.sic_delivery(self._gains, channel, power, float(radio.noise_w),
+                                             self._radio_args, uniforms, access.UNSCHEDULED)
+        else:
+            _, h = kernels.irc_signatures(actions, self._gains, n, m, float(radio.p_max_w),
+                                          float(radio.noise_w))
+            step_eps, order = access.irc_sic_rows(h, self._radio_args)
+            delivered = kernels.chain_delivery(step_eps, self._zeros, order, uniforms,
+                                               access.UNSCHEDULED)
+        return self._advance(delivered)
+
+    def _advance(self, delivered):
+        """The rest of a slot: AoI, then the channels; returns (cost, delivered)."""
         self.aoi = np.where(delivered, 1, self.aoi + 1)
-        draws = self._channel_draws.next().reshape(self.levels.shape)
-        self.levels = self.channels.step(self.levels, draws)
-        self._gains = self.channels.gains(self.levels)
+        self._gains = np.empty(self.levels.shape)  # a new array: a caller may hold the old
+        self.channels.advance(self.levels, self._channel_draws.next(), self._gains)
         return self.costs(self.aoi).sum(-1), delivered
 
 
@@ -175,11 +207,13 @@ class RemoteEstimationVectorEnv(VectorEnv):
         return self.sim.observation(), {}
 
     def step(self, actions):
-        return self.step_allocation(self.sim.to_allocation(actions))
+        return self._after(*self.sim.step_virtual(actions))
 
     def step_allocation(self, allocation: Allocation):
         """Step with a real allocation (baseline policies) instead of a virtual action."""
-        cost, delivered = self.sim.step(allocation)
+        return self._after(*self.sim.step(allocation))
+
+    def _after(self, cost, delivered):
         self._t += 1
         truncated = (
             np.zeros(self.num_envs, dtype=bool)
@@ -227,7 +261,7 @@ class RemoteEstimationEnv(gym.Env):
         return self.sim.observation()[0], {}
 
     def step(self, action):
-        cost, delivered = self.sim.step(self.sim.to_allocation(np.asarray(action)[None]))
+        cost, delivered = self.sim.step_virtual(np.asarray(action)[None])
         self._t += 1
         truncated = self.episode_length is not None and self._t >= self.episode_length
         info = {"cost": float(cost[0]), "delivered": delivered[0]}

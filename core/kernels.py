@@ -298,6 +298,8 @@ def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
     step_eps = np.ones((b, n))
     order = np.full((b, n), unscheduled, dtype=np.int64)
     y = np.zeros((n, m))
+    chol = np.empty((m, m))
+    xt = np.empty((m, n))
     s = np.zeros(n)
     sinr = np.empty(n)
     is_sure = np.empty(n, dtype=np.bool_)
@@ -317,7 +319,7 @@ def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
         while alive and remaining.any():
             if well:
                 if growth > refresh_above:
-                    _signal_times_inverse(hr, remaining, y)
+                    _signal_times_inverse(hr, remaining, y, chol, xt)
                     growth = 1.0
                 for i in range(n):
                     if remaining[i]:
@@ -379,15 +381,62 @@ def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
 
 
 @njit(cache=True, nogil=True)
-def _signal_times_inverse(h, remaining, y):
+def _signal_times_inverse(h, remaining, y, chol, xt):
     """``Y = H R^-1`` with ``R = I + sum_{remaining i} h_i h_i^T`` (noise units), into the
-    remaining rows of ``y`` (N, M)."""
-    rows = np.flatnonzero(remaining)
-    hr = h[rows]
-    r = np.ascontiguousarray(hr.T) @ hr
-    for j in range(h.shape[1]):
-        r[j, j] += 1.0
-    y[rows] = hr @ np.linalg.inv(r)
+    remaining rows of ``y`` (N, M): R's Cholesky factor (into ``chol`` (M, M)), then both
+    triangular solves on every remaining signature at once (``xt`` (M, N) scratch), the
+    inner loops running along contiguous rows (no LAPACK call, no allocation: this is most
+    of an S3 slot's time). Within rounding of ``h @ inv(R)`` (tests/oracles.py)."""
+    n, m = h.shape
+    q = 0
+    for i in range(n):
+        if remaining[i]:
+            for a in range(m):
+                xt[a, q] = h[i, a]
+            q += 1
+    for a in range(m):
+        for c in range(m):
+            chol[a, c] = 0.0
+        chol[a, a] = 1.0
+    for i in range(n):  # lower triangle of R
+        if remaining[i]:
+            for a in range(m):
+                ha = h[i, a]
+                for c in range(a + 1):
+                    chol[a, c] += ha * h[i, c]
+    for j in range(m):  # R = L L^T in place (R is positive definite: I + a Gram matrix)
+        d = chol[j, j]
+        for c in range(j):
+            d -= chol[j, c] * chol[j, c]
+        d = math.sqrt(d)
+        chol[j, j] = d
+        for i in range(j + 1, m):
+            t = chol[i, j]
+            for c in range(j):
+                t -= chol[i, c] * chol[j, c]
+            chol[i, j] = t / d
+    for a in range(m):  # L Z = H^T
+        for c in range(a):
+            f = chol[a, c]
+            for k in range(q):
+                xt[a, k] -= f * xt[c, k]
+        inv = 1.0 / chol[a, a]
+        for k in range(q):
+            xt[a, k] *= inv
+    for a in range(m - 1, -1, -1):  # L^T X = Z
+        for c in range(a + 1, m):
+            f = chol[c, a]
+            for k in range(q):
+                xt[a, k] -= f * xt[c, k]
+        inv = 1.0 / chol[a, a]
+        for k in range(q):
+            xt[a, k] *= inv
+    q = 0
+    for i in range(n):
+        if remaining[i]:
+            for a in range(m):
+                y[i, a] = xt[a, q]
+            q += 1
 
 
 @njit(cache=True, nogil=True)
@@ -482,18 +531,96 @@ def chain_delivery(step_eps, chain, order, uniforms, unscheduled):
 
 
 @njit(cache=True, nogil=True)
-def markov_step(levels, uniforms, table, base, n_levels):
+def markov_step(levels, uniforms, table, base, n_levels, gain_levels, out, gains):
     """core.channel.MarkovChannels.step: ``levels`` (B, K) int64 and ``uniforms`` (B, K) in
-    [0, 1) of K chains per row, chain k's alias rows from ``table[base[k]]`` on."""
-    out = np.empty_like(levels)
+    [0, 1) (any strides) of K chains per row, chain k's alias rows from ``table[base[k]]`` on;
+    writes the next levels into ``out`` (B, K) int64 (may be ``levels`` itself) and their
+    power gains ``gain_levels[level]`` into ``gains`` (B, K) float64.
+
+    One pass, the gains looked up on the way (the next step's observation, mapping and
+    decoder all read them)."""
     for r in range(levels.shape[0]):
         for k in range(levels.shape[1]):
             scaled = uniforms[r, k] * n_levels
             column = min(int(scaled), n_levels - 1)
             entry = table[base[k] + levels[r, k] * n_levels + column]
             alias = int(entry)  # floor: entries are >= 0
-            out[r, k] = column if scaled - column < entry - alias else alias
-    return out
+            level = column if scaled - column < entry - alias else alias
+            out[r, k] = level
+            gains[r, k] = gain_levels[level]
+
+
+@njit(cache=True, nogil=True)
+def _clamp(x):
+    """numpy.clip(x, -1, 1) of a float (a NaN stays NaN, -0.0 stays -0.0)."""
+    if x < -1.0:
+        return -1.0
+    if x > 1.0:
+        return 1.0
+    return x
+
+
+@njit(cache=True, nogil=True)
+def map_sic_proposed(action, n, bits, m, p_max):
+    """core.mapping.map_sic_proposed on rows: ``action`` (B, N (bits + 1)) (float32 or
+    float64). Returns channel (B, N) int64 (-1 = none) and power (B, N) watts, its bits."""
+    b = action.shape[0]
+    channel = np.full((b, n), -1, dtype=np.int64)
+    power = np.zeros((b, n))
+    for r in range(b):
+        for i in range(n):
+            at = i * (bits + 1)
+            code = 0
+            for k in range(bits):
+                code = 2 * code + (1 if np.float64(action[r, at + k]) > 0 else 0)
+            if 1 <= code <= m:
+                channel[r, i] = code - 1
+                power[r, i] = p_max * ((_clamp(np.float64(action[r, at + bits])) + 1.0) / 2.0)
+    return channel, power
+
+
+@njit(cache=True, nogil=True)
+def irc_signatures(action, gains, n, m, p_max, noise):
+    """core.mapping.map_irc then core.access.irc_sic_decoding's signatures, on rows, with
+    their arithmetic: ``action`` (B, N (M + 1)), ``gains`` (B, N, M). Returns the power matrix
+    (B, N, M) watts and ``h = sqrt(p g / noise)`` (B, N, M)."""
+    b = action.shape[0]
+    power = np.zeros((b, n, m))
+    h = np.zeros((b, n, m))
+    weights = np.empty(m)
+    for r in range(b):
+        for i in range(n):
+            at = i * (m + 1)
+            for c in range(m):
+                weights[c] = (_clamp(np.float64(action[r, at + c])) + 1.0) / 2.0
+            total = _np_sum(weights, m, m)
+            if not total > 0:
+                continue  # numpy.divide's where: the shares stay 0
+            scale = p_max * ((_clamp(np.float64(action[r, at + m])) + 1.0) / 2.0)
+            for c in range(m):
+                p = (weights[c] / total) * scale
+                power[r, i, c] = p
+                h[r, i, c] = math.sqrt(p * gains[r, i, c] / noise)
+    return power, h
+
+
+@njit(cache=True, nogil=True)
+def sic_delivery(gains, channel, power, noise, radio, uniforms, unscheduled):
+    """The env's Scenario-2 slot: core.access.sample_delivery of core.access.sic_decoding
+    (``gains`` (B, N, M), ``channel`` (B, N) int64, ``power`` (B, N) watts, ``uniforms``
+    (B, N)), in one call. Returns delivered (B, N) bool."""
+    b, n = channel.shape
+    received = np.zeros((b, n))
+    for r in range(b):
+        for i in range(n):
+            if channel[r, i] >= 0:
+                received[r, i] = gains[r, i, channel[r, i]] * power[r, i]
+    step_eps, position = sic(received, channel, noise, radio)
+    for r in range(b):
+        for i in range(n):
+            if position[r, i] < 0:
+                position[r, i] = unscheduled
+    return chain_delivery(step_eps, channel, position, uniforms, unscheduled)
 
 
 def warm() -> None:
@@ -512,7 +639,15 @@ def warm() -> None:
     chain_failure(step_eps, chain, order, unscheduled)
     chain_delivery(step_eps, chain, order, np.zeros((1, 2)), unscheduled)
     sic(np.ones((1, 2)), chain, 1.0, radio)
-    markov_step(chain, np.zeros((1, 2)), np.zeros(2), np.zeros(2, dtype=np.int64), 1)
+    for action in (np.zeros((1, 4), dtype=np.float32), np.zeros((1, 4))):
+        channel, power = map_sic_proposed(action, 2, 1, 1, 1.0)
+        sic_delivery(one, channel, power, 1.0, radio, np.zeros((1, 2)), unscheduled)
+        irc_signatures(action, one, 2, 1, 1.0, 1.0)
+    levels = np.zeros((1, 2), dtype=np.int64)
+    markov_step(levels, np.zeros((1, 2)), np.zeros(2), levels[0], 1, np.ones(1), levels,
+                np.zeros((1, 2)))
+    markov_step(levels, np.zeros((1, 3, 2))[:, 1], np.zeros(2), levels[0], 1, np.ones(1), levels,
+                np.zeros((1, 2)))  # the draws as a view of a block
 
 
 def c_array(x, dtype=np.float64) -> np.ndarray:

@@ -166,3 +166,58 @@ def test_the_docs_stable_baselines3_example_runs():
     exec(compile(code, "docs/training.md", "exec"), namespace)
     assert namespace["model"].num_timesteps >= 256
     assert namespace["reward"] == pytest.approx(-namespace["info"]["cost"])
+
+
+#: sha256 (first 16 hex digits) of the observations of 40 random-action steps of 8 envs
+#: (episodes of 16, seed 5, actions from default_rng(2)) and the sum of their rewards, as the
+#: env before the compiled kernels (commit 7e6e823) and before the fused env step (ce4044b)
+#: gave them: observations are AoIs and gain levels, so they hold bit for bit.
+GOLDEN = {
+    (10, 5, 1): ("cb9694896c1ac628", -31281.551330737115),
+    (10, 5, 2): ("2fa4d9683b5fe9b8", -34634.693031579125),
+    (10, 5, 3): ("036da30f8f0f2548", -12738.507501795477),
+    (50, 25, 1): ("9b305ae3aa3320bf", -215197.3831892365),
+    (50, 25, 2): ("bb521d4fe2a4e7eb", -167933.31382094344),
+    (50, 25, 3): ("868b1139c059fa31", -66333.78774996936),
+}
+
+
+@pytest.mark.parametrize("n, m, scenario", sorted(GOLDEN))
+def test_observations_and_rewards_equal_the_previous_versions(n, m, scenario):
+    import hashlib
+
+    env = RemoteEstimationVectorEnv(generate(n, m, seed=0), scenario, 8, episode_length=16,
+                                    seed=5)
+    obs, _ = env.reset()
+    rng = np.random.default_rng(2)
+    digest, total = hashlib.sha256(obs.tobytes()), 0.0
+    for _ in range(40):
+        action = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
+        obs, reward, *_ = env.step(action)
+        digest.update(obs.tobytes())
+        total += float(reward.sum())
+    want_digest, want_total = GOLDEN[n, m, scenario]
+    assert digest.hexdigest()[:16] == want_digest
+    assert total == pytest.approx(want_total, rel=1e-12)
+
+
+@pytest.mark.parametrize("scenario, mapping", [(2, "proposed"), (3, "proposed"),
+                                               (2, "naive"), (2, "pack")])
+def test_the_fused_step_equals_the_step_of_the_mapped_allocation(scenario, mapping):
+    """Simulator.step_virtual (compiled mapping, decoding and draws) against step of
+    to_allocation (the mapping, core.access.decode, sample_delivery): the same observations,
+    rewards and deliveries, bit for bit, clamped and zero action entries included."""
+    spec = generate(10, 5, seed=1)
+    fused, plain = (RemoteEstimationVectorEnv(spec, scenario, 6, mapping, episode_length=9,
+                                              seed=2) for _ in range(2))
+    fused.reset()
+    plain.reset()
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        action = rng.uniform(-1.3, 1.3, fused.action_space.shape).astype(np.float32)
+        action[0, :4] = 0.0
+        got = fused.step(action)
+        want = plain.step_allocation(plain.sim.to_allocation(action))
+        for a, b in [(got[0], want[0]), (got[1], want[1]), (got[3], want[3]),
+                     (got[4]["delivered"], want[4]["delivered"])]:
+            np.testing.assert_array_equal(a, b)
