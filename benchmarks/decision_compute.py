@@ -1,29 +1,87 @@
 """Decision compute: the service's whole decision for a shipped actor against its greedy.
 
-For each model, batch 1, the same random states for both: ``LoadedModel.decide`` with the
-actor (onnxruntime, the mapping, exact failure probabilities, expected cost) and with
-``policy=greedy`` (the model-based plan, then the same failure probabilities and cost); the
-actor's onnxruntime call alone is reported too. Interleaved repeats, medians, one thread.
+For each model, batch 1, the same random states for all: ``Decider.decide`` with the actor
+(onnxruntime, the mapping, exact failure probabilities, expected cost), the actor's
+onnxruntime call alone, the decision without onnxruntime (``non-ORT``: the same actions
+replayed by a stand-in session, so the mapping, decoding and cost alone) and ``policy=greedy``
+(the model-based plan, then the same failure probabilities and cost). Interleaved, medians,
+one thread.
 
     python benchmarks/decision_compute.py                          # the (50,25) models
     python benchmarks/decision_compute.py --models s2-n20-m10 --states 100
+    python benchmarks/decision_compute.py --baseline /tmp/before   # before/after, one table
 
-Bounded: ``--states`` decisions per policy and model (default 60).
+``--baseline DIR`` measures the same states with the checkout in DIR (its ``core``, in a
+second process), repeat by repeat right after this one, and adds its figures and the ratios.
+Bounded: ``--states`` decisions per policy, model and repeat (default 60).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
+import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from training.sweep import decision_times  # noqa: E402
-
 DEFAULT_MODELS = ("s1-n50-m25", "s2-n50-m25", "s3-n50-m25")
+KINDS = ("actor", "onnx", "non_ort", "greedy")
+
+
+class _Replay:
+    """A stand-in onnxruntime session answering with a given action."""
+
+    action = None
+
+    def run(self, names, feed):
+        return [self.action]
+
+
+def measure(folder: Path, states: int, seed: int = 0) -> dict:
+    """Median us per decision (batch 1) of each of :data:`KINDS` for the model in ``folder``,
+    with whatever checkout ``core`` is imported from."""
+    from core.artifact import open_session
+    from core.decision import Decider
+    from core.spec import SystemSpec
+
+    card = json.loads((folder / "card.json").read_text())
+    spec = SystemSpec.model_validate(card["system"])
+    session = open_session(folder / "actor.onnx")
+    model = Decider(session, spec, card["scenario"], card["mapping"])
+    replay = Decider(_Replay(), spec, card["scenario"], card["mapping"], model.costs)
+    rng = np.random.default_rng(seed)
+    n, m, levels = spec.n_sensors, spec.n_channels, spec.gain_levels_array
+    aoi = rng.integers(1, 5, (states, 1, n))
+    csi = levels[rng.integers(0, levels.size, (states, 1, n, m))]
+    actions = [model.actor_action(a, c) for a, c in zip(aoi, csi)]
+    for a, c, x in zip(aoi[:3], csi[:3], actions):  # warm the kernels and the cost table
+        replay.session.action = x
+        model.decide(a, c, 0, "actor"), replay.decide(a, c, 0, "actor")
+        model.decide(a, c, 0, "greedy")
+    times = {k: [] for k in KINDS}
+    for a, c, x in zip(aoi, csi, actions):
+        replay.session.action = x
+        for kind, fn in (("actor", lambda: model.decide(a, c, 0, "actor")),
+                         ("onnx", lambda: model.actor_action(a, c)),
+                         ("non_ort", lambda: replay.decide(a, c, 0, "actor")),
+                         ("greedy", lambda: model.decide(a, c, 0, "greedy"))):
+            t0 = time.perf_counter()
+            fn()
+            times[kind].append(time.perf_counter() - t0)
+    return {k: 1e6 * float(np.median(v)) for k, v in times.items()}
+
+
+def worker(root: str) -> None:
+    """Answer ``folder states`` lines on stdin with :func:`measure`'s JSON, importing core
+    from ``root``."""
+    sys.path.insert(0, str(Path(root).resolve()))
+    for line in sys.stdin:
+        folder, states = line.split()
+        print(json.dumps(measure(Path(folder), int(states))), flush=True)
 
 
 def main(argv=None) -> list[dict]:
@@ -32,22 +90,51 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--models", nargs="+", default=list(DEFAULT_MODELS))
     p.add_argument("--models-dir", default=str(ROOT / "models"))
     p.add_argument("--states", type=int, default=60)
+    p.add_argument("--repeats", type=int, default=1, help="interleaved repeats (medians)")
+    p.add_argument("--baseline", metavar="DIR", help="a second checkout to compare with")
+    p.add_argument("--worker", metavar="ROOT", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.worker:
+        return worker(args.worker)
+    sys.path.insert(0, str(ROOT))
+    base = None
+    if args.baseline:
+        base = subprocess.Popen([sys.executable, __file__, "--worker", args.baseline],
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                                cwd=args.baseline)
     rows = []
     for mid in args.models:
-        folder = Path(args.models_dir) / mid
+        folder = (Path(args.models_dir) / mid).resolve()
         if not folder.is_dir():
             print(f"{mid}: not in {args.models_dir}, skipped")
             continue
-        med = decision_times(folder, args.states)
+        new, old = [], []
+        for _ in range(args.repeats):
+            new.append(measure(folder, args.states))
+            if base is not None:
+                base.stdin.write(f"{folder} {args.states}\n")
+                base.stdin.flush()
+                old.append(json.loads(base.stdout.readline()))
         mapping = json.loads((folder / "card.json").read_text())["mapping"]
-        rows.append({"model": mid, "mapping": mapping, **med,
-                     "greedy_over_actor": med["greedy"] / med["actor"]})
-    print(f"{'model':<14} {'mapping':<8} {'actor ms':>9} {'(onnx ms)':>10} {'greedy ms':>10} "
-          f"{'greedy/actor':>13}")
+        row = {"model": mid, "mapping": mapping,
+               **{k: float(np.median([r[k] for r in new])) for k in KINDS}}
+        if old:
+            row["base"] = {k: float(np.median([r[k] for r in old])) for k in KINDS}
+        rows.append(row)
+    if base is not None:
+        base.stdin.close()
+        base.wait()
+    head = f"{'model':<12} {'mapping':<7} " + " ".join(f"{k + ' us':>11}" for k in KINDS)
+    if base is not None:
+        head += " " + " ".join(f"{'base ' + k:>12} {'x':>6}" for k in ("non_ort", "greedy",
+                                                                            "actor"))
+    print(head)
     for r in rows:
-        print(f"{r['model']:<14} {r['mapping']:<8} {r['actor']:>9.3f} {r['onnx']:>10.3f} "
-              f"{r['greedy']:>10.3f} {r['greedy_over_actor']:>12.2f}x")
+        line = f"{r['model']:<12} {r['mapping']:<7} " + " ".join(f"{r[k]:>11.1f}" for k in KINDS)
+        if "base" in r:
+            line += " " + " ".join(f"{r['base'][k]:>12.1f} {r['base'][k] / r[k]:>5.1f}x"
+                                   for k in ("non_ort", "greedy", "actor"))
+        print(line)
     return rows
 
 

@@ -2,8 +2,9 @@
 
     python benchmarks/kernels.py [--repeats 5] [--scales 10,5 50,25]
 
-"before" swaps the numpy versions kept in tests/oracles.py (``pack_v2``, the decoders'
-``*_v1``, ``markov_step_v1``) back into core; "after" is the code as it is.
+"before" swaps the numpy versions kept in tests/oracles.py (``pack_v2``, ``plan_v2``, the
+decoders' ``*_v1``, ``markov_step_v1``, the env's step by the mapping then ``decode``) back
+into core; "after" is the code as it is.
 Each cell alternates before and after ``--repeats`` times on the same states and reports the
 medians: the greedy's decision at batch 1 and in a batch, the ``pack`` mapping's (random
 virtual actions), and the vector env's slots/s (64 envs, random virtual actions of the
@@ -25,8 +26,9 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 import oracles  # noqa: E402
 
-from core import access, packing  # noqa: E402
+from core import access, mapping, packing  # noqa: E402
 from core import env as env_module  # noqa: E402
+from core.plant import CostTable  # noqa: E402
 from core.channel import MarkovChannels  # noqa: E402
 from core.env import RemoteEstimationVectorEnv  # noqa: E402
 from core.mapping import to_allocation, virtual_dim  # noqa: E402
@@ -48,6 +50,11 @@ NUMPY_VERSIONS = [
     (access, "sample_delivery", oracles.sample_delivery_v1),
     (env_module, "sample_delivery", oracles.sample_delivery_v1),
     (MarkovChannels, "step", oracles.markov_step_v1),
+    (MarkovChannels, "advance", oracles.markov_advance_v1),
+    (packing, "plan_rows", oracles.plan_rows_v2),
+    (mapping, "plan_rows", oracles.plan_rows_v2),
+    (env_module.Simulator, "step_virtual", oracles.step_virtual_v1),
+    (CostTable, "expected_next", oracles.expected_next_v1),
 ]
 
 

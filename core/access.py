@@ -200,8 +200,13 @@ def irc_sic_rows(h, radio) -> tuple[np.ndarray, np.ndarray]:
     """:func:`irc_sic_decoding`'s rounds on signatures ``h`` (B, N, M) float64 C-contiguous in
     noise units, ``radio`` from :func:`core.kernels.bler_args`: step_eps (B, N) and order
     (B, N) int64 (no checks: for callers whose ``h`` is valid by construction)."""
-    return kernels.irc_sic(h, radio, (*kernels.below_band(*radio[:2], _SURE), _SURE),
-                           _REFRESH_ABOVE, _INVERSE_BELOW, _TIE, UNSCHEDULED)
+    return kernels.irc_sic(h, radio, *irc_constants(radio), _TIE, UNSCHEDULED)
+
+
+def irc_constants(radio) -> tuple:
+    """(sure, refresh_above, inverse_below): core.kernels.irc_sic's arguments after ``radio``
+    (from :func:`core.kernels.bler_args`), this module's constants."""
+    return (*kernels.below_band(*radio[:2], _SURE), _SURE), _REFRESH_ABOVE, _INVERSE_BELOW
 
 
 def oma_failure(gains, channel, p_max, noise, blocklength=200, rate=2.0) -> np.ndarray:

@@ -623,6 +623,123 @@ def sic_delivery(gains, channel, power, noise, radio, uniforms, unscheduled):
     return chain_delivery(step_eps, channel, position, uniforms, unscheduled)
 
 
+@njit(cache=True, nogil=True)
+def plan_start(weight, csi, cap, allowed, n_levels, noise, radio, tie):
+    """core.packing.plan up to the assignment's solver, in one call: :func:`pack` of the
+    levels ``cap / 2^k`` (k < ``n_levels``) and the assignment's values (core.packing.assign's,
+    relative to the row's largest and rounded to 9 decimals, with its arithmetic).
+
+    ``weight`` (B, N) >= 0, ``csi`` (B, N, M), ``cap`` (B, N) watts, ``allowed`` (B, N, M)
+    bool, ``radio`` as :func:`_group_value` has it. Returns the packing's channel (B, N) int64
+    (-1 = none) and power (B, N) watts, and the values (B, N, M) for the solver."""
+    b, n, m = csi.shape
+    levels = np.empty((b, n, n_levels))
+    for r in range(b):
+        for i in range(n):
+            for k in range(n_levels):
+                levels[r, i, k] = cap[r, i] / 2.0**k
+    order = np.empty((b, n), dtype=np.int64)
+    for r in range(b):
+        order[r] = np.argsort(-weight[r], kind="mergesort")  # stable: ties to the lower index
+    channel, power = pack(weight, csi, levels, allowed, order, noise, radio, tie)
+    value = np.zeros((b, n, m))
+    for r in range(b):
+        top = -np.inf
+        for i in range(n):
+            snr_scale = cap[r, i] / noise
+            for c in range(m):
+                ok = 1.0 - bler(csi[r, i, c] * snr_scale, *radio)
+                v = weight[r, i] * ok if allowed[r, i, c] else 0.0
+                value[r, i, c] = v
+                if v > top or math.isnan(v):
+                    top = v
+        for i in range(n):
+            for c in range(m):
+                if top > 0:
+                    value[r, i, c] = np.rint(value[r, i, c] / top * 1e9) / 1e9
+                else:
+                    value[r, i, c] = 0.0
+    return channel, power, value
+
+
+@njit(cache=True, nogil=True)
+def plan_finish(scenario, weight, csi, cap, channel, power, oma, noise, radio, sure,
+                refresh_above, inverse_below, irc_tie, tie, unscheduled):
+    """core.packing.plan after the solver, in one call: both plans (the packing ``channel``,
+    ``power`` (B, N); the assignment ``oma`` (B, N), at ``cap``) decoded exactly under
+    ``scenario`` (2: :func:`sic`, 3: :func:`irc_sic` with ``sure`` .. ``irc_tie`` as
+    core.access has them) and the one delivering the larger weight kept (near-ties within
+    ``tie``: the packing). Returns channel (B, N), power (B, N) watts and the failure
+    probabilities (B, N) of the kept plans."""
+    b, n, m = csi.shape
+    both_channel = np.empty((2 * b, n), dtype=np.int64)
+    both_power = np.zeros((2 * b, n))
+    for r in range(b):
+        for i in range(n):
+            both_channel[r, i] = channel[r, i]
+            both_power[r, i] = power[r, i]
+            both_channel[b + r, i] = oma[r, i]
+            both_power[b + r, i] = cap[r, i] if oma[r, i] >= 0 else 0.0
+    if scenario == 2:
+        received = np.zeros((2 * b, n))
+        for r in range(2 * b):
+            for i in range(n):
+                c = both_channel[r, i]
+                if c >= 0:
+                    received[r, i] = csi[r % b, i, c] * both_power[r, i]
+        step_eps, order = sic(received, both_channel, noise, radio)
+        for r in range(2 * b):
+            for i in range(n):
+                if order[r, i] < 0:
+                    order[r, i] = unscheduled
+        failure = chain_failure(step_eps, both_channel, order, unscheduled)
+    else:
+        h = np.zeros((2 * b, n, m))
+        for r in range(2 * b):
+            for i in range(n):
+                c = both_channel[r, i]
+                if c >= 0:
+                    h[r, i, c] = math.sqrt(both_power[r, i] * csi[r % b, i, c] / noise)
+        step_eps, order = irc_sic(h, radio, sure, refresh_above, inverse_below, irc_tie,
+                                  unscheduled)
+        failure = chain_failure(step_eps, np.zeros((2 * b, n), dtype=np.int64), order,
+                                unscheduled)
+    out_channel = np.empty((b, n), dtype=np.int64)
+    out_power = np.empty((b, n))
+    out_failure = np.empty((b, n))
+    terms = np.empty(n)
+    for r in range(b):
+        for i in range(n):
+            terms[i] = (1.0 - failure[r, i]) * weight[r, i]
+        packed = _np_sum(terms, n, n)
+        for i in range(n):
+            terms[i] = (1.0 - failure[b + r, i]) * weight[r, i]
+        use_oma = _np_sum(terms, n, n) > packed + tie * abs(packed)
+        src = b + r if use_oma else r
+        for i in range(n):
+            out_channel[r, i] = both_channel[src, i]
+            out_power[r, i] = both_power[src, i]
+            out_failure[r, i] = failure[src, i]
+    return out_channel, out_power, out_failure
+
+
+@njit(cache=True, nogil=True)
+def expected_cost(table, aoi, failure):
+    """core.plant.CostTable.expected_next on rows: ``table`` (N, T) the costs J_n(tau),
+    ``aoi`` (B, N) int64 with ``aoi + 1 < T``, ``failure`` (B, N). Returns (B,)
+    ``sum_n (1 - q_n) J_n(1) + q_n J_n(tau_n + 1)`` (the second term 0 where q_n = 0, even
+    for an overflowed cost), numpy's summation order."""
+    b, n = aoi.shape
+    out = np.empty(b)
+    terms = np.empty(n)
+    for r in range(b):
+        for i in range(n):
+            q = failure[r, i]
+            terms[i] = (1.0 - q) * table[i, 1] + (q * table[i, aoi[r, i] + 1] if q > 0 else 0.0)
+        out[r] = _np_sum(terms, n, n)
+    return out
+
+
 def warm() -> None:
     """Compile (first run after a change: about a minute) or load from the cache (about a
     second) every kernel, on tiny inputs, so that no decision pays for it; ``python -m
@@ -643,6 +760,13 @@ def warm() -> None:
         channel, power = map_sic_proposed(action, 2, 1, 1, 1.0)
         sic_delivery(one, channel, power, 1.0, radio, np.zeros((1, 2)), unscheduled)
         irc_signatures(action, one, 2, 1, 1.0, 1.0)
+    expected_cost(np.ones((2, 3)), np.ones((1, 2), dtype=np.int64), np.zeros((1, 2)))
+    allowed = np.ones((1, 2, 1), dtype=np.bool_)
+    for scenario in (2, 3):
+        channel, power, _ = plan_start(np.ones((1, 2)), one, np.ones((1, 2)), allowed, 2, 1.0,
+                                       radio, 1e-9)
+        plan_finish(scenario, np.ones((1, 2)), one, np.ones((1, 2)), channel, power, channel,
+                    1.0, radio, sure, 1e3, 1e10, 1e-9, 1e-9, unscheduled)
     levels = np.zeros((1, 2), dtype=np.int64)
     markov_step(levels, np.zeros((1, 2)), np.zeros(2), levels[0], 1, np.ones(1), levels,
                 np.zeros((1, 2)))

@@ -34,7 +34,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from core.packing import plan, power_matrix
+from core import kernels
+from core.packing import plan_rows, power_matrix
 
 SCENARIOS = (1, 2, 3)
 MAPPINGS = ("proposed", "naive", "assign", "pack")
@@ -180,14 +181,21 @@ def map_pack(action, scenario: int, n_sensors: int, n_channels: int, csi, radio)
     a = _per_sensor(action, n_sensors, n_channels + 2)
     batch = a.shape[:-2]
     a = a.reshape(-1, n_sensors, n_channels + 2)
-    csi = np.broadcast_to(np.asarray(csi, dtype=np.float64), (*batch, n_sensors, n_channels))
-    weight = np.exp(PRIORITY_SCALE * np.clip(a[..., 0], -1.0, 1.0))
-    cap = radio.p_max_w * _unit(a[..., 1] / POWER_REACH)
-    channel, power, failure = plan(scenario, weight, csi.reshape(-1, n_sensors, n_channels), cap,
-                                   radio, allowed=a[..., 2:] > 0, with_failure=True)
+    csi = np.asarray(csi, dtype=np.float64)
+    if csi.shape != (*batch, n_sensors, n_channels):
+        csi = np.broadcast_to(csi, (*batch, n_sensors, n_channels))
+    csi = kernels.c_array(csi.reshape(-1, n_sensors, n_channels))
+    # np.clip's bits (NaN and -0.0 included) by two ufuncs, without its wrapper's overhead
+    weight = np.exp(PRIORITY_SCALE * np.minimum(np.maximum(a[..., 0], -1.0), 1.0))
+    cap = radio.p_max_w * ((np.minimum(np.maximum(a[..., 1] / POWER_REACH, -1.0), 1.0) + 1.0)
+                           / 2.0)
+    channel, power, failure = plan_rows(scenario, weight, csi, cap,
+                                        np.ascontiguousarray(a[..., 2:] > 0), radio)
     shape = (*batch, n_sensors)
-    return single_channel(scenario, channel.reshape(shape), power.reshape(shape), n_channels,
-                          failure.reshape(shape))
+    channel, power, failure = channel.reshape(shape), power.reshape(shape), failure.reshape(shape)
+    if scenario == 2:  # plan_rows' power is already 0 where no channel
+        return Allocation(channel, power, failure)
+    return Allocation(None, power_matrix(channel, power, n_channels), failure)
 
 
 def to_allocation(

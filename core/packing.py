@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from core import kernels
+from core import access, kernels
 from core.access import irc_sic_decoding, sic_decoding
 from core.bler import block_error_rate
 
@@ -111,21 +111,34 @@ def plan(scenario: int, weight, csi, cap, radio, allowed=None, levels: int = POW
     bool or None. Returns channel (B, N) (-1 = none) and power (B, N) watts; with
     ``with_failure``, also the plan's exact failure probabilities (B, N) (those of
     :func:`plan_failure`, computed here anyway to compare the two plans).
+
+    Two compiled calls (:func:`core.kernels.plan_start`: the packing and the assignment's
+    values; :func:`core.kernels.plan_finish`: both plans decoded, the better kept) around
+    scipy's assignment solver, the numbers of the composition of :func:`pack`,
+    :func:`assign` and :func:`plan_failure` it replaces (tests/oracles.py ``plan_v2``).
     """
-    weight, csi = np.asarray(weight, dtype=np.float64), np.asarray(csi, dtype=np.float64)
-    cap = np.broadcast_to(np.asarray(cap, dtype=np.float64), weight.shape)
-    tried = cap[..., None] / 2.0 ** np.arange(levels)
-    channel, power = pack(weight, csi, tried, radio, allowed)
-    oma = assign(weight, csi, cap, radio, allowed)
-    oma_power = np.where(oma >= 0, cap, 0.0)
-    # Both plans decoded in one batched call (rows are independent: the same numbers as two).
-    both = plan_failure(scenario, np.concatenate([csi, csi]), np.concatenate([channel, oma]),
-                        np.concatenate([power, oma_power]), radio)
-    packed_failure, oma_failure = both[: len(csi)], both[len(csi):]
-    packed_value = ((1.0 - packed_failure) * weight).sum(-1)
-    use_oma = (((1.0 - oma_failure) * weight).sum(-1)
-               > packed_value + TIE * np.abs(packed_value))[:, None]  # near-ties: the packing
-    chosen = np.where(use_oma, oma, channel), np.where(use_oma, oma_power, power)
-    if with_failure:
-        return (*chosen, np.where(use_oma, oma_failure, packed_failure))
-    return chosen
+    weight, csi = kernels.c_array(weight), kernels.c_array(csi)
+    cap = kernels.c_array(np.broadcast_to(np.asarray(cap, dtype=np.float64), weight.shape))
+    allowed = kernels.c_array(np.broadcast_to(True if allowed is None else allowed, csi.shape),
+                              bool)
+    chosen = plan_rows(scenario, weight, csi, cap, allowed, radio, levels)
+    return chosen if with_failure else chosen[:2]
+
+
+def plan_rows(scenario: int, weight, csi, cap, allowed, radio, levels: int = POWER_LEVELS):
+    """:func:`plan` with its failure probabilities, on arrays already in the kernels' types
+    (``weight``, ``cap`` (B, N) and ``csi`` (B, N, M) float64, ``allowed`` (B, N, M) bool, all
+    C-contiguous): no conversions, no checks (the hot path of the ``pack`` mapping and the
+    greedy, whose own arrays are valid by construction)."""
+    noise = radio.noise_w
+    radio_args = kernels.bler_args(radio.blocklength, radio.rate)
+    channel, power, value = kernels.plan_start(weight, csi, cap, allowed, levels, noise,
+                                               radio_args, TIE)
+    oma = np.full(weight.shape, -1, dtype=np.int64)
+    for row, v, a in zip(oma, value, allowed):
+        sensors, channels = linear_sum_assignment(v, maximize=True)
+        keep = a[sensors, channels]
+        row[sensors[keep]] = channels[keep]
+    return kernels.plan_finish(scenario, weight, csi, cap, channel, power, oma, noise,
+                               radio_args, *access.irc_constants(radio_args), access._TIE, TIE,
+                               access.UNSCHEDULED)

@@ -12,6 +12,8 @@ import threading
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
+from core import kernels
+
 #: Largest AoI an allocation request may carry (slots): the service rejects more, the client
 #: sends more as this. The cost of an unstable plant overflows to inf long before, so the
 #: policy's view of the state is the same.
@@ -138,11 +140,22 @@ class CostTable:
         (...,) float; ``inf`` where a sensor that may fail has an overflowed cost.
         """
         failure = np.asarray(failure, dtype=np.float64)
-        j_fail = self(np.asarray(aoi) + 1)
-        # q J(tau + 1) with q = 0 is 0 even where the cost overflowed to inf.
-        with np.errstate(over="ignore", invalid="ignore"):
-            return ((1.0 - failure) * self.table[:, 1]
-                    + np.where(failure > 0, failure * j_fail, 0.0)).sum(-1)
+        aoi = np.asarray(aoi)
+        n = self.n_sensors
+        if aoi.shape != failure.shape or aoi.dtype.kind not in "iu" or aoi.shape[-1:] != (n,):
+            j_fail = self(aoi + 1)  # broadcasting, or a shape that must raise
+            # q J(tau + 1) with q = 0 is 0 even where the cost overflowed to inf.
+            with np.errstate(over="ignore", invalid="ignore"):
+                return ((1.0 - failure) * self.table[:, 1]
+                        + np.where(failure > 0, failure * j_fail, 0.0)).sum(-1)
+        if aoi.size and aoi.min() < 0:
+            raise ValueError(f"aoi: must be >= 0, got {aoi.min()}")
+        self.reserve(int(aoi.max(initial=0)) + 1)
+        # One compiled pass with the arithmetic above (core.kernels.expected_cost), on the
+        # table as read once (a concurrent growth replaces it whole).
+        return kernels.expected_cost(self.table, kernels.c_array(aoi.reshape(-1, n), np.int64),
+                                     kernels.c_array(failure.reshape(-1, n))
+                                     ).reshape(aoi.shape[:-1])
 
     def urgency(self, aoi) -> np.ndarray:
         """(..., N) cost a delivery now avoids: ``J_n(tau_n + 1) - J_n(1)``."""

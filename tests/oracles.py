@@ -328,3 +328,54 @@ def markov_step_v1(channels, levels, uniforms):
     entry = channels._table[channels._base + levels * channels.n_levels + column]
     alias = entry.astype(np.int64)  # floor: entries are >= 0
     return np.where(scaled - column < entry - alias, column, alias)
+
+
+def plan_v2(scenario, weight, csi, cap, radio, allowed=None, levels=4, with_failure=False):
+    """core.packing.plan as the composition of core.packing.pack, assign and plan_failure
+    (before core.kernels.plan_start / plan_finish did it in two calls): the exact oracle of
+    the faster one. Arguments and returns as core.packing.plan."""
+    from core.packing import TIE, assign, pack, plan_failure
+
+    weight, csi = np.asarray(weight, dtype=np.float64), np.asarray(csi, dtype=np.float64)
+    cap = np.broadcast_to(np.asarray(cap, dtype=np.float64), weight.shape)
+    tried = cap[..., None] / 2.0 ** np.arange(levels)
+    channel, power = pack(weight, csi, tried, radio, allowed)
+    oma = assign(weight, csi, cap, radio, allowed)
+    oma_power = np.where(oma >= 0, cap, 0.0)
+    # Both plans decoded in one batched call (rows are independent: the same numbers as two).
+    both = plan_failure(scenario, np.concatenate([csi, csi]), np.concatenate([channel, oma]),
+                        np.concatenate([power, oma_power]), radio)
+    packed_failure, oma_failure = both[: len(csi)], both[len(csi):]
+    packed_value = ((1.0 - packed_failure) * weight).sum(-1)
+    use_oma = (((1.0 - oma_failure) * weight).sum(-1)
+               > packed_value + TIE * np.abs(packed_value))[:, None]  # near-ties: the packing
+    chosen = np.where(use_oma, oma, channel), np.where(use_oma, oma_power, power)
+    if with_failure:
+        return (*chosen, np.where(use_oma, oma_failure, packed_failure))
+    return chosen
+
+
+def plan_rows_v2(scenario, weight, csi, cap, allowed, radio, levels=4):
+    """core.packing.plan_rows as :func:`plan_v2` (the numpy composition)."""
+    return plan_v2(scenario, weight, csi, cap, radio, allowed, levels, with_failure=True)
+
+
+def step_virtual_v1(sim, actions):
+    """core.env.Simulator.step_virtual as it was: the mapping, then Simulator.step."""
+    return sim.step(sim.to_allocation(actions))
+
+
+def markov_advance_v1(channels, levels, uniforms, gains):
+    """core.channel.MarkovChannels.advance as numpy gathers and a gain lookup."""
+    levels[...] = markov_step_v1(channels, levels, np.reshape(uniforms, levels.shape))
+    gains[...] = channels.gains(levels)
+
+
+def expected_next_v1(costs, aoi, failure):
+    """core.plant.CostTable.expected_next as numpy expressions (before core.kernels.
+    expected_cost)."""
+    failure = np.asarray(failure, dtype=np.float64)
+    j_fail = costs(np.asarray(aoi) + 1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return ((1.0 - failure) * costs.table[:, 1]
+                + np.where(failure > 0, failure * j_fail, 0.0)).sum(-1)

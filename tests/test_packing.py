@@ -8,7 +8,7 @@ from core.mapping import single_channel
 from core.packing import pack, plan, plan_failure
 from core.policies import make_policy
 from core.spec import generate
-from oracles import irc_sic_decoding_v1, pack_v2, plan_v1, sic_failure_loop
+from oracles import irc_sic_decoding_v1, pack_v2, plan_v1, plan_v2, sic_failure_loop
 
 
 def pack_loop(weight, csi, levels, radio, allowed=None):
@@ -173,3 +173,38 @@ def test_plan_equals_its_previous_version_bit_for_bit(scenario, n, m, family):
                    allowed[i:i + 1], with_failure=True)
         for got, want in zip(one, (channel, power, failure)):
             np.testing.assert_array_equal(got[0], want[i])
+
+
+@pytest.mark.parametrize("scenario", [2, 3])
+@pytest.mark.parametrize("n, m, b, family", [(2, 1, 7, "paper"), (6, 3, 24, "transition"),
+                                             (10, 5, 24, "paper"), (50, 25, 4, "paper")])
+def test_plan_in_two_compiled_calls_equals_its_composition_bit_for_bit(scenario, n, m, b,
+                                                                       family):
+    """plan (core.kernels.plan_start, the solver, plan_finish) returns the bits of the
+    composition of pack, assign and plan_failure it replaced (tests/oracles.plan_v2), weights
+    of zero, equal weights, zero caps and masks with no channel included, batched and row by
+    row."""
+    spec = generate(n, m, seed=n + 1, gain_levels=family)
+    radio = spec.radio
+    rng = np.random.default_rng(7 * n + scenario)
+    levels_of = spec.gain_levels_array
+    csi = levels_of[rng.integers(0, len(levels_of), (b, n, m))]
+    weight = rng.lognormal(0, 2, (b, n))
+    weight[0, :2] = 0.0
+    weight[1] = 1.0
+    cap = radio.p_max_w * rng.uniform(0.05, 1.0, (b, n))
+    cap[2, 0] = 0.0
+    allowed = rng.random((b, n, m)) < 0.8
+    allowed[3, 1:] = False
+    for mask in (allowed, None):
+        got = plan(scenario, weight, csi, cap, radio, mask, with_failure=True)
+        want = plan_v2(scenario, weight, csi, cap, radio, mask, with_failure=True)
+        for g, w in zip(got, want):
+            np.testing.assert_array_equal(g, w)
+        for i in range(0, b, 3):
+            one = plan(scenario, weight[i:i + 1], csi[i:i + 1], cap[i:i + 1], radio,
+                       None if mask is None else mask[i:i + 1], with_failure=True)
+            ref = plan_v2(scenario, weight[i:i + 1], csi[i:i + 1], cap[i:i + 1], radio,
+                          None if mask is None else mask[i:i + 1], with_failure=True)
+            for g, w in zip(one, ref):
+                np.testing.assert_array_equal(g, w)
