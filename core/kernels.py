@@ -663,14 +663,16 @@ def plan_start(weight, csi, cap, allowed, n_levels, noise, radio, tie):
 
 
 @njit(cache=True, nogil=True)
-def plan_finish(scenario, weight, csi, cap, channel, power, oma, noise, radio, sure,
+def plan_finish(scenario, weight, csi, cap, allowed, channel, power, oma, noise, radio, sure,
                 refresh_above, inverse_below, irc_tie, tie, unscheduled):
     """core.packing.plan after the solver, in one call: both plans (the packing ``channel``,
     ``power`` (B, N); the assignment ``oma`` (B, N), at ``cap``) decoded exactly under
     ``scenario`` (2: :func:`sic`, 3: :func:`irc_sic` with ``sure`` .. ``irc_tie`` as
     core.access has them) and the one delivering the larger weight kept (near-ties within
-    ``tie``: the packing). Returns channel (B, N), power (B, N) watts and the failure
-    probabilities (B, N) of the kept plans."""
+    ``tie``: the packing). ``oma`` is the solver's channel per sensor (-1 = none), pairs not
+    ``allowed`` (B, N, M) dropped here. Returns channel (B, N), power (B, N) watts, the
+    failure probabilities (B, N) of the kept plans and, in scenario 3, their power matrices
+    (B, N, M) watts (else (B, N, 0))."""
     b, n, m = csi.shape
     both_channel = np.empty((2 * b, n), dtype=np.int64)
     both_power = np.zeros((2 * b, n))
@@ -678,8 +680,9 @@ def plan_finish(scenario, weight, csi, cap, channel, power, oma, noise, radio, s
         for i in range(n):
             both_channel[r, i] = channel[r, i]
             both_power[r, i] = power[r, i]
-            both_channel[b + r, i] = oma[r, i]
-            both_power[b + r, i] = cap[r, i] if oma[r, i] >= 0 else 0.0
+            c = oma[r, i] if oma[r, i] >= 0 and allowed[r, i, oma[r, i]] else -1
+            both_channel[b + r, i] = c
+            both_power[b + r, i] = cap[r, i] if c >= 0 else 0.0
     if scenario == 2:
         received = np.zeros((2 * b, n))
         for r in range(2 * b):
@@ -707,6 +710,7 @@ def plan_finish(scenario, weight, csi, cap, channel, power, oma, noise, radio, s
     out_channel = np.empty((b, n), dtype=np.int64)
     out_power = np.empty((b, n))
     out_failure = np.empty((b, n))
+    matrix = np.zeros((b, n, m if scenario == 3 else 0))
     terms = np.empty(n)
     for r in range(b):
         for i in range(n):
@@ -720,7 +724,9 @@ def plan_finish(scenario, weight, csi, cap, channel, power, oma, noise, radio, s
             out_channel[r, i] = both_channel[src, i]
             out_power[r, i] = both_power[src, i]
             out_failure[r, i] = failure[src, i]
-    return out_channel, out_power, out_failure
+            if scenario == 3 and out_channel[r, i] >= 0:
+                matrix[r, i, out_channel[r, i]] = out_power[r, i]
+    return out_channel, out_power, out_failure, matrix
 
 
 @njit(cache=True, nogil=True)
@@ -765,7 +771,8 @@ def warm() -> None:
     for scenario in (2, 3):
         channel, power, _ = plan_start(np.ones((1, 2)), one, np.ones((1, 2)), allowed, 2, 1.0,
                                        radio, 1e-9)
-        plan_finish(scenario, np.ones((1, 2)), one, np.ones((1, 2)), channel, power, channel,
+        plan_finish(scenario, np.ones((1, 2)), one, np.ones((1, 2)), allowed, channel, power,
+                    channel,
                     1.0, radio, sure, 1e3, 1e10, 1e-9, 1e-9, unscheduled)
     levels = np.zeros((1, 2), dtype=np.int64)
     markov_step(levels, np.zeros((1, 2)), np.zeros(2), levels[0], 1, np.ones(1), levels,

@@ -189,13 +189,12 @@ def map_pack(action, scenario: int, n_sensors: int, n_channels: int, csi, radio)
     weight = np.exp(PRIORITY_SCALE * np.minimum(np.maximum(a[..., 0], -1.0), 1.0))
     cap = radio.p_max_w * ((np.minimum(np.maximum(a[..., 1] / POWER_REACH, -1.0), 1.0) + 1.0)
                            / 2.0)
-    channel, power, failure = plan_rows(scenario, weight, csi, cap,
-                                        np.ascontiguousarray(a[..., 2:] > 0), radio)
+    channel, power, failure, matrix = plan_rows(scenario, weight, csi, cap,
+                                                np.ascontiguousarray(a[..., 2:] > 0), radio)
     shape = (*batch, n_sensors)
-    channel, power, failure = channel.reshape(shape), power.reshape(shape), failure.reshape(shape)
     if scenario == 2:  # plan_rows' power is already 0 where no channel
-        return Allocation(channel, power, failure)
-    return Allocation(None, power_matrix(channel, power, n_channels), failure)
+        return Allocation(channel.reshape(shape), power.reshape(shape), failure.reshape(shape))
+    return Allocation(None, matrix.reshape(*shape, n_channels), failure.reshape(shape))
 
 
 def to_allocation(

@@ -122,23 +122,23 @@ def plan(scenario: int, weight, csi, cap, radio, allowed=None, levels: int = POW
     allowed = kernels.c_array(np.broadcast_to(True if allowed is None else allowed, csi.shape),
                               bool)
     chosen = plan_rows(scenario, weight, csi, cap, allowed, radio, levels)
-    return chosen if with_failure else chosen[:2]
+    return chosen[:3] if with_failure else chosen[:2]
 
 
 def plan_rows(scenario: int, weight, csi, cap, allowed, radio, levels: int = POWER_LEVELS):
     """:func:`plan` with its failure probabilities, on arrays already in the kernels' types
     (``weight``, ``cap`` (B, N) and ``csi`` (B, N, M) float64, ``allowed`` (B, N, M) bool, all
     C-contiguous): no conversions, no checks (the hot path of the ``pack`` mapping and the
-    greedy, whose own arrays are valid by construction)."""
+    greedy, whose own arrays are valid by construction). Returns channel, power, failure
+    (B, N) and, in scenario 3, the power matrices (B, N, M) (else (B, N, 0))."""
     noise = radio.noise_w
     radio_args = kernels.bler_args(radio.blocklength, radio.rate)
     channel, power, value = kernels.plan_start(weight, csi, cap, allowed, levels, noise,
                                                radio_args, TIE)
     oma = np.full(weight.shape, -1, dtype=np.int64)
-    for row, v, a in zip(oma, value, allowed):
+    for row, v in zip(oma, value):
         sensors, channels = linear_sum_assignment(v, maximize=True)
-        keep = a[sensors, channels]
-        row[sensors[keep]] = channels[keep]
-    return kernels.plan_finish(scenario, weight, csi, cap, channel, power, oma, noise,
+        row[sensors] = channels  # pairs not allowed are dropped by plan_finish
+    return kernels.plan_finish(scenario, weight, csi, cap, allowed, channel, power, oma, noise,
                                radio_args, *access.irc_constants(radio_args), access._TIE, TIE,
                                access.UNSCHEDULED)

@@ -26,7 +26,8 @@ from typing import Callable, Protocol
 import numpy as np
 
 from core.mapping import Allocation, check_scenario, single_channel, to_allocation
-from core.packing import assign, plan
+from core import kernels
+from core.packing import assign, plan_rows
 from core.plant import CostTable
 
 BASELINES = ("round_robin", "greedy", "persistent")
@@ -99,9 +100,13 @@ class Greedy(_Baseline):
         if self.scenario == 1:
             channel = assign(gain, csi, np.full(gain.shape, p_max), self.radio)
             return single_channel(1, channel, np.where(channel >= 0, p_max, 0.0), self.n_channels)
-        channel, power, failure = plan(self.scenario, gain, csi, p_max, self.radio,
-                                       with_failure=True)
-        return single_channel(self.scenario, channel, power, self.n_channels, failure)
+        # plan_rows on arrays made here in its types (plan's conversions and checks skipped)
+        channel, power, failure, matrix = plan_rows(
+            self.scenario, kernels.c_array(gain), kernels.c_array(csi), np.full(gain.shape, p_max),
+            np.ones(csi.shape, dtype=bool), self.radio)
+        if self.scenario == 2:
+            return Allocation(channel, power, failure)
+        return Allocation(None, matrix, failure)
 
 
 _POLICIES = {"round_robin": RoundRobin, "greedy": Greedy, "persistent": Persistent}

@@ -357,7 +357,13 @@ def plan_v2(scenario, weight, csi, cap, radio, allowed=None, levels=4, with_fail
 
 def plan_rows_v2(scenario, weight, csi, cap, allowed, radio, levels=4):
     """core.packing.plan_rows as :func:`plan_v2` (the numpy composition)."""
-    return plan_v2(scenario, weight, csi, cap, radio, allowed, levels, with_failure=True)
+    from core.packing import power_matrix
+
+    channel, power, failure = plan_v2(scenario, weight, csi, cap, radio, allowed, levels,
+                                      with_failure=True)
+    matrix = (power_matrix(channel, power, csi.shape[-1]) if scenario == 3
+              else np.zeros((*channel.shape, 0)))
+    return channel, power, failure, matrix
 
 
 def step_virtual_v1(sim, actions):
