@@ -538,16 +538,18 @@ def markov_step(levels, uniforms, table, base, n_levels, gain_levels, out, gains
     power gains ``gain_levels[level]`` into ``gains`` (B, K) float64.
 
     One pass, the gains looked up on the way (the next step's observation, mapping and
-    decoder all read them)."""
+    decoder all read them); row views and unsigned table indices (no wraparound test per
+    lookup)."""
     for r in range(levels.shape[0]):
+        level_row, u_row, out_row, gain_row = levels[r], uniforms[r], out[r], gains[r]
         for k in range(levels.shape[1]):
-            scaled = uniforms[r, k] * n_levels
+            scaled = u_row[k] * n_levels
             column = min(int(scaled), n_levels - 1)
-            entry = table[base[k] + levels[r, k] * n_levels + column]
+            entry = table[np.uint64(base[k] + level_row[k] * n_levels + column)]
             alias = int(entry)  # floor: entries are >= 0
             level = column if scaled - column < entry - alias else alias
-            out[r, k] = level
-            gains[r, k] = gain_levels[level]
+            out_row[k] = level
+            gain_row[k] = gain_levels[np.uint64(level)]
 
 
 @njit(cache=True, nogil=True)
@@ -605,22 +607,122 @@ def irc_signatures(action, gains, n, m, p_max, noise):
 
 
 @njit(cache=True, nogil=True)
+def _np_sum_sparse(pos, val, count, length):
+    """:func:`_np_sum` of a length-``length`` array that is zero but at the ``count``
+    ascending positions ``pos`` (values ``val``), without visiting the zeros: numpy's lanes
+    (position mod 8 below the last full block of 8, then the tail in order) take the same
+    values in the same order, and adding a zero changes no sum of non-negative terms.
+    ``length`` up to 128 (above it numpy splits in halves: use :func:`_np_sum`)."""
+    if length < 8:
+        res = 0.0
+        for i in range(count):
+            res += val[i]
+        return res
+    r0 = r1 = r2 = r3 = r4 = r5 = r6 = r7 = 0.0
+    blocks = length - length % 8
+    i = 0
+    while i < count and pos[i] < blocks:
+        lane = pos[i] % 8
+        if lane == 0:
+            r0 += val[i]
+        elif lane == 1:
+            r1 += val[i]
+        elif lane == 2:
+            r2 += val[i]
+        elif lane == 3:
+            r3 += val[i]
+        elif lane == 4:
+            r4 += val[i]
+        elif lane == 5:
+            r5 += val[i]
+        elif lane == 6:
+            r6 += val[i]
+        else:
+            r7 += val[i]
+        i += 1
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < count:
+        res += val[i]
+        i += 1
+    return res
+
+
+@njit(cache=True, nogil=True)
 def sic_delivery(gains, channel, power, noise, radio, uniforms, unscheduled):
     """The env's Scenario-2 slot: core.access.sample_delivery of core.access.sic_decoding
     (``gains`` (B, N, M), ``channel`` (B, N) int64, ``power`` (B, N) watts, ``uniforms``
-    (B, N)), in one call. Returns delivered (B, N) bool."""
+    (B, N)), in one call. Returns delivered (B, N) bool.
+
+    The numbers of :func:`sic` then :func:`chain_delivery` (tests check it bit for bit), in
+    O(N x group) per row instead of O(N^2): each sensor visits its own channel's members
+    only, and the interference sums skip the zeros (:func:`_np_sum_sparse`; above 128
+    sensors, :func:`sic` and :func:`chain_delivery` themselves)."""
     b, n = channel.shape
+    m = gains.shape[2]
     received = np.zeros((b, n))
     for r in range(b):
         for i in range(n):
             if channel[r, i] >= 0:
                 received[r, i] = gains[r, i, channel[r, i]] * power[r, i]
-    step_eps, position = sic(received, channel, noise, radio)
+    if n > 128:
+        step_eps, position = sic(received, channel, noise, radio)
+        for r in range(b):
+            for i in range(n):
+                if position[r, i] < 0:
+                    position[r, i] = unscheduled
+        return chain_delivery(step_eps, channel, position, uniforms, unscheduled)
+    delivered = np.zeros((b, n), dtype=np.bool_)
+    start = np.empty(m + 1, dtype=np.int64)
+    members = np.empty(n, dtype=np.int64)  # by channel, ascending index within a channel
+    fill = np.empty(m, dtype=np.int64)
+    pos = np.empty(n, dtype=np.int64)
+    val = np.empty(n)
+    position = np.empty(n, dtype=np.int64)
+    ok = np.empty(n, dtype=np.bool_)
     for r in range(b):
+        rx, ch = received[r], channel[r]
+        start[:] = 0
         for i in range(n):
-            if position[r, i] < 0:
-                position[r, i] = unscheduled
-    return chain_delivery(step_eps, channel, position, uniforms, unscheduled)
+            if rx[i] > 0:  # scheduled: a channel and power
+                start[ch[i] + 1] += 1
+        for c in range(m):
+            start[c + 1] += start[c]
+            fill[c] = start[c]
+        for i in range(n):
+            if rx[i] > 0:
+                members[fill[ch[i]]] = i
+                fill[ch[i]] += 1
+        for i in range(n):
+            ok[i] = False
+            if not rx[i] > 0:
+                continue
+            c = ch[i]
+            before, count = 0, 0
+            for t in range(start[c], start[c + 1]):
+                j = members[t]
+                if j == i:
+                    continue
+                if rx[j] > rx[i] or (rx[j] == rx[i] and j < i):
+                    before += 1
+                else:  # decoded later: interferes
+                    pos[count] = j
+                    val[count] = rx[j]
+                    count += 1
+            position[i] = before
+            eps = bler(rx[i] / (_np_sum_sparse(pos, val, count, n) + noise), *radio)
+            ok[i] = uniforms[r, i] >= eps
+        for i in range(n):
+            if not ok[i]:
+                continue
+            c = ch[i]
+            good = True
+            for t in range(start[c], start[c + 1]):
+                j = members[t]
+                if not ok[j] and position[j] <= position[i]:
+                    good = False
+                    break
+            delivered[r, i] = good
+    return delivered
 
 
 @njit(cache=True, nogil=True)

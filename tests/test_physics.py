@@ -293,3 +293,26 @@ def test_markov_step_equals_the_numpy_version():
     channels = MarkovChannels(transitions, LEVELS)
     levels, u = rng.integers(0, 8, (40, 5, 3)), rng.random((40, 5, 3))
     np.testing.assert_array_equal(channels.step(levels, u), markov_step_v1(channels, levels, u))
+
+
+@pytest.mark.parametrize("n, m, b", [(1, 1, 4), (7, 2, 50), (10, 5, 60), (24, 2, 40),
+                                     (50, 25, 40), (128, 3, 6), (200, 3, 4)])
+def test_the_env_s2_slot_kernel_equals_decode_then_sample(n, m, b):
+    """core.kernels.sic_delivery (the env's fused S2 slot: channel groups, sparse
+    interference sums) delivers exactly what sample_delivery(sic_decoding(...)) does, with
+    power ties, zero powers, unscheduled sensors, uniforms on the error rates themselves, and
+    on both sides of numpy's 8- and 128-term summation rules."""
+    from core import kernels
+    from core.access import UNSCHEDULED
+
+    rng = np.random.default_rng(n * m + b)
+    gains, channel = random_case(rng, n, m, (b,))
+    power = rng.uniform(0, P_MAX, (b, n)) * (rng.random((b, n)) < 0.9)
+    power[:, ::3] = power[:, :1]
+    power = np.where(channel >= 0, power, 0.0)
+    decoding = sic_decoding(gains, channel, power, NOISE)
+    for u in (rng.random((b, n)), np.clip(decoding.step_eps, 0, 1)):
+        want = sample_delivery(decoding, u)
+        got = kernels.sic_delivery(gains, channel, power, NOISE, kernels.bler_args(200, 2.0),
+                                   np.ascontiguousarray(u), UNSCHEDULED)
+        np.testing.assert_array_equal(got, want)
