@@ -127,19 +127,23 @@ class Simulator:
 
     def step_virtual(self, actions):
         """:meth:`step` of :meth:`to_allocation` (``actions`` (num_envs, D)), the same numbers
-        in fewer calls: the Scenario-2 ``proposed`` and Scenario-3 mappings, the decoding and
-        the draws run as compiled loops over the batch (core.kernels), without the checks a
-        caller's allocation needs (the mapping's own output is valid by construction)."""
+        in fewer calls: with the paper's mappings (``proposed``), the mapping, the decoding
+        and the draws run as compiled loops over the batch (core.kernels), without the checks
+        a caller's allocation needs (the mapping's own output is valid by construction)."""
         actions = np.asarray(actions)
         fast = (actions.dtype in (np.float32, np.float64) and actions.ndim == 2
                 and actions.shape == (self.num_envs, self.action_dim)
-                and (self.scenario == 3 or (self.scenario == 2 and self.mapping == "proposed")))
+                and self.mapping == "proposed")
         if not fast:
             return self.step(self.to_allocation(actions))
         actions = kernels.c_array(actions, actions.dtype)
         radio, n, m = self.radio, self.n_sensors, self.n_channels
         uniforms = self._decode_draws.next()
-        if self.scenario == 2:
+        if self.scenario == 1:
+            delivered = kernels.oma_delivery(actions, self._gains, m,
+                                             float(radio.p_max_w / radio.noise_w),
+                                             self._radio_args, uniforms)
+        elif self.scenario == 2:
             channel, power = kernels.map_sic_proposed(actions, n, channel_bits(m), m,
                                                       float(radio.p_max_w))
             delivered = kernels.sic_delivery(self._gains, channel, power, float(radio.noise_w),

@@ -607,6 +607,28 @@ def irc_signatures(action, gains, n, m, p_max, noise):
 
 
 @njit(cache=True, nogil=True)
+def oma_delivery(action, gains, n_channels, snr_scale, radio, uniforms):
+    """The env's Scenario-1 slot (the paper's sort mapping, OMA decoding, the draws) in one
+    call: ``action`` (B, N); the top min(M, N) entries (ties: lower index) get channels
+    0.. in that order, each decoded alone at SNR ``gains * snr_scale`` (``p_max / noise``);
+    delivered (B, N) bool iff ``uniforms >= eps``, the numbers of core.mapping.map_oma,
+    core.access.oma_decoding and sample_delivery."""
+    b, n = action.shape
+    k = min(n_channels, n)
+    delivered = np.zeros((b, n), dtype=np.bool_)
+    key = np.empty(n)
+    for r in range(b):
+        for i in range(n):
+            key[i] = -np.float64(action[r, i])
+        ranked = np.argsort(key, kind="mergesort")  # stable: the lower index wins ties
+        for c in range(k):
+            i = ranked[c]
+            eps = bler(gains[r, i, c] * snr_scale, *radio)
+            delivered[r, i] = uniforms[r, i] >= eps
+    return delivered
+
+
+@njit(cache=True, nogil=True)
 def _np_sum_sparse(pos, val, count, length):
     """:func:`_np_sum` of a length-``length`` array that is zero but at the ``count``
     ascending positions ``pos`` (values ``val``), without visiting the zeros: numpy's lanes
@@ -868,6 +890,7 @@ def warm() -> None:
         channel, power = map_sic_proposed(action, 2, 1, 1, 1.0)
         sic_delivery(one, channel, power, 1.0, radio, np.zeros((1, 2)), unscheduled)
         irc_signatures(action, one, 2, 1, 1.0, 1.0)
+        oma_delivery(action[:, :2], one, 1, 1.0, radio, np.zeros((1, 2)))
     expected_cost(np.ones((2, 3)), np.ones((1, 2), dtype=np.int64), np.zeros((1, 2)))
     allowed = np.ones((1, 2, 1), dtype=np.bool_)
     for scenario in (2, 3):

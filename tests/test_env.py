@@ -201,8 +201,8 @@ def test_observations_and_rewards_equal_the_previous_versions(n, m, scenario):
     assert total == pytest.approx(want_total, rel=1e-12)
 
 
-@pytest.mark.parametrize("scenario, mapping", [(2, "proposed"), (3, "proposed"),
-                                               (2, "naive"), (2, "pack")])
+@pytest.mark.parametrize("scenario, mapping", [(1, "proposed"), (2, "proposed"),
+                                               (3, "proposed"), (2, "naive"), (2, "pack")])
 def test_the_fused_step_equals_the_step_of_the_mapped_allocation(scenario, mapping):
     """Simulator.step_virtual (compiled mapping, decoding and draws) against step of
     to_allocation (the mapping, core.access.decode, sample_delivery): the same observations,
@@ -216,6 +216,7 @@ def test_the_fused_step_equals_the_step_of_the_mapped_allocation(scenario, mappi
     for _ in range(20):
         action = rng.uniform(-1.3, 1.3, fused.action_space.shape).astype(np.float32)
         action[0, :4] = 0.0
+        action[1, 1::2] = action[1, 0]  # ties
         got = fused.step(action)
         want = plain.step_allocation(plain.sim.to_allocation(action))
         for a, b in [(got[0], want[0]), (got[1], want[1]), (got[3], want[3]),
