@@ -300,6 +300,8 @@ def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
     y = np.zeros((n, m))
     chol = np.empty((m, m))
     xt = np.empty((m, n))
+    col = np.zeros(n, dtype=np.int64)
+    q, y_pending = 0, False
     s = np.zeros(n)
     sinr = np.empty(n)
     is_sure = np.empty(n, dtype=np.bool_)
@@ -318,13 +320,16 @@ def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
         decoded, alive, growth = 0, True, np.inf
         while alive and remaining.any():
             if well:
-                if growth > refresh_above:
-                    _signal_times_inverse(hr, remaining, y, chol, xt)
+                fresh = growth > refresh_above
+                if fresh:  # Z = L^-1 H^T only: s_n = |z_n|^2; Y when a downdate needs it
+                    q = _factor_and_forward(hr, remaining, chol, xt, col)
                     growth = 1.0
+                    y_pending = True
                 for i in range(n):
                     if remaining[i]:
                         for j in range(m):
-                            terms[j] = y[i, j] * hr[i, j]
+                            terms[j] = xt[j, col[i]] * xt[j, col[i]] if fresh else (
+                                y[i, j] * hr[i, j])
                         s[i] = _np_sum(terms, m, m)
                         sinr[i] = s[i] / max(1.0 - s[i], 1e-300)
                     else:
@@ -360,6 +365,9 @@ def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
             remaining[p] = False
             alive = step_eps[r, p] < 1.0  # after a sure failure nothing more is delivered
             if well:
+                if y_pending:  # Y = Z^T L^-1 of the rows Z was built for (p among them)
+                    _backward_to_y(chol, xt, q, col, y)
+                    y_pending = False
                 # R^-1 += u u^T / (1 - s_p) with u = R^-1 h_p = Y[p]
                 coef = 1.0 / max(1.0 - s[p], 1e-300)
                 u[:] = y[p]
@@ -381,18 +389,21 @@ def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
 
 
 @njit(cache=True, nogil=True)
-def _signal_times_inverse(h, remaining, y, chol, xt):
-    """``Y = H R^-1`` with ``R = I + sum_{remaining i} h_i h_i^T`` (noise units), into the
-    remaining rows of ``y`` (N, M): R's Cholesky factor (into ``chol`` (M, M)), then both
-    triangular solves on every remaining signature at once (``xt`` (M, N) scratch), the
-    inner loops running along contiguous rows (no LAPACK call, no allocation: this is most
-    of an S3 slot's time). Within rounding of ``h @ inv(R)`` (tests/oracles.py)."""
+def _factor_and_forward(h, remaining, chol, xt, col):
+    """``R = I + sum_{remaining i} h_i h_i^T`` (noise units) as ``L L^T`` (into ``chol``
+    (M, M)) and ``Z = L^-1 H^T`` of the remaining signatures (into the first q columns of
+    ``xt`` (M, N); ``col[i]`` the column of sensor i, -1 if not remaining), so that ``s_i = h_i^T R^-1 h_i =
+    |z_i|^2``. Returns q. The inner loops run along contiguous rows, with no LAPACK call and
+    no allocation (this is most of an S3 slot's time); within rounding of ``h @ inv(R)``
+    (tests/oracles.py)."""
     n, m = h.shape
     q = 0
     for i in range(n):
+        col[i] = -1
         if remaining[i]:
             for a in range(m):
                 xt[a, q] = h[i, a]
+            col[i] = q
             q += 1
     for a in range(m):
         for c in range(m):
@@ -415,7 +426,7 @@ def _signal_times_inverse(h, remaining, y, chol, xt):
             for c in range(j):
                 t -= chol[i, c] * chol[j, c]
             chol[i, j] = t / d
-    for a in range(m):  # L Z = H^T
+    for a in range(m):  # L Z = H^T, all signatures at once
         for c in range(a):
             f = chol[a, c]
             for k in range(q):
@@ -423,7 +434,15 @@ def _signal_times_inverse(h, remaining, y, chol, xt):
         inv = 1.0 / chol[a, a]
         for k in range(q):
             xt[a, k] *= inv
-    for a in range(m - 1, -1, -1):  # L^T X = Z
+    return q
+
+
+@njit(cache=True, nogil=True)
+def _backward_to_y(chol, xt, q, col, y):
+    """``Y = H R^-1`` from :func:`_factor_and_forward`'s factor and ``Z`` (solving
+    ``L^T X = Z`` in place), into the rows of ``y`` (N, M) of the q sensors Z holds."""
+    m = chol.shape[0]
+    for a in range(m - 1, -1, -1):
         for c in range(a + 1, m):
             f = chol[c, a]
             for k in range(q):
@@ -431,12 +450,10 @@ def _signal_times_inverse(h, remaining, y, chol, xt):
         inv = 1.0 / chol[a, a]
         for k in range(q):
             xt[a, k] *= inv
-    q = 0
-    for i in range(n):
-        if remaining[i]:
+    for i in range(col.size):
+        if col[i] >= 0:
             for a in range(m):
-                y[i, a] = xt[a, q]
-            q += 1
+                y[i, a] = xt[a, col[i]]
 
 
 @njit(cache=True, nogil=True)
