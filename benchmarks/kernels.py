@@ -26,7 +26,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 import oracles  # noqa: E402
 
-from core import access, mapping, packing  # noqa: E402
+from core import access, mapping, packing, policies  # noqa: E402
 from core import env as env_module  # noqa: E402
 from core.plant import CostTable  # noqa: E402
 from core.channel import MarkovChannels  # noqa: E402
@@ -53,6 +53,7 @@ NUMPY_VERSIONS = [
     (MarkovChannels, "advance", oracles.markov_advance_v1),
     (packing, "plan_rows", oracles.plan_rows_v2),
     (mapping, "plan_rows", oracles.plan_rows_v2),
+    (policies, "plan_rows", oracles.plan_rows_v2),
     (env_module.Simulator, "step_virtual", oracles.step_virtual_v1),
     (CostTable, "expected_next", oracles.expected_next_v1),
 ]
