@@ -41,7 +41,9 @@ class MarkovChannels:
 
     def __init__(self, transitions, gain_levels):
         self.transitions = np.asarray(transitions, dtype=np.float64)
-        self.gain_levels = np.asarray(gain_levels, dtype=np.float64)
+        # a writeable copy: the kernel's compiled type (a read-only view, e.g. a spec's array,
+        # would be a type of its own, compiled at the first step instead of by kernels.warm)
+        self.gain_levels = np.array(gain_levels, dtype=np.float64)
         n, m, h, _ = self.transitions.shape
         self.shape = (n, m)
         self.n_levels = h
@@ -73,12 +75,15 @@ class MarkovChannels:
         self._advance(levels, uniforms, out, np.empty(levels.shape))
         return out.reshape(shape)
 
-    def advance(self, levels: np.ndarray, uniforms: np.ndarray, gains: np.ndarray) -> None:
-        """:meth:`step` in place, for a simulator's own arrays: ``levels`` (B, N, M) int64
-        C-contiguous becomes the next levels and ``gains`` (B, N, M) float64 C-contiguous their
-        power gains; ``uniforms`` (B, N M) or (B, N, M) float64, any strides."""
+    def advance(self, levels: np.ndarray, uniforms: np.ndarray, gains: np.ndarray,
+                out: np.ndarray | None = None) -> None:
+        """:meth:`step` into a simulator's own arrays: the next levels of ``levels`` (B, N, M)
+        int64 C-contiguous into ``out`` (the same; default: ``levels`` itself, in place) and
+        their power gains into ``gains`` (B, N, M) float64 C-contiguous; ``uniforms``
+        (B, N M) or (B, N, M) float64, any strides."""
         b = levels.shape[0]
-        self._advance(levels.reshape(b, -1), uniforms.reshape(b, -1), levels.reshape(b, -1),
+        out = levels if out is None else out
+        self._advance(levels.reshape(b, -1), uniforms.reshape(b, -1), out.reshape(b, -1),
                       gains.reshape(b, -1))
 
     def _advance(self, levels, uniforms, out, gains) -> None:

@@ -159,8 +159,10 @@ class Simulator:
     def _advance(self, delivered):
         """The rest of a slot: AoI, then the channels; returns (cost, delivered)."""
         self.aoi = np.where(delivered, 1, self.aoi + 1)
-        self._gains = np.empty(self.levels.shape)  # a new array: a caller may hold the old
-        self.channels.advance(self.levels, self._channel_draws.next(), self._gains)
+        # new arrays, as before: a caller may hold the old ones
+        levels, self._gains = np.empty_like(self.levels), np.empty(self.levels.shape)
+        self.channels.advance(self.levels, self._channel_draws.next(), self._gains, levels)
+        self.levels = levels
         return self.costs(self.aoi).sum(-1), delivered
 
 

@@ -907,7 +907,7 @@ def warm() -> None:
         channel, power = map_sic_proposed(action, 2, 1, 1, 1.0)
         sic_delivery(one, channel, power, 1.0, radio, np.zeros((1, 2)), unscheduled)
         irc_signatures(action, one, 2, 1, 1.0, 1.0)
-        oma_delivery(action[:, :2], one, 1, 1.0, radio, np.zeros((1, 2)))
+        oma_delivery(np.ascontiguousarray(action[:, :2]), one, 1, 1.0, radio, np.zeros((1, 2)))
     expected_cost(np.ones((2, 3)), np.ones((1, 2), dtype=np.int64), np.zeros((1, 2)))
     allowed = np.ones((1, 2, 1), dtype=np.bool_)
     for scenario in (2, 3):

@@ -371,10 +371,11 @@ def step_virtual_v1(sim, actions):
     return sim.step(sim.to_allocation(actions))
 
 
-def markov_advance_v1(channels, levels, uniforms, gains):
+def markov_advance_v1(channels, levels, uniforms, gains, out=None):
     """core.channel.MarkovChannels.advance as numpy gathers and a gain lookup."""
-    levels[...] = markov_step_v1(channels, levels, np.reshape(uniforms, levels.shape))
-    gains[...] = channels.gains(levels)
+    out = levels if out is None else out
+    out[...] = markov_step_v1(channels, levels, np.reshape(uniforms, levels.shape))
+    gains[...] = channels.gains(out)
 
 
 def expected_next_v1(costs, aoi, failure):

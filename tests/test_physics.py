@@ -316,3 +316,44 @@ def test_the_env_s2_slot_kernel_equals_decode_then_sample(n, m, b):
         got = kernels.sic_delivery(gains, channel, power, NOISE, kernels.bler_args(200, 2.0),
                                    np.ascontiguousarray(u), UNSCHEDULED)
         np.testing.assert_array_equal(got, want)
+
+
+def test_warm_compiles_every_signature_the_hot_paths_use():
+    """After core.kernels.warm, the env's slots (S1-S3), the pack mapping, the greedy and a
+    decision's expected cost compile nothing more (a fresh process: the service warms at
+    start, so none of its decisions pays for a compilation)."""
+    import subprocess
+    import sys
+
+    script = """
+import numpy as np
+from numba.core.registry import CPUDispatcher
+from core import kernels
+kernels.warm()
+def signatures():
+    return {name: len(f.signatures) for name, f in vars(kernels).items()
+            if isinstance(f, CPUDispatcher)}
+before = signatures()
+from core.decision import Decider
+from core.env import RemoteEstimationVectorEnv
+from core.spec import generate
+spec = generate(6, 3, seed=0)
+for scenario in (1, 2, 3):
+    env = RemoteEstimationVectorEnv(spec, scenario, 4, seed=0)
+    env.reset()
+    env.step(env.action_space.sample())
+class Replay:
+    def run(self, names, feed):
+        return [np.zeros((1, 6 * 5), dtype=np.float32)]
+rng = np.random.default_rng(0)
+aoi, csi = rng.integers(1, 9, (1, 6)), spec.gain_levels_array[rng.integers(0, 8, (1, 6, 3))]
+for scenario in (2, 3):
+    decider = Decider(Replay(), spec, scenario, "pack")
+    decider.decide(aoi, csi, 0, "actor")
+    decider.decide(aoi, csi, 0, "greedy")
+after = signatures()
+print({k: (before[k], after[k]) for k in after if after[k] != before[k]})
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         check=True, cwd=str(__import__("pathlib").Path(__file__).parents[1]))
+    assert out.stdout.strip() == "{}", out.stdout
