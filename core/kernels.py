@@ -388,14 +388,18 @@ def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
     return step_eps, order
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
 def _factor_and_forward(h, remaining, chol, xt, col):
     """``R = I + sum_{remaining i} h_i h_i^T`` (noise units) as ``L L^T`` (into ``chol``
     (M, M)) and ``Z = L^-1 H^T`` of the remaining signatures (into the first q columns of
-    ``xt`` (M, N); ``col[i]`` the column of sensor i, -1 if not remaining), so that ``s_i = h_i^T R^-1 h_i =
-    |z_i|^2``. Returns q. The inner loops run along contiguous rows, with no LAPACK call and
-    no allocation (this is most of an S3 slot's time); within rounding of ``h @ inv(R)``
-    (tests/oracles.py)."""
+    ``xt`` (M, N); ``col[i]`` the column of sensor i, -1 if not remaining), so that
+    ``s_i = h_i^T R^-1 h_i = |z_i|^2``. Returns q.
+
+    Every loop runs along contiguous rows of ``xt`` (R's entries as dot products of its rows),
+    with no LAPACK call and no allocation: this is most of an S3 slot's time. The dot
+    products may be reassociated (vectorised; ``fastmath`` reassoc/contract only: infinities
+    and NaNs keep their meaning), so the result is within rounding of ``h @ inv(R)``
+    (tests/oracles.py), not its bits, as LAPACK's was."""
     n, m = h.shape
     q = 0
     for i in range(n):
@@ -405,16 +409,15 @@ def _factor_and_forward(h, remaining, chol, xt, col):
                 xt[a, q] = h[i, a]
             col[i] = q
             q += 1
-    for a in range(m):
-        for c in range(m):
-            chol[a, c] = 0.0
-        chol[a, a] = 1.0
-    for i in range(n):  # lower triangle of R
-        if remaining[i]:
-            for a in range(m):
-                ha = h[i, a]
-                for c in range(a + 1):
-                    chol[a, c] += ha * h[i, c]
+    for a in range(m):  # lower triangle of R
+        xa = xt[a]
+        for c in range(a + 1):
+            xc = xt[c]
+            t = 0.0
+            for k in range(q):
+                t += xa[k] * xc[k]
+            chol[a, c] = t
+        chol[a, a] += 1.0
     for j in range(m):  # R = L L^T in place (R is positive definite: I + a Gram matrix)
         d = chol[j, j]
         for c in range(j):
@@ -427,13 +430,15 @@ def _factor_and_forward(h, remaining, chol, xt, col):
                 t -= chol[i, c] * chol[j, c]
             chol[i, j] = t / d
     for a in range(m):  # L Z = H^T, all signatures at once
+        xa = xt[a]
         for c in range(a):
             f = chol[a, c]
+            xc = xt[c]
             for k in range(q):
-                xt[a, k] -= f * xt[c, k]
+                xa[k] -= f * xc[k]
         inv = 1.0 / chol[a, a]
         for k in range(q):
-            xt[a, k] *= inv
+            xa[k] *= inv
     return q
 
 
