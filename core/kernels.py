@@ -298,6 +298,10 @@ def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
     step_eps = np.ones((b, n))
     order = np.full((b, n), unscheduled, dtype=np.int64)
     y = np.zeros((n, m))
+    chol = np.empty((m, m))
+    xt = np.empty((m, n))
+    col = np.zeros(n, dtype=np.int64)
+    q, y_pending = 0, False
     s = np.zeros(n)
     sinr = np.empty(n)
     is_sure = np.empty(n, dtype=np.bool_)
@@ -316,13 +320,16 @@ def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
         decoded, alive, growth = 0, True, np.inf
         while alive and remaining.any():
             if well:
-                if growth > refresh_above:
-                    _signal_times_inverse(hr, remaining, y)
+                fresh = growth > refresh_above
+                if fresh:  # Z = L^-1 H^T only: s_n = |z_n|^2; Y when a downdate needs it
+                    q = _factor_and_forward(hr, remaining, chol, xt, col)
                     growth = 1.0
+                    y_pending = True
                 for i in range(n):
                     if remaining[i]:
                         for j in range(m):
-                            terms[j] = y[i, j] * hr[i, j]
+                            terms[j] = xt[j, col[i]] * xt[j, col[i]] if fresh else (
+                                y[i, j] * hr[i, j])
                         s[i] = _np_sum(terms, m, m)
                         sinr[i] = s[i] / max(1.0 - s[i], 1e-300)
                     else:
@@ -358,6 +365,9 @@ def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
             remaining[p] = False
             alive = step_eps[r, p] < 1.0  # after a sure failure nothing more is delivered
             if well:
+                if y_pending:  # Y = Z^T L^-1 of the rows Z was built for (p among them)
+                    _backward_to_y(chol, xt, q, col, y)
+                    y_pending = False
                 # R^-1 += u u^T / (1 - s_p) with u = R^-1 h_p = Y[p]
                 coef = 1.0 / max(1.0 - s[p], 1e-300)
                 u[:] = y[p]
@@ -378,16 +388,77 @@ def irc_sic(h, radio, sure, refresh_above, inverse_below, tie, unscheduled):
     return step_eps, order
 
 
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def _factor_and_forward(h, remaining, chol, xt, col):
+    """``R = I + sum_{remaining i} h_i h_i^T`` (noise units) as ``L L^T`` (into ``chol``
+    (M, M)) and ``Z = L^-1 H^T`` of the remaining signatures (into the first q columns of
+    ``xt`` (M, N); ``col[i]`` the column of sensor i, -1 if not remaining), so that
+    ``s_i = h_i^T R^-1 h_i = |z_i|^2``. Returns q.
+
+    Every loop runs along contiguous rows of ``xt`` (R's entries as dot products of its rows),
+    with no LAPACK call and no allocation: this is most of an S3 slot's time. The dot
+    products may be reassociated (vectorised; ``fastmath`` reassoc/contract only: infinities
+    and NaNs keep their meaning), so the result is within rounding of ``h @ inv(R)``
+    (tests/oracles.py), not its bits, as LAPACK's was."""
+    n, m = h.shape
+    q = 0
+    for i in range(n):
+        col[i] = -1
+        if remaining[i]:
+            for a in range(m):
+                xt[a, q] = h[i, a]
+            col[i] = q
+            q += 1
+    for a in range(m):  # lower triangle of R
+        xa = xt[a]
+        for c in range(a + 1):
+            xc = xt[c]
+            t = 0.0
+            for k in range(q):
+                t += xa[k] * xc[k]
+            chol[a, c] = t
+        chol[a, a] += 1.0
+    for j in range(m):  # R = L L^T in place (R is positive definite: I + a Gram matrix)
+        d = chol[j, j]
+        for c in range(j):
+            d -= chol[j, c] * chol[j, c]
+        d = math.sqrt(d)
+        chol[j, j] = d
+        for i in range(j + 1, m):
+            t = chol[i, j]
+            for c in range(j):
+                t -= chol[i, c] * chol[j, c]
+            chol[i, j] = t / d
+    for a in range(m):  # L Z = H^T, all signatures at once
+        xa = xt[a]
+        for c in range(a):
+            f = chol[a, c]
+            xc = xt[c]
+            for k in range(q):
+                xa[k] -= f * xc[k]
+        inv = 1.0 / chol[a, a]
+        for k in range(q):
+            xa[k] *= inv
+    return q
+
+
 @njit(cache=True, nogil=True)
-def _signal_times_inverse(h, remaining, y):
-    """``Y = H R^-1`` with ``R = I + sum_{remaining i} h_i h_i^T`` (noise units), into the
-    remaining rows of ``y`` (N, M)."""
-    rows = np.flatnonzero(remaining)
-    hr = h[rows]
-    r = np.ascontiguousarray(hr.T) @ hr
-    for j in range(h.shape[1]):
-        r[j, j] += 1.0
-    y[rows] = hr @ np.linalg.inv(r)
+def _backward_to_y(chol, xt, q, col, y):
+    """``Y = H R^-1`` from :func:`_factor_and_forward`'s factor and ``Z`` (solving
+    ``L^T X = Z`` in place), into the rows of ``y`` (N, M) of the q sensors Z holds."""
+    m = chol.shape[0]
+    for a in range(m - 1, -1, -1):
+        for c in range(a + 1, m):
+            f = chol[c, a]
+            for k in range(q):
+                xt[a, k] -= f * xt[c, k]
+        inv = 1.0 / chol[a, a]
+        for k in range(q):
+            xt[a, k] *= inv
+    for i in range(col.size):
+        if col[i] >= 0:
+            for a in range(m):
+                y[i, a] = xt[a, col[i]]
 
 
 @njit(cache=True, nogil=True)
@@ -482,17 +553,342 @@ def chain_delivery(step_eps, chain, order, uniforms, unscheduled):
 
 
 @njit(cache=True, nogil=True)
-def markov_step(levels, uniforms, table, base, n_levels):
+def markov_step(levels, uniforms, table, base, n_levels, gain_levels, out, gains):
     """core.channel.MarkovChannels.step: ``levels`` (B, K) int64 and ``uniforms`` (B, K) in
-    [0, 1) of K chains per row, chain k's alias rows from ``table[base[k]]`` on."""
-    out = np.empty_like(levels)
+    [0, 1) (any strides) of K chains per row, chain k's alias rows from ``table[base[k]]`` on;
+    writes the next levels into ``out`` (B, K) int64 (may be ``levels`` itself) and their
+    power gains ``gain_levels[level]`` into ``gains`` (B, K) float64.
+
+    One pass, the gains looked up on the way (the next step's observation, mapping and
+    decoder all read them); row views and unsigned table indices (no wraparound test per
+    lookup)."""
     for r in range(levels.shape[0]):
+        level_row, u_row, out_row, gain_row = levels[r], uniforms[r], out[r], gains[r]
         for k in range(levels.shape[1]):
-            scaled = uniforms[r, k] * n_levels
+            scaled = u_row[k] * n_levels
             column = min(int(scaled), n_levels - 1)
-            entry = table[base[k] + levels[r, k] * n_levels + column]
+            entry = table[np.uint64(base[k] + level_row[k] * n_levels + column)]
             alias = int(entry)  # floor: entries are >= 0
-            out[r, k] = column if scaled - column < entry - alias else alias
+            level = column if scaled - column < entry - alias else alias
+            out_row[k] = level
+            gain_row[k] = gain_levels[np.uint64(level)]
+
+
+@njit(cache=True, nogil=True)
+def _clamp(x):
+    """numpy.clip(x, -1, 1) of a float (a NaN stays NaN, -0.0 stays -0.0)."""
+    if x < -1.0:
+        return -1.0
+    if x > 1.0:
+        return 1.0
+    return x
+
+
+@njit(cache=True, nogil=True)
+def map_sic_proposed(action, n, bits, m, p_max):
+    """core.mapping.map_sic_proposed on rows: ``action`` (B, N (bits + 1)) (float32 or
+    float64). Returns channel (B, N) int64 (-1 = none) and power (B, N) watts, its bits."""
+    b = action.shape[0]
+    channel = np.full((b, n), -1, dtype=np.int64)
+    power = np.zeros((b, n))
+    for r in range(b):
+        for i in range(n):
+            at = i * (bits + 1)
+            code = 0
+            for k in range(bits):
+                code = 2 * code + (1 if np.float64(action[r, at + k]) > 0 else 0)
+            if 1 <= code <= m:
+                channel[r, i] = code - 1
+                power[r, i] = p_max * ((_clamp(np.float64(action[r, at + bits])) + 1.0) / 2.0)
+    return channel, power
+
+
+@njit(cache=True, nogil=True)
+def irc_signatures(action, gains, n, m, p_max, noise):
+    """core.mapping.map_irc then core.access.irc_sic_decoding's signatures, on rows, with
+    their arithmetic: ``action`` (B, N (M + 1)), ``gains`` (B, N, M). Returns the power matrix
+    (B, N, M) watts and ``h = sqrt(p g / noise)`` (B, N, M)."""
+    b = action.shape[0]
+    power = np.zeros((b, n, m))
+    h = np.zeros((b, n, m))
+    weights = np.empty(m)
+    for r in range(b):
+        for i in range(n):
+            at = i * (m + 1)
+            for c in range(m):
+                weights[c] = (_clamp(np.float64(action[r, at + c])) + 1.0) / 2.0
+            total = _np_sum(weights, m, m)
+            if not total > 0:
+                continue  # numpy.divide's where: the shares stay 0
+            scale = p_max * ((_clamp(np.float64(action[r, at + m])) + 1.0) / 2.0)
+            for c in range(m):
+                p = (weights[c] / total) * scale
+                power[r, i, c] = p
+                h[r, i, c] = math.sqrt(p * gains[r, i, c] / noise)
+    return power, h
+
+
+@njit(cache=True, nogil=True)
+def oma_delivery(action, gains, n_channels, snr_scale, radio, uniforms):
+    """The env's Scenario-1 slot (the paper's sort mapping, OMA decoding, the draws) in one
+    call: ``action`` (B, N); the top min(M, N) entries (ties: lower index) get channels
+    0.. in that order, each decoded alone at SNR ``gains * snr_scale`` (``p_max / noise``);
+    delivered (B, N) bool iff ``uniforms >= eps``, the numbers of core.mapping.map_oma,
+    core.access.oma_decoding and sample_delivery."""
+    b, n = action.shape
+    k = min(n_channels, n)
+    delivered = np.zeros((b, n), dtype=np.bool_)
+    key = np.empty(n)
+    for r in range(b):
+        for i in range(n):
+            key[i] = -np.float64(action[r, i])
+        ranked = np.argsort(key, kind="mergesort")  # stable: the lower index wins ties
+        for c in range(k):
+            i = ranked[c]
+            eps = bler(gains[r, i, c] * snr_scale, *radio)
+            delivered[r, i] = uniforms[r, i] >= eps
+    return delivered
+
+
+@njit(cache=True, nogil=True)
+def _np_sum_sparse(pos, val, count, length):
+    """:func:`_np_sum` of a length-``length`` array that is zero but at the ``count``
+    ascending positions ``pos`` (values ``val``), without visiting the zeros: numpy's lanes
+    (position mod 8 below the last full block of 8, then the tail in order) take the same
+    values in the same order, and adding a zero changes no sum of non-negative terms.
+    ``length`` up to 128 (above it numpy splits in halves: use :func:`_np_sum`)."""
+    if length < 8:
+        res = 0.0
+        for i in range(count):
+            res += val[i]
+        return res
+    r0 = r1 = r2 = r3 = r4 = r5 = r6 = r7 = 0.0
+    blocks = length - length % 8
+    i = 0
+    while i < count and pos[i] < blocks:
+        lane = pos[i] % 8
+        if lane == 0:
+            r0 += val[i]
+        elif lane == 1:
+            r1 += val[i]
+        elif lane == 2:
+            r2 += val[i]
+        elif lane == 3:
+            r3 += val[i]
+        elif lane == 4:
+            r4 += val[i]
+        elif lane == 5:
+            r5 += val[i]
+        elif lane == 6:
+            r6 += val[i]
+        else:
+            r7 += val[i]
+        i += 1
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < count:
+        res += val[i]
+        i += 1
+    return res
+
+
+@njit(cache=True, nogil=True)
+def sic_delivery(gains, channel, power, noise, radio, uniforms, unscheduled):
+    """The env's Scenario-2 slot: core.access.sample_delivery of core.access.sic_decoding
+    (``gains`` (B, N, M), ``channel`` (B, N) int64, ``power`` (B, N) watts, ``uniforms``
+    (B, N)), in one call. Returns delivered (B, N) bool.
+
+    The numbers of :func:`sic` then :func:`chain_delivery` (tests check it bit for bit), in
+    O(N x group) per row instead of O(N^2): each sensor visits its own channel's members
+    only, and the interference sums skip the zeros (:func:`_np_sum_sparse`; above 128
+    sensors, :func:`sic` and :func:`chain_delivery` themselves)."""
+    b, n = channel.shape
+    m = gains.shape[2]
+    received = np.zeros((b, n))
+    for r in range(b):
+        for i in range(n):
+            if channel[r, i] >= 0:
+                received[r, i] = gains[r, i, channel[r, i]] * power[r, i]
+    if n > 128:
+        step_eps, position = sic(received, channel, noise, radio)
+        for r in range(b):
+            for i in range(n):
+                if position[r, i] < 0:
+                    position[r, i] = unscheduled
+        return chain_delivery(step_eps, channel, position, uniforms, unscheduled)
+    delivered = np.zeros((b, n), dtype=np.bool_)
+    start = np.empty(m + 1, dtype=np.int64)
+    members = np.empty(n, dtype=np.int64)  # by channel, ascending index within a channel
+    fill = np.empty(m, dtype=np.int64)
+    pos = np.empty(n, dtype=np.int64)
+    val = np.empty(n)
+    position = np.empty(n, dtype=np.int64)
+    ok = np.empty(n, dtype=np.bool_)
+    for r in range(b):
+        rx, ch = received[r], channel[r]
+        start[:] = 0
+        for i in range(n):
+            if rx[i] > 0:  # scheduled: a channel and power
+                start[ch[i] + 1] += 1
+        for c in range(m):
+            start[c + 1] += start[c]
+            fill[c] = start[c]
+        for i in range(n):
+            if rx[i] > 0:
+                members[fill[ch[i]]] = i
+                fill[ch[i]] += 1
+        for i in range(n):
+            ok[i] = False
+            if not rx[i] > 0:
+                continue
+            c = ch[i]
+            before, count = 0, 0
+            for t in range(start[c], start[c + 1]):
+                j = members[t]
+                if j == i:
+                    continue
+                if rx[j] > rx[i] or (rx[j] == rx[i] and j < i):
+                    before += 1
+                else:  # decoded later: interferes
+                    pos[count] = j
+                    val[count] = rx[j]
+                    count += 1
+            position[i] = before
+            eps = bler(rx[i] / (_np_sum_sparse(pos, val, count, n) + noise), *radio)
+            ok[i] = uniforms[r, i] >= eps
+        for i in range(n):
+            if not ok[i]:
+                continue
+            c = ch[i]
+            good = True
+            for t in range(start[c], start[c + 1]):
+                j = members[t]
+                if not ok[j] and position[j] <= position[i]:
+                    good = False
+                    break
+            delivered[r, i] = good
+    return delivered
+
+
+@njit(cache=True, nogil=True)
+def plan_start(weight, csi, cap, allowed, n_levels, noise, radio, tie):
+    """core.packing.plan up to the assignment's solver, in one call: :func:`pack` of the
+    levels ``cap / 2^k`` (k < ``n_levels``) and the assignment's values (core.packing.assign's,
+    relative to the row's largest and rounded to 9 decimals, with its arithmetic).
+
+    ``weight`` (B, N) >= 0, ``csi`` (B, N, M), ``cap`` (B, N) watts, ``allowed`` (B, N, M)
+    bool, ``radio`` as :func:`_group_value` has it. Returns the packing's channel (B, N) int64
+    (-1 = none) and power (B, N) watts, and the values (B, N, M) for the solver."""
+    b, n, m = csi.shape
+    levels = np.empty((b, n, n_levels))
+    for r in range(b):
+        for i in range(n):
+            for k in range(n_levels):
+                levels[r, i, k] = cap[r, i] / 2.0**k
+    order = np.empty((b, n), dtype=np.int64)
+    for r in range(b):
+        order[r] = np.argsort(-weight[r], kind="mergesort")  # stable: ties to the lower index
+    channel, power = pack(weight, csi, levels, allowed, order, noise, radio, tie)
+    value = np.zeros((b, n, m))
+    for r in range(b):
+        top = -np.inf
+        for i in range(n):
+            snr_scale = cap[r, i] / noise
+            for c in range(m):
+                ok = 1.0 - bler(csi[r, i, c] * snr_scale, *radio)
+                v = weight[r, i] * ok if allowed[r, i, c] else 0.0
+                value[r, i, c] = v
+                if v > top or math.isnan(v):
+                    top = v
+        for i in range(n):
+            for c in range(m):
+                if top > 0:
+                    value[r, i, c] = np.rint(value[r, i, c] / top * 1e9) / 1e9
+                else:
+                    value[r, i, c] = 0.0
+    return channel, power, value
+
+
+@njit(cache=True, nogil=True)
+def plan_finish(scenario, weight, csi, cap, allowed, channel, power, oma, noise, radio, sure,
+                refresh_above, inverse_below, irc_tie, tie, unscheduled):
+    """core.packing.plan after the solver, in one call: both plans (the packing ``channel``,
+    ``power`` (B, N); the assignment ``oma`` (B, N), at ``cap``) decoded exactly under
+    ``scenario`` (2: :func:`sic`, 3: :func:`irc_sic` with ``sure`` .. ``irc_tie`` as
+    core.access has them) and the one delivering the larger weight kept (near-ties within
+    ``tie``: the packing). ``oma`` is the solver's channel per sensor (-1 = none), pairs not
+    ``allowed`` (B, N, M) dropped here. Returns channel (B, N), power (B, N) watts, the
+    failure probabilities (B, N) of the kept plans and, in scenario 3, their power matrices
+    (B, N, M) watts (else (B, N, 0))."""
+    b, n, m = csi.shape
+    both_channel = np.empty((2 * b, n), dtype=np.int64)
+    both_power = np.zeros((2 * b, n))
+    for r in range(b):
+        for i in range(n):
+            both_channel[r, i] = channel[r, i]
+            both_power[r, i] = power[r, i]
+            c = oma[r, i] if oma[r, i] >= 0 and allowed[r, i, oma[r, i]] else -1
+            both_channel[b + r, i] = c
+            both_power[b + r, i] = cap[r, i] if c >= 0 else 0.0
+    if scenario == 2:
+        received = np.zeros((2 * b, n))
+        for r in range(2 * b):
+            for i in range(n):
+                c = both_channel[r, i]
+                if c >= 0:
+                    received[r, i] = csi[r % b, i, c] * both_power[r, i]
+        step_eps, order = sic(received, both_channel, noise, radio)
+        for r in range(2 * b):
+            for i in range(n):
+                if order[r, i] < 0:
+                    order[r, i] = unscheduled
+        failure = chain_failure(step_eps, both_channel, order, unscheduled)
+    else:
+        h = np.zeros((2 * b, n, m))
+        for r in range(2 * b):
+            for i in range(n):
+                c = both_channel[r, i]
+                if c >= 0:
+                    h[r, i, c] = math.sqrt(both_power[r, i] * csi[r % b, i, c] / noise)
+        step_eps, order = irc_sic(h, radio, sure, refresh_above, inverse_below, irc_tie,
+                                  unscheduled)
+        failure = chain_failure(step_eps, np.zeros((2 * b, n), dtype=np.int64), order,
+                                unscheduled)
+    out_channel = np.empty((b, n), dtype=np.int64)
+    out_power = np.empty((b, n))
+    out_failure = np.empty((b, n))
+    matrix = np.zeros((b, n, m if scenario == 3 else 0))
+    terms = np.empty(n)
+    for r in range(b):
+        for i in range(n):
+            terms[i] = (1.0 - failure[r, i]) * weight[r, i]
+        packed = _np_sum(terms, n, n)
+        for i in range(n):
+            terms[i] = (1.0 - failure[b + r, i]) * weight[r, i]
+        use_oma = _np_sum(terms, n, n) > packed + tie * abs(packed)
+        src = b + r if use_oma else r
+        for i in range(n):
+            out_channel[r, i] = both_channel[src, i]
+            out_power[r, i] = both_power[src, i]
+            out_failure[r, i] = failure[src, i]
+            if scenario == 3 and out_channel[r, i] >= 0:
+                matrix[r, i, out_channel[r, i]] = out_power[r, i]
+    return out_channel, out_power, out_failure, matrix
+
+
+@njit(cache=True, nogil=True)
+def expected_cost(table, aoi, failure):
+    """core.plant.CostTable.expected_next on rows: ``table`` (N, T) the costs J_n(tau),
+    ``aoi`` (B, N) int64 with ``aoi + 1 < T``, ``failure`` (B, N). Returns (B,)
+    ``sum_n (1 - q_n) J_n(1) + q_n J_n(tau_n + 1)`` (the second term 0 where q_n = 0, even
+    for an overflowed cost), numpy's summation order."""
+    b, n = aoi.shape
+    out = np.empty(b)
+    terms = np.empty(n)
+    for r in range(b):
+        for i in range(n):
+            q = failure[r, i]
+            terms[i] = (1.0 - q) * table[i, 1] + (q * table[i, aoi[r, i] + 1] if q > 0 else 0.0)
+        out[r] = _np_sum(terms, n, n)
     return out
 
 
@@ -512,7 +908,24 @@ def warm() -> None:
     chain_failure(step_eps, chain, order, unscheduled)
     chain_delivery(step_eps, chain, order, np.zeros((1, 2)), unscheduled)
     sic(np.ones((1, 2)), chain, 1.0, radio)
-    markov_step(chain, np.zeros((1, 2)), np.zeros(2), np.zeros(2, dtype=np.int64), 1)
+    for action in (np.zeros((1, 4), dtype=np.float32), np.zeros((1, 4))):
+        channel, power = map_sic_proposed(action, 2, 1, 1, 1.0)
+        sic_delivery(one, channel, power, 1.0, radio, np.zeros((1, 2)), unscheduled)
+        irc_signatures(action, one, 2, 1, 1.0, 1.0)
+        oma_delivery(np.ascontiguousarray(action[:, :2]), one, 1, 1.0, radio, np.zeros((1, 2)))
+    expected_cost(np.ones((2, 3)), np.ones((1, 2), dtype=np.int64), np.zeros((1, 2)))
+    allowed = np.ones((1, 2, 1), dtype=np.bool_)
+    for scenario in (2, 3):
+        channel, power, _ = plan_start(np.ones((1, 2)), one, np.ones((1, 2)), allowed, 2, 1.0,
+                                       radio, 1e-9)
+        plan_finish(scenario, np.ones((1, 2)), one, np.ones((1, 2)), allowed, channel, power,
+                    channel,
+                    1.0, radio, sure, 1e3, 1e10, 1e-9, 1e-9, unscheduled)
+    levels = np.zeros((1, 2), dtype=np.int64)
+    markov_step(levels, np.zeros((1, 2)), np.zeros(2), levels[0], 1, np.ones(1), levels,
+                np.zeros((1, 2)))
+    markov_step(levels, np.zeros((1, 3, 2))[:, 1], np.zeros(2), levels[0], 1, np.ones(1), levels,
+                np.zeros((1, 2)))  # the draws as a view of a block
 
 
 def c_array(x, dtype=np.float64) -> np.ndarray:
