@@ -44,6 +44,22 @@ class _CardFile(BaseModel):
         return (self.model_dump_json(indent=2, exclude_none=True) + "\n").encode()
 
 
+class Optimum(BaseModel):
+    """A small system's card's ``optimum`` (``core.optimal.card_optimum``): the exact average
+    cost of the optimum, of the greedy and of the actor through its mapping, on the MDP with
+    AoI capped at ``aoi_cap`` and power levels ``p_max / 2^k``, k < ``levels``."""
+
+    model_config = ConfigDict(extra="allow")
+
+    aoi_cap: int = Field(ge=2)
+    levels: int = Field(ge=1)
+    optimal: float = Field(gt=0)
+    greedy: float = Field(gt=0)
+    actor: float = Field(gt=0)
+    greedy_ratio: float = Field(gt=0)
+    actor_ratio: float = Field(gt=0)
+
+
 class Card(_CardFile):
     """``card.json`` of a servable model: what every writer fills and every reader checks."""
 
@@ -61,6 +77,8 @@ class Card(_CardFile):
     training: dict[str, Any] | None = None
     baked_from: dict[str, Any] | None = None
     evaluation: dict[str, Any] | None = None
+    optimum: Optimum | None = Field(None, description="small systems: the exact optimum, the "
+                                    "greedy's and the actor's exact costs (core.optimal)")
     onnx: dict[str, Any] | None = None
     version: Any = None
     format: Any = None

@@ -235,8 +235,9 @@ def to_virtual(scenario: int, allocation: Allocation, n_sensors: int, n_channels
     the plan (e.g. the greedy's urgencies), and ``csi`` and ``radio``: it returns the least
     restrictive action that maps back (every channel allowed at full power, where the plan then
     reproduces the row, as for every greedy allocation; else the scheduled channel only, at
-    the allocation's power). The round trip holds for allocations the plan can make with that
-    mask and cap (e.g. every greedy and persistent allocation).
+    the allocation's power), full power as 1 (a margin above ``POWER_REACH``). The round trip
+    holds for allocations the plan can make with that mask and cap (e.g. every greedy and
+    persistent allocation, and at (2,1)-(10,5) 99.6-100% of ``core.teacher``'s).
     """
     check_scenario(scenario, mapping)
     n, m, k = n_sensors, n_channels, min(n_sensors, n_channels)
@@ -283,7 +284,10 @@ def _pack_virtual(scenario, channel, power, m, p_max, weight, csi, radio) -> np.
     strict = np.where(channel[..., None] == np.arange(m), 1.0, -1.0)
 
     def virtual(p, scores):
-        cap = POWER_REACH * _signed(p / p_max)
+        # Full power reads as 1, not POWER_REACH: the power entry maps to p_max from
+        # POWER_REACH up, so a learner regressed on this target keeps a margin there (at
+        # POWER_REACH exactly, any error below it would lower the cap).
+        cap = np.where(p >= p_max, 1.0, POWER_REACH * _signed(p / p_max))
         return np.concatenate([priority[..., None], cap[..., None], scores], -1).reshape(
             *channel.shape[:-1], n * (m + 2))
 

@@ -514,6 +514,74 @@ def cap_change(mdp: CappedMDP, result: Solution, *, law=None, by: int = 10,
     return (raised.cost - result.cost) / result.cost
 
 
+# ---- a card's optimum -----------------------------------------------------------------------
+
+#: AoI caps a card's optimum tries, largest first: the first whose MDP can be minimised over.
+CARD_CAPS = (30, 20, 10)
+
+
+def card_cap(spec, scenario: int, levels: int = POWER_LEVELS) -> int:
+    """The largest of :data:`CARD_CAPS` at which ``spec`` can be solved (``ValueError``, naming
+    the limit, if none)."""
+    error = None
+    for cap in CARD_CAPS:
+        try:
+            mdp = CappedMDP(spec, scenario, cap, levels)
+        except ValueError as exc:
+            error = exc
+            continue
+        work = mdp.n_channel_states * mdp.n_aoi_states * mdp.n_actions * mdp.n_outcomes
+        if work <= MAX_WORK:
+            return cap
+        error = ValueError(f"system: too large to enumerate at AoI cap {cap}: {work:,} > "
+                           f"MAX_WORK = {MAX_WORK:,}")
+    raise error
+
+
+def optimum_key(spec, scenario: int, aoi_cap: int, levels: int) -> str:
+    """The key of a solve in an optimum cache (system hash, scenario, cap, levels)."""
+    import hashlib
+    digest = hashlib.sha256(spec.to_json().encode()).hexdigest()[:16]
+    return f"{digest}|s{scenario}|k{aoi_cap}|l{levels}"
+
+
+def card_optimum(spec, scenario: int, policy, *, levels: int = POWER_LEVELS,
+                 aoi_cap: int | None = None, cache=None, tol: float = 1e-7,
+                 progress=_NullBar) -> dict:
+    """What a small system's card carries (``core.artifact.Optimum``): the exact optimum, the
+    greedy's exact cost and ``policy``'s (an actor through its mapping), on the MDP capped at
+    ``aoi_cap`` (default :func:`card_cap`). ``cache``: a JSON file of the solves (optimum and
+    greedy, keyed by :func:`optimum_key`), read and extended, so that a (3,1) system is solved
+    once; the policy is always evaluated afresh."""
+    from core.files import atomic_write_bytes
+    from core.policies import make_policy
+
+    cap = card_cap(spec, scenario, levels) if aoi_cap is None else aoi_cap
+    mdp = CappedMDP(spec, scenario, cap, levels)
+    key = optimum_key(spec, scenario, cap, levels)
+    store = json.loads(Path(cache).read_text()) if cache and Path(cache).exists() else {}
+    solved = store.get(key)
+    v0 = None
+    if solved is None:
+        opt = mdp.solve(tol=tol, progress=progress)
+        greedy = mdp.evaluate(make_policy("greedy", spec, scenario, mdp.costs), v0=opt.value,
+                              tol=tol, progress=progress)
+        solved = {"optimal": opt.cost, "greedy": greedy.cost, "optimal_seconds":
+                  round(opt.seconds, 1)}
+        v0 = opt.value
+        if cache:
+            store[key] = solved
+            Path(cache).parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(cache, (json.dumps(store, indent=1) + "\n").encode())
+    start = time.perf_counter()
+    actor = mdp.evaluate(policy, v0=v0, tol=tol, progress=progress).cost
+    optimal, greedy = solved["optimal"], solved["greedy"]
+    return {"aoi_cap": cap, "levels": levels, "optimal": optimal, "greedy": greedy,
+            "actor": actor, "greedy_ratio": greedy / optimal, "actor_ratio": actor / optimal,
+            "actor_seconds": round(time.perf_counter() - start, 1),
+            "solver": "core.optimal (relative value iteration, exact)"}
+
+
 # ---- CLI -------------------------------------------------------------------------------------
 
 

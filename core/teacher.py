@@ -82,6 +82,10 @@ class Teacher:
         self.powers = spec.radio.p_max_w / 2.0 ** np.arange(levels)  # (L,) watts
         self.rng = np.random.default_rng(seed)
 
+    def urgency(self, aoi: np.ndarray) -> np.ndarray:
+        """(B, N) the greedy's packing weights (what ``core.mapping.to_virtual`` orders by)."""
+        return self.greedy.urgency(aoi)
+
     def candidates(self, aoi, csi, base: Allocation):
         """Candidate plans around the greedy's plan ``base`` (module docstring, stage 1).
 

@@ -1,8 +1,9 @@
-"""Expert start: behaviour cloning and DAgger from a model-based policy (``core.policies``).
+"""Expert start: behaviour cloning and DAgger from a model-based policy.
 
-The expert's real allocation is turned into the virtual action of the actor's mapping by the
-mapping's exact inverse (``core.mapping.to_virtual``), and the actor's mean is regressed on
-it. Round 0 visits the states of the expert's own rollouts; every later round (DAgger) visits
+The expert (:func:`make_expert`: a ``core.policies`` baseline, or the lookahead teacher of
+``core.teacher``, which makes this expert iteration) labels states with its real allocation,
+which is turned into the virtual action of the actor's mapping by the mapping's exact inverse
+(``core.mapping.to_virtual``), and the actor's mean is regressed on it. Round 0 visits the states of the expert's own rollouts; every later round (DAgger) visits
 the states of the current actor's deterministic rollouts, labels them with the expert, adds
 them to the data set and refits, so the actor learns to recover from its own mistakes.
 """
@@ -16,7 +17,23 @@ import torch
 
 from core.env import RemoteEstimationVectorEnv, split_observation
 from core.mapping import to_virtual
-from core.policies import make_policy
+from core.policies import BASELINES, make_policy
+
+#: What ``cfg.expert`` may name: a baseline of ``core.policies`` or the lookahead teacher.
+EXPERTS = (*BASELINES, "teacher")
+
+
+def make_expert(cfg, spec, costs=None):
+    """The expert ``cfg.expert`` for ``spec``: a ``core.policies`` baseline, or
+    ``core.teacher.Teacher`` with ``cfg.teacher_*`` options (imported here, not in
+    ``core.policies``: the teacher is built on the greedy). Either has ``urgency(aoi)``, the
+    weights :func:`expert_targets` inverts the ``pack`` mapping with."""
+    if cfg.expert == "teacher":
+        from core.teacher import Teacher
+        return Teacher(spec, cfg.scenario, rollout_slots=cfg.teacher_rollout_slots,
+                       rollouts=cfg.teacher_rollouts, keep=cfg.teacher_keep,
+                       seed=cfg.seed, costs=costs)
+    return make_policy(cfg.expert, spec, cfg.scenario, costs)
 
 
 def expert_targets(expert, scenario: int, mapping: str, spec, aoi, csi,
@@ -47,7 +64,7 @@ def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
     """
     t0 = time.perf_counter()
     n, m = spec.n_sensors, spec.n_channels
-    expert = make_policy(cfg.expert, spec, cfg.scenario)
+    expert = make_expert(cfg, spec)
     env = RemoteEstimationVectorEnv(spec, cfg.scenario, num_envs=cfg.bc_envs, mapping=cfg.mapping,
                                     episode_length=cfg.episode_length)
     gen = torch.Generator().manual_seed(seed)

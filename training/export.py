@@ -206,8 +206,12 @@ def verdict(evaluation: dict) -> str:
 
 def export(checkpoint, models_dir="models", *, slots: int | None = None, seed: int | None = None,
            num_envs: int | None = None, evaluate: bool = True, model_name: str | None = None,
-           baseline_cache=None, replace: bool = False) -> Path:
+           baseline_cache=None, replace: bool = False, optimum: str | None = None) -> Path:
     """Export the PPO actor of ``checkpoint`` to ``models_dir/<id>/``; returns the folder.
+
+    ``optimum`` (a small system's): put the exact optimum and the greedy's and the ONNX
+    actor's exact costs on the card (``core.optimal.card_optimum``), solves cached in the JSON
+    file ``optimum`` ('' = no cache).
 
     A generalist checkpoint goes to ``models_dir/generalist-sS/`` (:func:`generalist_card`).
     ``FileExistsError`` (before any evaluation) if that model exists and not ``replace``."""
@@ -239,7 +243,20 @@ def export(checkpoint, models_dir="models", *, slots: int | None = None, seed: i
     if evaluate:
         card.evaluation = evaluation(data, spec, cfg.scenario, cfg.mapping, slots=slots,
                                      seed=seed, num_envs=num_envs, cache=baseline_cache)
+    if optimum is not None:
+        card.optimum = _optimum(data, spec, cfg.scenario, cfg.mapping, optimum or None)
     return write_model(models_dir, mid, data, card.to_json(), replace=replace)
+
+
+def _optimum(data: bytes, spec: SystemSpec, scenario: int, mapping: str, cache):
+    """The card's ``optimum`` of the ONNX actor ``data`` (:func:`export`'s ``optimum``)."""
+    from core.artifact import Optimum
+    from core.optimal import card_optimum
+    session = open_session(data)
+    policy = virtual_action_policy(
+        lambda aoi, csi: session.run(["action"], {"aoi": aoi, "csi": csi})[0], spec, scenario,
+        mapping)
+    return Optimum(**card_optimum(spec, scenario, policy, cache=cache))
 
 
 def _refuse_existing(models_dir, model_id: str, replace: bool) -> None:
@@ -381,6 +398,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--baseline-cache", default="runs/baseline_cache.json",
                    help="JSON cache of baseline evaluations shared between exports ('' = off)")
     p.add_argument("--run-dir", help="training run folder when training (default runs/<id>)")
+    p.add_argument("--optimum", nargs="?", const="runs/optimum_cache.json", default=None,
+                   metavar="CACHE", help="small systems: the exact optimum, the greedy's and the "
+                   "actor's exact costs on the card (core.optimal; solves cached in CACHE, "
+                   "default runs/optimum_cache.json, '' = none)")
     return p
 
 
@@ -408,9 +429,13 @@ def _export_main(args, train_argv) -> Path:
         checkpoint = str(Path(result["out"]) / "checkpoint.pt")
     folder = export(checkpoint, args.models, slots=args.slots, seed=args.eval_seed,
                     evaluate=not args.no_eval, baseline_cache=args.baseline_cache or None,
-                    model_name=args.model_name, replace=args.force)
+                    model_name=args.model_name, replace=args.force, optimum=args.optimum)
     card = json.loads((folder / "card.json").read_text())
     print(f"wrote {folder}/actor.onnx and card.json")
+    if "optimum" in card:
+        o = card["optimum"]
+        print(f"exact: actor {o['actor']:.4f} ({o['actor_ratio']:.4f}x the optimum "
+              f"{o['optimal']:.4f}), greedy {o['greedy_ratio']:.4f}x")
     if "evaluation" in card:
         print(card["evaluation"]["verdict"])
     return folder

@@ -33,12 +33,12 @@ from core.env import RemoteEstimationVectorEnv, split_observation
 from core.evaluate import evaluate_policy
 from core.mapping import check_scenario, virtual_dim
 from core.plant import CostTable
-from core.policies import BASELINES, make_policy, virtual_action_policy
+from core.policies import virtual_action_policy
 from core.spec import SystemSpec
 from training.actors import FlatFeatures, PairActor, PairCritic
 from training.common import (ConfigDict, ObsNorm, hidden_sizes, load_run, mlp, paper_episodes,
                              rollout_seed, set_torch_threads, split_obs, transform_reward)
-from training.expert import clone, expert_targets
+from training.expert import EXPERTS, clone, expert_targets, make_expert
 from training.runner import Run
 from training.runner import train as runner_train
 
@@ -139,7 +139,14 @@ class PPOConfig(ConfigDict):
     before the expert start. The pair network has no N- or M-sized weight."""
     expert: str = "none"
     """Expert start (training.expert): "none" (the paper: PPO from scratch) or a
-    core.policies baseline ("greedy") cloned with DAgger before PPO."""
+    core.policies baseline ("greedy") or "teacher" (core.teacher, Scenarios 2 and 3: expert
+    iteration) cloned with DAgger before PPO."""
+    teacher_rollout_slots: int = 0
+    """expert "teacher": slots of greedy rollouts after each candidate (0: the one-slot best)."""
+    teacher_rollouts: int = 8
+    """expert "teacher": rollouts per shortlisted candidate (common random numbers)."""
+    teacher_keep: int = 8
+    """expert "teacher": candidates passed from the one-slot cost to the rollouts."""
     bc_rounds: int = 4
     """Behaviour-cloning rounds: round 0 on the expert's states, then DAgger rounds."""
     bc_envs: int = 32
@@ -202,8 +209,10 @@ class PPOConfig(ConfigDict):
             raise ValueError(f"value_target: must be one of {VALUE_TARGETS}")
         if self.actor not in ACTORS:
             raise ValueError(f"actor: must be one of {ACTORS}, got {self.actor!r}")
-        if self.expert not in ("none", *BASELINES):
-            raise ValueError(f"expert: must be 'none' or one of {BASELINES}, got {self.expert!r}")
+        if self.expert not in ("none", *EXPERTS):
+            raise ValueError(f"expert: must be 'none' or one of {EXPERTS}, got {self.expert!r}")
+        if self.expert == "teacher" and self.scenario == 1:
+            raise ValueError("expert: the teacher searches SIC plans, scenarios 2 and 3 only")
         check_scenario(self.scenario, self.mapping)
         if self.generalist and (self.actor != "pairs" or self.mapping not in ("assign", "pack")):
             raise ValueError("generalist: needs actor 'pairs' and mapping 'assign' or 'pack' (no "
@@ -360,7 +369,7 @@ class PPO:
         self.envs = RemoteEstimationVectorEnv(spec, cfg.scenario, num_envs=cfg.num_envs,
                                               mapping=cfg.mapping,
                                               episode_length=cfg.episode_length)
-        self.expert = make_policy(cfg.expert, spec, cfg.scenario) if self.use_expert else None
+        self.expert = make_expert(cfg, spec) if self.use_expert else None
 
     def _expert_start(self, run: Run, progress: bool) -> None:
         clone(self.actor, self.spec, self.cfg, self.cfg.seed, run.deadline, run.log.write,
