@@ -41,6 +41,9 @@ MAPPINGS = ("proposed", "naive", "assign", "pack")
 MAPPING_SCENARIOS = {"proposed": (1, 2, 3), "naive": (2,), "assign": (1,), "pack": (2, 3)}
 PRIORITY_SCALE = 100.0  # pack: weight = exp(PRIORITY_SCALE * clamp(priority)), e^-100 .. e^100
 POWER_REACH = 0.95  # pack: power = p_max unit(a / POWER_REACH), so a tanh mean reaches p_max
+#: pack's inverse: margins (priority units, PRIORITY_SCALE x nats) tried first when it explains
+#: a plan by one sensor visited first (:func:`_pack_virtual`)
+RAISE_MARGINS = (0.05, 0.02)
 
 
 @dataclass(frozen=True)
@@ -274,30 +277,75 @@ def to_virtual(scenario: int, allocation: Allocation, n_sensors: int, n_channels
 
 
 def _pack_virtual(scenario, channel, power, m, p_max, weight, csi, radio) -> np.ndarray:
+    """The first of these explanations of each row that maps back to it, simplest first:
+    (1) every channel allowed at full power, priorities the given weights' (``loose``);
+    (2) the same with one sensor visited first: its priority :data:`RAISE_MARGINS` above the
+    largest, else its weight raised to ``2 max(w) + 1`` (the teacher's); (3) with
+    one sensor's channels all forbidden; (4) the sensors whose channel or power differ from
+    (1)'s plan restricted to theirs (off: no channel), the others loose; (5) every sensor
+    restricted to its channel and power (``strict``, returned where none maps back). (2) and
+    (3) are how ``core.teacher`` finds most of its plans: explained so, a learner regressed on
+    them changes one sensor's priority or mask rather than every sensor's."""
     if weight is None or csi is None or radio is None:
         raise ValueError("weight: the inverse of 'pack' needs the packing weights, csi and radio")
     if scenario == 3:
         channel, power = _one_channel(power)
-    n = channel.shape[-1]
-    log_w = np.log(np.asarray(weight, dtype=np.float64))
-    priority = np.clip((log_w - log_w.mean(-1, keepdims=True)) / PRIORITY_SCALE, -1.0, 1.0)
-    strict = np.where(channel[..., None] == np.arange(m), 1.0, -1.0)
+    batch, n = channel.shape[:-1], channel.shape[-1]
+    channel, power = channel.reshape(-1, n), power.reshape(-1, n)
+    b = len(channel)
+    csi = np.broadcast_to(np.asarray(csi, dtype=np.float64), (*batch, n, m)).reshape(b, n, m)
+    weight = np.broadcast_to(np.asarray(weight, dtype=np.float64), (*batch, n)).reshape(b, n)
+    power = np.where(channel >= 0, power, 0.0)
+    strict = np.where(channel[..., None] == np.arange(m), 1.0, -1.0)  # (B, N, M)
+    full = np.full(power.shape, p_max)
 
-    def virtual(p, scores):
+    def priority_of(w):
+        log_w = np.log(w)
+        return np.clip((log_w - log_w.mean(-1, keepdims=True)) / PRIORITY_SCALE, -1.0, 1.0)
+
+    def virtual(prio, p, scores):
         # Full power reads as 1, not POWER_REACH: the power entry maps to p_max from
         # POWER_REACH up, so a learner regressed on this target keeps a margin there (at
         # POWER_REACH exactly, any error below it would lower the cap).
         cap = np.where(p >= p_max, 1.0, POWER_REACH * _signed(p / p_max))
-        return np.concatenate([priority[..., None], cap[..., None], scores], -1).reshape(
-            *channel.shape[:-1], n * (m + 2))
+        return np.concatenate([prio[..., None], cap[..., None], scores], -1).reshape(
+            *prio.shape[:-1], n * (m + 2))
 
-    loose = virtual(np.full(power.shape, p_max), np.ones_like(strict))
-    back = map_pack(loose, scenario, n, m, csi, radio)
-    back_channel, back_power = (back.channel, back.power) if scenario == 2 else _one_channel(
-        back.power)
-    same = ((back_channel == channel) & np.isclose(back_power, np.where(channel >= 0, power, 0.0))
-            ).all(-1)
-    return np.where(same[..., None], loose, virtual(power, strict))
+    def back_of(actions):  # (B, K, D) -> channel, power (B, K, N) of their plans
+        k = actions.shape[1]
+        back = map_pack(actions.reshape(b * k, -1), scenario, n, m, np.repeat(csi, k, axis=0),
+                        radio)
+        c, p = (back.channel, back.power) if scenario == 2 else _one_channel(back.power)
+        return c.reshape(b, k, n), np.where(c >= 0, p, 0.0).reshape(b, k, n)
+
+    prio = priority_of(weight)
+    ones = np.ones_like(strict)
+    loose = virtual(prio, full, ones)  # (B, D)
+    loose_c, loose_p = back_of(loose[:, None])
+    eye = np.eye(n, dtype=bool)
+    raised_w = np.where(eye, 2.0 * weight.max(-1, keepdims=True)[:, :, None] + 1.0,
+                        weight[:, None, :])  # (B, N, N): row j has sensor j first
+    raised_p = [priority_of(raised_w)]
+    # The same with a margin: sensor j's priority RAISE_MARGINS above the largest (where its
+    # plan is the same, a learner's error of less than that cannot reorder it).
+    for margin in RAISE_MARGINS:
+        raised_p.insert(-1, np.where(eye, prio.max(-1)[:, None, None] + margin, prio[:, None, :]))
+    raised = np.concatenate([virtual(np.clip(r, -1.0, 1.0),
+                                     np.broadcast_to(full[:, None], raised_w.shape),
+                                     np.broadcast_to(ones[:, None], (b, n, n, m)))
+                             for r in raised_p], axis=1)
+    excluded = virtual(np.broadcast_to(prio[:, None], (b, n, n)),
+                       np.broadcast_to(full[:, None], (b, n, n)),
+                       np.where(eye[None, :, :, None], -1.0, 1.0) * np.ones((b, 1, 1, m)))
+    differ = ~((loose_c[:, 0] == channel) & np.isclose(loose_p[:, 0], power))  # (B, N)
+    mixed = virtual(prio, np.where(differ, power, p_max), np.where(differ[..., None], strict, 1.0))
+    tries = np.concatenate([loose[:, None], raised, excluded, mixed[:, None]], axis=1)
+    c, p = back_of(tries)
+    same = ((c == channel[:, None]) & np.isclose(p, power[:, None])).all(-1)  # (B, K)
+    first = np.argmax(same, axis=-1)
+    chosen = tries[np.arange(b), first]
+    out = np.where(same.any(-1)[:, None], chosen, virtual(prio, power, strict))
+    return out.reshape(*batch, n * (m + 2))
 
 
 def _one_channel(power: np.ndarray):

@@ -45,6 +45,18 @@ def expert_targets(expert, scenario: int, mapping: str, spec, aoi, csi,
                       mapping, weight=expert.urgency(aoi), csi=csi, radio=spec.radio)
 
 
+def loss_weights(cfg, n_sensors: int, n_channels: int) -> torch.Tensor:
+    """(D,) weights of the cloning loss per virtual dim: ``cfg.bc_priority_weight`` on the
+    ``pack`` mapping's priorities, 1 elsewhere. A priority acts as ``exp(PRIORITY_SCALE a)``:
+    an error of 0.01 in it is a factor e in a weight, where a mask score or a power cap
+    tolerates errors of tenths, so an unweighted squared error hardly sees the priorities."""
+    if cfg.mapping != "pack":
+        return torch.ones(())
+    weight = torch.ones(n_sensors, n_channels + 2)
+    weight[:, 0] = cfg.bc_priority_weight
+    return weight.reshape(-1)
+
+
 def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
           progress: bool = False) -> dict:
     """Behaviour-clone ``cfg.expert`` into ``actor`` (in place) with ``cfg.bc_rounds`` rounds.
@@ -69,6 +81,7 @@ def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
                                     episode_length=cfg.episode_length)
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(actor.parameters(), lr=cfg.bc_lr)
+    dim_weight = loss_weights(cfg, n, m)
     states_aoi, states_csi, targets = [], [], []
     done, loss = 0, float("nan")
     rounds = range(cfg.bc_rounds)
@@ -99,7 +112,7 @@ def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
         losses = []
         for _ in range(cfg.bc_grad_steps):
             idx = torch.randint(0, y.shape[0], (cfg.bc_batch,), generator=gen)
-            err = ((actor.mean(x_aoi[idx], x_csi[idx]) - y[idx]) ** 2).mean()
+            err = (dim_weight * (actor.mean(x_aoi[idx], x_csi[idx]) - y[idx]) ** 2).mean()
             opt.zero_grad()
             err.backward()
             opt.step()

@@ -159,6 +159,10 @@ class PPOConfig(ConfigDict):
     """Cloning minibatch size."""
     bc_lr: float = 1e-3
     """Cloning learning rate."""
+    bc_priority_weight: float = 1.0
+    """Mapping "pack": weight of the priorities' squared errors in the cloning loss (the
+    others' is 1; training.expert.loss_weights). Above 1 where the expert reorders the
+    packing, as the teacher does."""
     expert_coef: float = 0.0
     """Weight of a behaviour-cloning term ||mean - expert action||^2 in the PPO actor loss,
     on the rollout's states labelled by the expert (0 = off, pure PPO after the start)."""

@@ -1,0 +1,113 @@
+"""The lookahead teacher as an expert (training.expert, expert iteration) and the small
+systems' exact optimum on the cards (core.optimal.card_optimum, core.artifact.Optimum)."""
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from core.artifact import Card, Optimum  # noqa: E402
+from core.mapping import to_allocation  # noqa: E402
+from core.optimal import CappedMDP, card_optimum  # noqa: E402
+from core.policies import make_policy, virtual_action_policy  # noqa: E402
+from core.spec import generate  # noqa: E402
+from core.teacher import Teacher  # noqa: E402
+from training.common import set_torch_threads  # noqa: E402
+from training.expert import EXPERTS, clone, expert_targets, make_expert  # noqa: E402
+from training.ppo import PPOConfig, make_actor  # noqa: E402
+
+
+def _cfg(n, m, **kw):
+    fields = dict(scenario=2, n_sensors=n, n_channels=m, mapping="pack", actor="pairs",
+                  expert="teacher", teacher_rollout_slots=0)
+    return PPOConfig(**(fields | kw)).finalize()
+
+
+def test_the_teacher_is_an_expert_by_name():
+    spec = generate(3, 1, seed=0, gain_levels="transition")
+    assert "teacher" in EXPERTS
+    expert = make_expert(_cfg(3, 1, teacher_rollout_slots=1, teacher_rollouts=4,
+                              teacher_keep=3), spec)
+    assert isinstance(expert, Teacher)
+    assert (expert.rollout_slots, expert.rollouts, expert.keep) == (1, 4, 3)
+    assert make_expert(_cfg(3, 1, expert="greedy"), spec).__class__.__name__ != "Teacher"
+    with pytest.raises(ValueError, match="teacher"):
+        PPOConfig(scenario=1, n_sensors=3, n_channels=1, expert="teacher").finalize()
+    with pytest.raises(ValueError, match="expert"):
+        PPOConfig(scenario=2, n_sensors=3, n_channels=1, expert="oracle").finalize()
+
+
+@pytest.mark.parametrize("n,m", [(3, 1), (6, 3)])
+def test_the_teachers_targets_map_back_to_its_allocations(n, m):
+    """The pack mapping's inverse explains the teacher's plans (most of them reorderings or
+    one sensor's mask): each target maps back to the teacher's allocation."""
+    spec = generate(n, m, seed=1, gain_levels="transition")
+    teacher = make_expert(_cfg(n, m), spec)
+    rng = np.random.default_rng(0)
+    aoi = rng.integers(1, 12, (256, n))
+    csi = spec.gain_levels_array[rng.integers(0, spec.n_levels, (256, n, m))]
+    allocation = teacher(aoi, csi)
+    greedy = make_policy("greedy", spec, 2)(aoi, csi)
+    assert not ((greedy.channel == allocation.channel).all(-1)
+                & np.isclose(greedy.power, allocation.power).all(-1)).all()  # not the greedy
+    target = expert_targets(teacher, 2, "pack", spec, aoi, csi, allocation)
+    back = to_allocation(2, target, n, m, spec.radio.p_max_w, "pack", csi=csi, radio=spec.radio)
+    np.testing.assert_array_equal(back.channel, allocation.channel)
+    np.testing.assert_allclose(back.power, allocation.power)
+
+
+def test_a_short_dagger_round_from_the_teacher_runs():
+    spec = generate(4, 2, seed=0, gain_levels="transition")
+    cfg = _cfg(4, 2, pair_hidden=16, bc_rounds=2, bc_envs=4, bc_steps=16, bc_grad_steps=20,
+               bc_priority_weight=100.0)
+    set_torch_threads(1)
+    torch.manual_seed(0)
+    records = []
+    stats = clone(make_actor(cfg, spec), spec, cfg, seed=0, log=records.append)
+    assert stats["rounds"] == 2 and stats["states"] == 2 * 4 * 16
+    assert np.isfinite(stats["loss"]) and len(records) == 2
+
+
+@pytest.mark.slow
+def test_a_learner_distilled_from_the_teacher_closes_most_of_the_greedys_gap_at_2_1():
+    """Expert iteration on `generate(2, 1, 0)` transition, Scenario 2 (the greedy 1.0114x the
+    optimum, the one-slot teacher 1.0019x): a few DAgger rounds from the one-slot teacher
+    put the pair actor, exactly evaluated through its mapping, within 0.5% of the optimum."""
+    spec = generate(2, 1, seed=0, gain_levels="transition")
+    cfg = _cfg(2, 1, pair_hidden=32, bc_rounds=3, bc_envs=8, bc_steps=64, bc_grad_steps=200,
+               bc_priority_weight=100.0)
+    set_torch_threads(1)
+    torch.manual_seed(0)
+    actor = make_actor(cfg, spec)
+    clone(actor, spec, cfg, seed=0)
+
+    def mean(aoi, csi):
+        with torch.no_grad():
+            return actor.mean(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
+
+    mdp = CappedMDP(spec, 2, 30)
+    optimal = mdp.solve()
+    cost = mdp.evaluate(virtual_action_policy(mean, spec, 2, "pack"), v0=optimal.value).cost
+    assert cost / optimal.cost <= 1.005
+
+
+def test_card_optimum_is_cached_and_validates(tmp_path):
+    spec = generate(2, 1, seed=1, gain_levels="transition")
+    greedy = make_policy("greedy", spec, 2)
+    cache = tmp_path / "optimum.json"
+    first = card_optimum(spec, 2, greedy, cache=cache)
+    assert first["aoi_cap"] == 30 and len(json.loads(cache.read_text())) == 1
+    second = card_optimum(spec, 2, greedy, cache=cache)  # the solve read back
+    assert second["optimal"] == first["optimal"] and second["greedy"] == first["greedy"]
+    assert second["actor"] == pytest.approx(first["greedy"], rel=1e-6)  # the actor is the greedy
+    assert 1.0 < first["greedy_ratio"] < 1.03
+    card = {"id": "small-s2-n2-m1", "scenario": 2, "mapping": "pack", "n_sensors": 2,
+            "n_channels": 1, "virtual_dim": 6, "system": spec.model_dump(mode="json")}
+    parsed = Card.model_validate(card | {"optimum": first})
+    assert isinstance(parsed.optimum, Optimum)
+    assert json.loads(parsed.to_json())["optimum"]["optimal"] == first["optimal"]
+    assert Card.model_validate(card).optimum is None  # optional
+    with pytest.raises(ValueError, match="optimal"):
+        Card.model_validate(card | {"optimum": first | {"optimal": -1.0}})
