@@ -76,8 +76,8 @@ def test_a_learner_distilled_from_the_teacher_closes_most_of_the_greedys_gap_at_
     optimum, the one-slot teacher 1.0019x): a few DAgger rounds from the one-slot teacher
     put the pair actor, exactly evaluated through its mapping, within 0.5% of the optimum."""
     spec = generate(2, 1, seed=0, gain_levels="transition")
-    cfg = _cfg(2, 1, pair_hidden=32, bc_rounds=3, bc_envs=8, bc_steps=64, bc_grad_steps=200,
-               bc_priority_weight=100.0)
+    cfg = _cfg(2, 1, pair_hidden=32, bc_rounds=6, bc_envs=8, bc_steps=64, bc_grad_steps=300,
+               bc_priority_weight=100.0)  # 1.0020x here (3 rounds of 200 steps: 1.0167x)
     set_torch_threads(1)
     torch.manual_seed(0)
     actor = make_actor(cfg, spec)
