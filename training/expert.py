@@ -3,9 +3,10 @@
 The expert (:func:`make_expert`: a ``core.policies`` baseline, or the lookahead teacher of
 ``core.teacher``, which makes this expert iteration) labels states with its real allocation,
 which is turned into the virtual action of the actor's mapping by the mapping's exact inverse
-(``core.mapping.to_virtual``), and the actor's mean is regressed on it. Round 0 visits the states of the expert's own rollouts; every later round (DAgger) visits
-the states of the current actor's deterministic rollouts, labels them with the expert, adds
-them to the data set and refits, so the actor learns to recover from its own mistakes.
+(``core.mapping.to_virtual``), and the actor's mean is regressed on it (:func:`loss_weights`).
+Round 0 visits the states of the expert's own rollouts; every later round (DAgger) visits the
+states of the current actor's deterministic rollouts, labels them with the expert, adds them
+to the data set and refits, so the actor learns to recover from its own mistakes.
 """
 
 from __future__ import annotations
