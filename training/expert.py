@@ -1,10 +1,12 @@
-"""Expert start: behaviour cloning and DAgger from a model-based policy (``core.policies``).
+"""Expert start: behaviour cloning and DAgger from a model-based policy.
 
-The expert's real allocation is turned into the virtual action of the actor's mapping by the
-mapping's exact inverse (``core.mapping.to_virtual``), and the actor's mean is regressed on
-it. Round 0 visits the states of the expert's own rollouts; every later round (DAgger) visits
-the states of the current actor's deterministic rollouts, labels them with the expert, adds
-them to the data set and refits, so the actor learns to recover from its own mistakes.
+The expert (:func:`make_expert`: a ``core.policies`` baseline, or the lookahead teacher of
+``core.teacher``, which makes this expert iteration) labels states with its real allocation,
+which is turned into the virtual action of the actor's mapping by the mapping's exact inverse
+(``core.mapping.to_virtual``), and the actor's mean is regressed on it (:func:`loss_weights`).
+Round 0 visits the states of the expert's own rollouts; every later round (DAgger) visits the
+states of the current actor's deterministic rollouts, labels them with the expert, adds them
+to the data set and refits, so the actor learns to recover from its own mistakes.
 """
 
 from __future__ import annotations
@@ -16,7 +18,23 @@ import torch
 
 from core.env import RemoteEstimationVectorEnv, split_observation
 from core.mapping import to_virtual
-from core.policies import make_policy
+from core.policies import BASELINES, make_policy
+
+#: What ``cfg.expert`` may name: a baseline of ``core.policies`` or the lookahead teacher.
+EXPERTS = (*BASELINES, "teacher")
+
+
+def make_expert(cfg, spec, costs=None):
+    """The expert ``cfg.expert`` for ``spec``: a ``core.policies`` baseline, or
+    ``core.teacher.Teacher`` with ``cfg.teacher_*`` options (imported here, not in
+    ``core.policies``: the teacher is built on the greedy). Either has ``urgency(aoi)``, the
+    weights :func:`expert_targets` inverts the ``pack`` mapping with."""
+    if cfg.expert == "teacher":
+        from core.teacher import Teacher
+        return Teacher(spec, cfg.scenario, rollout_slots=cfg.teacher_rollout_slots,
+                       rollouts=cfg.teacher_rollouts, keep=cfg.teacher_keep,
+                       seed=cfg.seed, costs=costs)
+    return make_policy(cfg.expert, spec, cfg.scenario, costs)
 
 
 def expert_targets(expert, scenario: int, mapping: str, spec, aoi, csi,
@@ -26,6 +44,18 @@ def expert_targets(expert, scenario: int, mapping: str, spec, aoi, csi,
     allocation = expert(aoi, csi) if allocation is None else allocation
     return to_virtual(scenario, allocation, spec.n_sensors, spec.n_channels, spec.radio.p_max_w,
                       mapping, weight=expert.urgency(aoi), csi=csi, radio=spec.radio)
+
+
+def loss_weights(cfg, n_sensors: int, n_channels: int) -> torch.Tensor:
+    """(D,) weights of the cloning loss per virtual dim: ``cfg.bc_priority_weight`` on the
+    ``pack`` mapping's priorities, 1 elsewhere. A priority acts as ``exp(PRIORITY_SCALE a)``:
+    an error of 0.01 in it is a factor e in a weight, where a mask score or a power cap
+    tolerates errors of tenths, so an unweighted squared error hardly sees the priorities."""
+    if cfg.mapping != "pack":
+        return torch.ones(())
+    weight = torch.ones(n_sensors, n_channels + 2)
+    weight[:, 0] = cfg.bc_priority_weight
+    return weight.reshape(-1)
 
 
 def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
@@ -47,11 +77,12 @@ def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
     """
     t0 = time.perf_counter()
     n, m = spec.n_sensors, spec.n_channels
-    expert = make_policy(cfg.expert, spec, cfg.scenario)
+    expert = make_expert(cfg, spec)
     env = RemoteEstimationVectorEnv(spec, cfg.scenario, num_envs=cfg.bc_envs, mapping=cfg.mapping,
                                     episode_length=cfg.episode_length)
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(actor.parameters(), lr=cfg.bc_lr)
+    dim_weight = loss_weights(cfg, n, m)
     states_aoi, states_csi, targets = [], [], []
     done, loss = 0, float("nan")
     rounds = range(cfg.bc_rounds)
@@ -82,7 +113,7 @@ def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
         losses = []
         for _ in range(cfg.bc_grad_steps):
             idx = torch.randint(0, y.shape[0], (cfg.bc_batch,), generator=gen)
-            err = ((actor.mean(x_aoi[idx], x_csi[idx]) - y[idx]) ** 2).mean()
+            err = (dim_weight * (actor.mean(x_aoi[idx], x_csi[idx]) - y[idx]) ** 2).mean()
             opt.zero_grad()
             err.backward()
             opt.step()
