@@ -26,7 +26,7 @@ docs: $(STAMP)  # the docs site, from docs/ into site/ (any broken link fails it
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet
 
 demo: $(STAMP)
-	$(PY) -m clients.demo --model s3-n10-m5
+	$(PY) -m clients.demo --model hard-s2-n10-m5
 
 bench: $(STAMP)
 	$(PY) benchmarks/env_throughput.py

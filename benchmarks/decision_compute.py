@@ -12,7 +12,9 @@ one thread.
     python benchmarks/decision_compute.py --baseline /tmp/before   # before/after, one table
 
 ``--baseline DIR`` measures the same states with the checkout in DIR (its ``core``, in a
-second process), repeat by repeat right after this one, and adds its figures and the ratios.
+second process), repeat by repeat right after this one, and adds its figures and the ratios;
+``--baseline-models DIR2`` gives it those actors instead (e.g. ``DIR/models``: the code and the
+actors of that checkout, against this one's).
 Bounded: ``--states`` decisions per policy, model and repeat (default 60).
 """
 
@@ -59,6 +61,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--states", type=int, default=60)
     p.add_argument("--repeats", type=int, default=1, help="interleaved repeats (medians)")
     p.add_argument("--baseline", metavar="DIR", help="a second checkout to compare with")
+    p.add_argument("--baseline-models", metavar="DIR",
+                   help="the baseline's models folder (default: --models-dir, the same actors)")
     p.add_argument("--worker", metavar="ROOT", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
@@ -79,7 +83,8 @@ def main(argv=None) -> list[dict]:
         for _ in range(args.repeats):
             new.append(measure(folder, args.states))
             if base is not None:
-                base.stdin.write(f"{folder} {args.states}\n")
+                base_folder = (Path(args.baseline_models or args.models_dir) / mid).resolve()
+                base.stdin.write(f"{base_folder} {args.states}\n")
                 base.stdin.flush()
                 old.append(json.loads(base.stdout.readline()))
         mapping = json.loads((folder / "card.json").read_text())["mapping"]
@@ -93,14 +98,13 @@ def main(argv=None) -> list[dict]:
         base.wait()
     head = f"{'model':<12} {'mapping':<7} " + " ".join(f"{k + ' us':>11}" for k in KINDS)
     if base is not None:
-        head += " " + " ".join(f"{'base ' + k:>12} {'x':>6}" for k in ("non_ort", "greedy",
-                                                                            "actor"))
+        head += " " + " ".join(f"{'base ' + k:>12} {'x':>6}" for k in KINDS)
     print(head)
     for r in rows:
         line = f"{r['model']:<12} {r['mapping']:<7} " + " ".join(f"{r[k]:>11.1f}" for k in KINDS)
         if "base" in r:
             line += " " + " ".join(f"{r['base'][k]:>12.1f} {r['base'][k] / r[k]:>5.1f}x"
-                                   for k in ("non_ort", "greedy", "actor"))
+                                   for k in KINDS)
         print(line)
     return rows
 

@@ -1,4 +1,4 @@
-"""Headroom at scale (issue 20): the lookahead teacher (``core.teacher``) against the greedy
+"""Headroom at scale: the lookahead teacher (``core.teacher``) against the greedy
 on the same random draws, where the exact optimum cannot be computed.
 
     python benchmarks/headroom.py [--systems 10x5 16x8] [--scenarios 2 3] [--slots 2000]

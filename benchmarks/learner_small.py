@@ -1,4 +1,4 @@
-"""Expert iteration on small systems (issue 20): optimum / greedy / teacher / learner, exact.
+"""Expert iteration on small systems: optimum / greedy / teacher / learner, exact.
 
     python benchmarks/learner_small.py [--seeds 0 1 2 3 4] [--rounds 6] [--grad-steps 600]
 

@@ -11,7 +11,7 @@ largest relative change when the cap is raised by 10 (:func:`core.optimal.cap_ch
 wall times.
 
 ``--teacher``: on small transition systems in Scenario 2, the exact cost (/ optimum) of the
-teachers of issue 20 with infinitely many rollouts: the lookahead over every action with the
+lookahead teachers with infinitely many rollouts: the lookahead over every action with the
 greedy's expected cost of the next H slots as the value (:meth:`CappedMDP.horizon_cost`; H = 1
 is the exact one-slot best, what the greedy approximates), and with the greedy's relative value
 function (H = inf, one policy-iteration step).

@@ -316,7 +316,7 @@ class RemotePolicy:
 
 
 #: The model ``make demo`` drives: the clients' default where the service serves it.
-DEFAULT_MODEL = "s3-n10-m5"
+DEFAULT_MODEL = "hard-s2-n10-m5"
 
 
 def choose_model(models: list[dict], wanted: str | None) -> str:

@@ -1,5 +1,5 @@
 """The rerun trace read back from its .rrd: the league table, the comparison views, the styles
-and the blueprint that make the policy comparison readable in seconds (issues 12 and 21).
+and the blueprint that make the policy comparison readable in seconds.
 In-process, no service, no viewer."""
 
 from __future__ import annotations
