@@ -248,14 +248,15 @@ def test_final_check_keeps_the_start_over_a_noisy_selection(system, tmp_path):
                     bc_grad_steps=2, eval_slots=20, eval_envs=1, confirm_slots=200)
     run = Run(tmp_path / "run", "ppo", cfg, generate(3, 2, seed=0), resume=False)
     algo = PPO(run.cfg, run.spec, run)
-    worse = {k: v.clone() for k, v in algo.start.items()}
+    selection = run.selection
+    worse = {k: v.clone() for k, v in selection.start.items()}
     worse["sensor_head.bias"][0] = -50.0  # every priority clamps to -1: a different plan
     worse["pair_head.bias"][0] = -50.0  # and no channel is allowed: nothing is sent
-    algo.best = {"mse": 0.0, "update": 7, "actor": worse}
-    record = algo.finish()
-    assert record["kept"] == "start" and algo.best["update"] == 0
+    selection.best = {"mse": 0.0, "update": 7, "actor": worse}
+    record = selection.finish(algo)
+    assert record["kept"] == "start" and selection.best["update"] == 0
     assert record["confirm_best_mse"] > record["confirm_start_mse"]
-    assert algo.finish() is None  # nothing left to check
+    assert selection.finish(algo) is None  # nothing left to check
 
 
 

@@ -52,3 +52,20 @@ def test_ppo_selects_the_recorded_update(name, tmp_path):
     assert best["update"] == want["best_update"]
     wsum = float(sum(v.double().sum() for v in best["actor"].values()))
     assert wsum == pytest.approx(want["wsum"], rel=1e-9)
+
+
+def test_dqn_gets_the_same_selection(tmp_path):
+    cfg = dqn.DQNConfig(n_sensors=3, n_channels=2, seed=0, episodes=8, num_envs=2,
+                        episode_length=16, learning_starts=8, minibatch_size=16, buffer_per_nm=5,
+                        eval_every=1, eval_slots=10, eval_envs=1)
+    dqn.train(cfg, generate(3, 2, seed=1), tmp_path, progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    dets = [r["eval_det_mse"] for r in rows]
+    assert len(dets) == 4 and rows[-1]["eval_best_mse"] == min(dets)
+    ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert ckpt["best"]["update"] == rows[-1]["eval_best_update"] == 1 + dets.index(min(dets))
+    policy, spec = dqn.load_dqn_policy(tmp_path / "checkpoint.pt")  # the selected Q network
+    from core.evaluate import evaluate_policy
+    from training.runner import EVAL_SEED
+    mse = evaluate_policy(spec, 1, policy, slots=10, seed=EVAL_SEED, num_envs=1).mean
+    assert mse == pytest.approx(min(dets))

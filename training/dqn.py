@@ -23,12 +23,13 @@ import torch
 from torch import nn
 
 from core.env import RemoteEstimationVectorEnv
+from core.evaluate import evaluate_policy
 from core.mapping import Allocation
 from core.plant import CostTable
 from core.spec import SystemSpec
 from training.common import (ConfigDict, ObsNorm, hidden_sizes, load_run, mlp, paper_episodes,
                              rollout_seed, set_torch_threads, split_obs, transform_reward)
-from training.runner import Run
+from training.runner import EVAL_SEED, Run
 from training.runner import train as runner_train
 
 MAX_ACTIONS = 200_000
@@ -80,6 +81,15 @@ class DQNConfig(ConfigDict):
     """As PPOConfig.aoi_scale."""
     reward_scale: str = "floor"
     """As PPOConfig.reward_scale."""
+    eval_every: int = 25
+    """Model selection (training.runner.Selection): every this many updates the greedy Q
+    policy is evaluated on fixed seeds; the best Q network is what is loaded. 0 = off."""
+    eval_slots: int = 500
+    """Slots per env of the periodic deterministic evaluation."""
+    eval_envs: int = 4
+    """Envs of the periodic deterministic evaluation."""
+    confirm_slots: int = 2000
+    """Slots per env of the final check against a start phase (DQN has none: unused)."""
     checkpoint_every: int = 25
     """Updates (episodes per env) between checkpoints."""
     torch_threads: int = 1
@@ -188,6 +198,21 @@ class DQN:
     def finish(self) -> None:
         return None
 
+    def policy_weights(self) -> dict:
+        return {k: v.clone() for k, v in self.q.state_dict().items()}
+
+    def deterministic_eval(self, weights: dict | None = None, slots: int | None = None,
+                           seed: int = EVAL_SEED) -> float:
+        """Average sum MSE of the greedy Q policy (of ``weights``) on a fixed seed (CRN)."""
+        q = self.q
+        if weights is not None:
+            q = QNetwork(self.cfg, self.spec.gain_levels_array)
+            q.load_state_dict(weights)
+        policy = greedy_policy(q, self.table, self.spec.radio.p_max_w)
+        mse = float(evaluate_policy(self.spec, 1, policy, slots=slots or self.cfg.eval_slots,
+                                    seed=seed, num_envs=self.cfg.eval_envs).mean)
+        return mse if math.isfinite(mse) else math.inf
+
     def update(self, update: int) -> dict:
         cfg, q, target, rng, state, buf = self.cfg, self.q, self.target, self.rng, self.state, \
             self.buffer
@@ -246,15 +271,8 @@ def train(cfg: DQNConfig, spec: SystemSpec, out_dir, **options) -> dict:
     return runner_train(DQN, cfg, spec, out_dir, **options)
 
 
-def load_dqn_policy(checkpoint_path):
-    """(policy(aoi, csi, slot) -> Allocation, spec) acting greedily on the trained Q network."""
-    ckpt, cfg, spec = load_run(checkpoint_path, DQN.name, DQNConfig)
-    q = QNetwork(cfg, spec.gain_levels_array)
-    q.load_state_dict(ckpt["q"])
-    q.eval()
-    table = action_table(cfg.n_sensors, cfg.n_channels)
-    p_max = spec.radio.p_max_w
-
+def greedy_policy(q: QNetwork, table: np.ndarray, p_max: float):
+    """policy(aoi, csi, slot) -> Allocation acting greedily on ``q``."""
     def policy(aoi, csi, slot=0):
         aoi_t = torch.as_tensor(np.asarray(aoi), dtype=torch.float32)
         csi_t = torch.as_tensor(np.asarray(csi), dtype=torch.float32)
@@ -262,5 +280,15 @@ def load_dqn_policy(checkpoint_path):
             channel = table[q(aoi_t, csi_t).argmax(-1).numpy()]
         return Allocation(channel, np.where(channel >= 0, p_max, 0.0))
 
-    return policy, spec
+    return policy
 
+
+def load_dqn_policy(checkpoint_path, which: str = "best"):
+    """(policy(aoi, csi, slot) -> Allocation, spec) acting greedily on the trained Q network:
+    ``which="best"`` the model selection's (falls back to the last), ``"last"`` the final."""
+    ckpt, cfg, spec = load_run(checkpoint_path, DQN.name, DQNConfig)
+    q = QNetwork(cfg, spec.gain_levels_array)
+    best = (ckpt.get("best") or {}).get("actor")
+    q.load_state_dict(best if which == "best" and best is not None else ckpt["q"])
+    q.eval()
+    return greedy_policy(q, action_table(cfg.n_sensors, cfg.n_channels), spec.radio.p_max_w), spec

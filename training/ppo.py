@@ -39,13 +39,11 @@ from training.actors import FlatFeatures, PairActor, PairCritic
 from training.common import (ConfigDict, ObsNorm, hidden_sizes, load_run, mlp, paper_episodes,
                              rollout_seed, set_torch_threads, split_obs, transform_reward)
 from training.expert import EXPERTS, clone, expert_targets, make_expert
-from training.runner import Run
+from training.runner import EVAL_SEED, Run
 from training.runner import train as runner_train
 
 REWARD_SCALES = ("none", "floor", "log")
 ACTORS = ("mlp", "features", "pairs")
-EVAL_SEED = 987_654  # periodic deterministic evaluation (model selection), fixed: CRN
-CONFIRM_SEED = 555_555  # the final check of the selected actor against the start
 VALUE_TARGETS = ("gae", "td0")
 
 
@@ -337,8 +335,6 @@ class PPO:
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, eps=1e-5)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=1e-5)
         self.num_updates = cfg.num_updates
-        self.best = {"mse": math.inf, "update": 0, "actor": None}
-        self.start = None  # the expert start's weights, kept for the final check
         ckpt = run.ckpt
         if ckpt is not None:
             self.actor.load_state_dict(ckpt["actor"])
@@ -346,8 +342,6 @@ class PPO:
             self.actor_opt.load_state_dict(ckpt["actor_opt"])
             self.critic_opt.load_state_dict(ckpt["critic_opt"])
             self.gen.set_state(ckpt["generator"])
-            self.best = ckpt.get("best") or self.best
-            self.start = ckpt.get("start")
         self.use_expert = cfg.expert != "none" and cfg.expert_coef > 0
         self._use_system(spec)
         self.window = deque(maxlen=20)
@@ -356,9 +350,7 @@ class PPO:
         if ckpt is None and cfg.expert != "none":
             # Expert start, then the start is the best so far: selection never ships worse.
             self._expert_start(run, progress)
-            mse = self.deterministic_eval()
-            self.best = {"mse": mse, "update": 0, "actor": self._actor_copy()}
-            self.start = self._actor_copy()
+            mse = run.selection.mark_start(self)
             run.log.write({"update": 0, "episodes": 0, "slots": 0, "eval_det_mse": mse,
                            "eval_best_mse": mse, "eval_best_update": 0, "update_s": 0.0,
                            "expert_start": cfg.expert})
@@ -388,11 +380,11 @@ class PPO:
                              f"this scenario and mapping is needed")
         self.actor.load_state_dict(source.state_dict())  # weights only: no system constant
 
-    def _actor_copy(self) -> dict:
+    def policy_weights(self) -> dict:
         return {k: v.clone() for k, v in self.actor.state_dict().items()}
 
     def state_dict(self) -> dict:
-        return {"best": self.best, "start": self.start, "actor": self.actor.state_dict(),
+        return {"actor": self.actor.state_dict(),
                 "critic": self.critic.state_dict(), "actor_opt": self.actor_opt.state_dict(),
                 "critic_opt": self.critic_opt.state_dict(), "generator": self.gen.get_state()}
 
@@ -402,8 +394,7 @@ class PPO:
             "generalist" if cfg.generalist else f"({cfg.n_sensors},{cfg.n_channels})")
 
     def postfix(self, record: dict) -> dict:
-        return {"avg_sum_mse": f"{np.mean(self.window):.2f}", "kl": f"{record['approx_kl']:.4f}",
-                "det": f"{self.best['mse']:.2f}"}
+        return {"avg_sum_mse": f"{np.mean(self.window):.2f}", "kl": f"{record['approx_kl']:.4f}"}
 
     def deterministic_eval(self, weights: dict | None = None, slots: int | None = None,
                            seed: int = EVAL_SEED) -> float:
@@ -430,18 +421,8 @@ class PPO:
         return float(evaluate_policy(spec, cfg.scenario, policy, slots=slots, seed=seed,
                                      num_envs=cfg.eval_envs).mean)
 
-    def finish(self) -> dict | None:
-        """Keep the expert start unless the selected actor also beats it on a fresh seed."""
-        if self.start is None or self.best["update"] == 0:
-            return None
-        start, chosen = (self.deterministic_eval(w, self.cfg.confirm_slots, CONFIRM_SEED)
-                         for w in (self.start, self.best["actor"]))
-        record = {"confirm_start_mse": start, "confirm_best_mse": chosen,
-                  "confirm_best_update": self.best["update"], "kept": "best"}
-        if not chosen < start:
-            self.best = {"mse": self.best["mse"], "update": 0, "actor": self.start}
-            record["kept"] = "start"
-        return record
+    def finish(self) -> None:
+        return None  # model selection's final check is the runner's (runner.Selection)
 
     def rollout(self, update: int) -> dict:
         """One episode of T slots in each env, sampled from the current policy."""
@@ -559,14 +540,6 @@ class PPO:
                           f"-{cfg.reward_clip:g} (costs up to {float(cost.max()):.3g}); "
                           f"pg_loss {record['pg_loss']:.3g}, v_loss {record['v_loss']:.3g}: "
                           "the policy is diverging", RuntimeWarning, stacklevel=2)
-        if cfg.eval_every and (done_updates % cfg.eval_every == 0
-                               or done_updates == cfg.num_updates):
-            det = self.deterministic_eval()
-            record["eval_det_mse"] = det
-            if det < self.best["mse"]:
-                self.best = {"mse": det, "update": done_updates, "actor": self._actor_copy()}
-            record["eval_best_mse"] = self.best["mse"]
-            record["eval_best_update"] = self.best["update"]
         return record
 
 

@@ -13,9 +13,13 @@ An algorithm supplies its own state and one update::
         def finish(self) -> dict | None              # once, when the run ends (last update
                                                      # or time budget): a last log record
         def describe(self) -> str                    # the progress bar's label
+        # model selection (:class:`Selection`), with eval_every > 0 in its config:
+        def deterministic_eval(self, weights=None, slots=None, seed=EVAL_SEED) -> float
+        def policy_weights(self) -> dict             # a copy of the weights that act
 
 Its constructor does the set-up, including any start phase (the expert start of
-``training.expert``), and loads ``state_dict`` from a checkpoint on resume.
+``training.expert``, then ``run.selection.mark_start(algo)``), and loads ``state_dict`` from a
+checkpoint on resume.
 """
 
 from __future__ import annotations
@@ -25,6 +29,9 @@ import time
 from typing import Protocol
 
 from training.common import FORMAT_VERSION, open_run, save_checkpoint
+
+EVAL_SEED = 987_654  # periodic deterministic evaluation (model selection), fixed: CRN
+CONFIRM_SEED = 555_555  # the final check of the selected actor against the start
 
 
 class Algorithm(Protocol):
@@ -40,6 +47,64 @@ class Algorithm(Protocol):
     def finish(self) -> dict | None: ...
 
     def describe(self) -> str: ...
+
+
+class Selection:
+    """Model selection as a callback of :meth:`Run.learn` (SB3's ``EvalCallback``), the same for
+    every algorithm.
+
+    Every ``cfg.eval_every`` updates (and after the last) the algorithm's deterministic policy
+    is evaluated (``algo.deterministic_eval()``: fixed seeds, CRN); the best weights so far are
+    kept as ``best = {"mse", "update", "actor"}`` (``"actor"``: ``algo.policy_weights()``), which
+    is what the checkpoint's ``"best"`` holds and export ships. ``eval_every = 0``: off (ship
+    the last). After a start phase (:meth:`mark_start`) the start is the best at update 0, and
+    when the run ends the selected weights must also beat the start for ``cfg.confirm_slots``
+    slots on another seed, or the start is kept (a selection on eval_slots can be noise).
+    """
+
+    def __init__(self, cfg, ckpt: dict | None = None):
+        self.every = getattr(cfg, "eval_every", 0)
+        self.confirm_slots = getattr(cfg, "confirm_slots", 0)
+        self.best = (ckpt or {}).get("best") or {"mse": math.inf, "update": 0, "actor": None}
+        self.start = (ckpt or {}).get("start")  # the start phase's weights, for the final check
+
+    def state_dict(self) -> dict:
+        return {"best": self.best, "start": self.start}
+
+    def postfix(self) -> dict:
+        return {"det": f"{self.best['mse']:.2f}"} if self.every else {}
+
+    def mark_start(self, algo) -> float:
+        """The start phase's policy is the best so far: selection never ships worse."""
+        mse = algo.deterministic_eval()
+        self.best = {"mse": mse, "update": 0, "actor": algo.policy_weights()}
+        self.start = algo.policy_weights()
+        return mse
+
+    def on_update(self, algo, record: dict) -> None:
+        """After update ``record["update"]``: evaluate at the cadence, add the eval fields."""
+        done = record["update"]
+        if not self.every or (done % self.every and done != algo.num_updates):
+            return
+        det = algo.deterministic_eval()
+        record["eval_det_mse"] = det
+        if det < self.best["mse"]:
+            self.best = {"mse": det, "update": done, "actor": algo.policy_weights()}
+        record["eval_best_mse"] = self.best["mse"]
+        record["eval_best_update"] = self.best["update"]
+
+    def finish(self, algo) -> dict | None:
+        """Keep the start unless the selected weights also beat it on a fresh seed."""
+        if self.start is None or self.best["update"] == 0:
+            return None
+        start, chosen = (algo.deterministic_eval(w, self.confirm_slots, CONFIRM_SEED)
+                         for w in (self.start, self.best["actor"]))
+        record = {"confirm_start_mse": start, "confirm_best_mse": chosen,
+                  "confirm_best_update": self.best["update"], "kept": "best"}
+        if not chosen < start:
+            self.best = {"mse": self.best["mse"], "update": 0, "actor": self.start}
+            record["kept"] = "start"
+        return record
 
 
 def train(algorithm, cfg, spec, out_dir, *, resume: bool = False, stop_after: int | None = None,
@@ -72,7 +137,8 @@ class Run:
     """A run folder opened for ``algo_name`` (``common.open_run``), with its deadline.
 
     Attributes: ``out``, ``log``, ``ckpt`` (the checkpoint dict on resume, else None),
-    ``cfg``, ``spec``, ``start`` (first update to run), ``deadline`` (perf_counter seconds).
+    ``cfg``, ``spec``, ``start`` (first update to run), ``deadline`` (perf_counter seconds),
+    ``selection`` (the :class:`Selection` callback, its state in every checkpoint).
     """
 
     def __init__(self, out_dir, algo_name: str, cfg, spec, resume: bool,
@@ -84,12 +150,14 @@ class Run:
             self.log.truncate(self.ckpt["log_offset"])  # drop records written after it
         self.t0 = time.perf_counter()
         self.deadline = math.inf if time_budget_s is None else self.t0 + time_budget_s
+        self.selection = Selection(self.cfg, self.ckpt)
 
     def checkpoint(self, algo: Algorithm, next_update: int, done: bool) -> None:
         save_checkpoint(self.ckpt_path, {
             "format": FORMAT_VERSION, "algo": algo.name, "config": self.cfg.to_dict(),
             "system": self.spec.to_json(), "update": next_update, "done": done,
-            "log_offset": self.log.offset(), **algo.state_dict()})
+            "log_offset": self.log.offset(), **self.selection.state_dict(),
+            **algo.state_dict()})
 
     def learn(self, algo: Algorithm, *, checkpoint_every: int, stop_after: int | None = None,
               progress: bool = True, desc: str = "") -> dict:
@@ -107,20 +175,21 @@ class Run:
         stopped = "done"
         for update in range(self.start, algo.num_updates):
             record = algo.update(update)
+            self.selection.on_update(algo, record)
             self.log.write(record)
             done_updates = update + 1
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(**algo.postfix(record))
+                bar.set_postfix(**algo.postfix(record), **self.selection.postfix())
             last = done_updates == algo.num_updates
             if stop_after is not None and done_updates >= stop_after:
                 stopped = "stop_after"
             elif time.perf_counter() > self.deadline:
                 stopped = "time budget"
             if last or stopped == "time budget":
-                final = algo.finish()
-                if final is not None:
-                    self.log.write(final)
+                for final in (algo.finish(), self.selection.finish(algo)):
+                    if final is not None:
+                        self.log.write(final)
             if last or stopped != "done" or done_updates % checkpoint_every == 0:
                 self.checkpoint(algo, done_updates, last)
             if stopped != "done" and not last:
