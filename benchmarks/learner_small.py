@@ -37,10 +37,10 @@ def same(a, b) -> np.ndarray:
 def row(seed: int, args) -> dict:
     t0 = time.perf_counter()
     spec = generate(args.sensors, 1, seed=seed, gain_levels="transition")
-    cfg = PPOConfig(scenario=2, n_sensors=args.sensors, n_channels=1, mapping="pack",
-                    actor="pairs", expert="teacher", teacher_rollout_slots=1,
-                    bc_rounds=args.rounds, bc_grad_steps=args.grad_steps,
-                    bc_priority_weight=100.0, seed=seed).finalize()
+    cfg = PPOConfig.build(scenario=2, n_sensors=args.sensors, n_channels=1, mapping="pack",
+                          actor="pairs", expert="teacher", teacher_rollout_slots=1,
+                          bc_rounds=args.rounds, bc_grad_steps=args.grad_steps,
+                          bc_priority_weight=100.0, seed=seed).finalize()
     torch.manual_seed(seed)
     actor = make_actor(cfg, spec)
     clone(actor, spec, cfg, seed=seed)

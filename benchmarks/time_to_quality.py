@@ -29,17 +29,17 @@ from core.policies import make_policy  # noqa: E402
 from core.spec import SystemSpec  # noqa: E402
 from training import train as tr  # noqa: E402
 from training.common import read_jsonl  # noqa: E402
-from training.ppo import EVAL_SEED  # noqa: E402
+from training.ppo import EVAL_SEED, PPOConfig  # noqa: E402
 
 TARGET = 1.01
 
 
 def measure(run: Path) -> dict:
-    cfg = json.loads((run / "config.json").read_text())
+    cfg = PPOConfig.from_dict(json.loads((run / "config.json").read_text()))
     spec = SystemSpec.load(run / "system.json")
-    greedy = evaluate_policy(spec, cfg["scenario"], make_policy("greedy", spec, cfg["scenario"]),
-                             slots=cfg["eval_slots"], seed=EVAL_SEED,
-                             num_envs=cfg["eval_envs"]).mean
+    greedy = evaluate_policy(spec, cfg.scenario, make_policy("greedy", spec, cfg.scenario),
+                             slots=cfg.selection.eval_slots, seed=EVAL_SEED,
+                             num_envs=cfg.selection.eval_envs).mean
     rows = read_jsonl(run / "metrics.jsonl")
     seconds = max([r["bc_s"] for r in rows if "bc_s" in r], default=0.0)
     reached, start = None, None
@@ -50,7 +50,7 @@ def measure(run: Path) -> dict:
             if r["eval_det_mse"] <= TARGET * greedy:
                 reached = (r["update"], seconds / 60)
                 break
-    return {"run": run.name, "scenario": cfg["scenario"], "greedy": greedy,
+    return {"run": run.name, "scenario": cfg.scenario, "greedy": greedy,
             "start_ratio": start, "reached": reached}
 
 

@@ -43,9 +43,9 @@ def child_ours(scenario, mapping, n, m, slots) -> dict:
     spec = generate(n, m, seed=0)
     num_envs = 8
     episodes = max(num_envs, slots // 128)  # main() passes a multiple of 8 x 128
-    cfg = PPOConfig(scenario=scenario, n_sensors=n, n_channels=m, mapping=mapping,
-                    episodes=episodes, num_envs=num_envs, eval_every=0,
-                    checkpoint_every=10**9)
+    cfg = PPOConfig.build(scenario=scenario, n_sensors=n, n_channels=m, mapping=mapping,
+                          episodes=episodes, num_envs=num_envs, eval_every=0,
+                          checkpoint_every=10**9)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         train(cfg, spec, tmp, progress=False)

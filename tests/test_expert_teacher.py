@@ -22,7 +22,7 @@ from training.ppo import PPOConfig, make_actor  # noqa: E402
 def _cfg(n, m, **kw):
     fields = dict(scenario=2, n_sensors=n, n_channels=m, mapping="pack", actor="pairs",
                   expert="teacher", teacher_rollout_slots=0)
-    return PPOConfig(**(fields | kw)).finalize()
+    return PPOConfig.build(**(fields | kw)).finalize()
 
 
 def test_the_teacher_is_an_expert_by_name():
@@ -34,9 +34,9 @@ def test_the_teacher_is_an_expert_by_name():
     assert (expert.rollout_slots, expert.rollouts, expert.keep) == (1, 4, 3)
     assert make_expert(_cfg(3, 1, expert="greedy"), spec).__class__.__name__ != "Teacher"
     with pytest.raises(ValueError, match="teacher"):
-        PPOConfig(scenario=1, n_sensors=3, n_channels=1, expert="teacher").finalize()
+        PPOConfig.build(scenario=1, n_sensors=3, n_channels=1, expert="teacher").finalize()
     with pytest.raises(ValueError, match="expert"):
-        PPOConfig(scenario=2, n_sensors=3, n_channels=1, expert="oracle").finalize()
+        PPOConfig.build(scenario=2, n_sensors=3, n_channels=1, expert="oracle").finalize()
 
 
 @pytest.mark.parametrize("n,m", [(3, 1), (6, 3)])

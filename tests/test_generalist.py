@@ -83,8 +83,8 @@ def test_feature_constants_shapes_and_values():
 
 
 def test_draws_are_deterministic_and_in_range():
-    cfg = PPOConfig(scenario=2, actor="pairs", mapping="pack", generalist=True,
-                    sensors_range=(6, 30), channels_range=(2, 25), scr_range=(1.5, 3.0)).finalize()
+    cfg = PPOConfig.build(scenario=2, actor="pairs", mapping="pack", generalist=True,
+                          sensors_range=(6, 30), channels_range=(2, 25), scr_range=(1.5, 3.0)).finalize()
     specs = [draw_system(cfg, k) for k in range(12)]
     again = draw_system(cfg, 5)
     assert again.to_json() == specs[5].to_json()
@@ -98,7 +98,7 @@ def test_draws_are_deterministic_and_in_range():
 
 def test_generalist_config_refuses_a_size_bound_actor():
     with pytest.raises(ValueError, match="generalist: needs actor 'pairs'"):
-        PPOConfig(scenario=2, actor="mlp", mapping="proposed", generalist=True).finalize()
+        PPOConfig.build(scenario=2, actor="mlp", mapping="proposed", generalist=True).finalize()
 
 
 @pytest.fixture(scope="module")

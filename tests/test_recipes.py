@@ -42,7 +42,7 @@ def test_overrides_come_last_and_the_id_follows_the_config():
 @pytest.mark.parametrize("fields,recipe", [({"actor": "mlp", "expert": "none"}, "paper"),
                                            ({"actor": "pairs", "expert": "greedy"}, "ours")])
 def test_a_config_saved_before_the_field_gets_the_recipe_its_fields_make(fields, recipe):
-    saved = PPOConfig(scenario=3, n_sensors=6, n_channels=3, **fields).to_dict()
+    saved = PPOConfig.build(scenario=3, n_sensors=6, n_channels=3, **fields).to_dict()
     del saved["recipe"]
     assert PPOConfig.from_dict(saved).recipe == recipe
     old_dqn = DQNConfig().to_dict()

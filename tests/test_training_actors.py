@@ -100,9 +100,9 @@ def test_cloning_keeps_the_greedy_assignment():
     from training.expert import clone
     from training.ppo import PPOConfig, make_actor
     spec = generate(5, 2, seed=1)
-    cfg = PPOConfig(scenario=1, n_sensors=5, n_channels=2, mapping="assign", actor="pairs",
-                    expert="greedy", pair_hidden=32, bc_rounds=2, bc_envs=8, bc_steps=32,
-                    bc_grad_steps=300).finalize()
+    cfg = PPOConfig.build(scenario=1, n_sensors=5, n_channels=2, mapping="assign", actor="pairs",
+                          expert="greedy", pair_hidden=32, bc_rounds=2, bc_envs=8, bc_steps=32,
+                          bc_grad_steps=300).finalize()
     torch.manual_seed(0)
     actor = make_actor(cfg, spec)
     stats = clone(actor, spec, cfg, seed=0)

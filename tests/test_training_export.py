@@ -21,8 +21,8 @@ def exported(request):
     scenario, mapping, structure = request.param
     n, m = 4, 3
     spec = generate(n, m, seed=2)
-    cfg = PPOConfig(scenario=scenario, n_sensors=n, n_channels=m, mapping=mapping,
-                    actor=structure, pair_hidden=16).finalize()
+    cfg = PPOConfig.build(scenario=scenario, n_sensors=n, n_channels=m, mapping=mapping,
+                          actor=structure, pair_hidden=16).finalize()
     torch.manual_seed(0)
     actor = make_actor(cfg, spec)
     # Push the weights away from the near-zero head init so the comparison is not trivial.

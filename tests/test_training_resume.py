@@ -21,15 +21,15 @@ def spec():
 
 
 def ppo_cfg(seed=0, scenario=2):
-    return ppo.PPOConfig(scenario=scenario, n_sensors=3, n_channels=2, seed=seed, episodes=8,
-                         num_envs=2, episode_length=16, checkpoint_every=1, eval_every=2,
-                         eval_slots=10, eval_envs=1)
+    return ppo.PPOConfig.build(scenario=scenario, n_sensors=3, n_channels=2, seed=seed, episodes=8,
+                               num_envs=2, episode_length=16, checkpoint_every=1, eval_every=2,
+                               eval_slots=10, eval_envs=1)
 
 
 def dqn_cfg(seed=0):
-    return dqn.DQNConfig(n_sensors=3, n_channels=2, seed=seed, episodes=8, num_envs=2,
-                         episode_length=16, learning_starts=8, minibatch_size=16,
-                         checkpoint_every=1, buffer_per_nm=5)
+    return dqn.DQNConfig.build(n_sensors=3, n_channels=2, seed=seed, episodes=8, num_envs=2,
+                               episode_length=16, learning_starts=8, minibatch_size=16,
+                               checkpoint_every=1, buffer_per_nm=5)
 
 
 def _same_state(a: dict, b: dict) -> bool:

@@ -101,7 +101,7 @@ def test_dqn_train_and_evaluate(system, tmp_path):
 def test_dqn_action_table_at_paper_scale():
     from training.dqn import DQNConfig, action_table
     table = action_table(6, 3)
-    assert table.shape == (120, 6) and DQNConfig(n_sensors=6, n_channels=3).finalize().n_actions == 120
+    assert table.shape == (120, 6) and DQNConfig.build(n_sensors=6, n_channels=3).finalize().n_actions == 120
     assert len({tuple(r) for r in table}) == 120
     for row in table:  # exactly M sensors, distinct channels 0..M-1
         assert sorted(row[row >= 0].tolist()) == [0, 1, 2]
@@ -243,9 +243,9 @@ def test_final_check_keeps_the_start_over_a_noisy_selection(system, tmp_path):
     dropped: the run ships its start (model selection never ships worse than the start)."""
     from training.ppo import PPO, PPOConfig
     from training.runner import Run
-    cfg = PPOConfig(scenario=2, n_sensors=3, n_channels=2, mapping="pack", actor="pairs",
-                    expert="greedy", pair_hidden=8, bc_rounds=1, bc_envs=2, bc_steps=4,
-                    bc_grad_steps=2, eval_slots=20, eval_envs=1, confirm_slots=200)
+    cfg = PPOConfig.build(scenario=2, n_sensors=3, n_channels=2, mapping="pack", actor="pairs",
+                          expert="greedy", pair_hidden=8, bc_rounds=1, bc_envs=2, bc_steps=4,
+                          bc_grad_steps=2, eval_slots=20, eval_envs=1, confirm_slots=200)
     run = Run(tmp_path / "run", "ppo", cfg, generate(3, 2, seed=0), resume=False)
     algo = PPO(run.cfg, run.spec, run)
     selection = run.selection

@@ -32,10 +32,11 @@ def _cfg(name):
     common = dict(scenario=2, n_sensors=3, n_channels=2, seed=0, episodes=12, num_envs=2,
                   episode_length=16, eval_every=2, eval_envs=1)
     if name == "plain":
-        return ppo.PPOConfig(**common, checkpoint_every=2, eval_slots=10)
-    return ppo.PPOConfig(**common, mapping="pack", actor="pairs", expert="greedy", pair_hidden=8,
-                         bc_rounds=1, bc_envs=2, bc_steps=4, bc_grad_steps=2, critic_warmup=1,
-                         eval_slots=20, confirm_slots=50)
+        return ppo.PPOConfig.build(**common, checkpoint_every=2, eval_slots=10)
+    return ppo.PPOConfig.build(**common, mapping="pack", actor="pairs", expert="greedy",
+                               pair_hidden=8, bc_rounds=1, bc_envs=2, bc_steps=4,
+                               bc_grad_steps=2, critic_warmup=1, eval_slots=20,
+                               confirm_slots=50)
 
 
 @pytest.mark.parametrize("name", ["plain", "expert"])
@@ -55,9 +56,9 @@ def test_ppo_selects_the_recorded_update(name, tmp_path):
 
 
 def test_dqn_gets_the_same_selection(tmp_path):
-    cfg = dqn.DQNConfig(n_sensors=3, n_channels=2, seed=0, episodes=8, num_envs=2,
-                        episode_length=16, learning_starts=8, minibatch_size=16, buffer_per_nm=5,
-                        eval_every=1, eval_slots=10, eval_envs=1)
+    cfg = dqn.DQNConfig.build(n_sensors=3, n_channels=2, seed=0, episodes=8, num_envs=2,
+                              episode_length=16, learning_starts=8, minibatch_size=16, buffer_per_nm=5,
+                              eval_every=1, eval_slots=10, eval_envs=1)
     dqn.train(cfg, generate(3, 2, seed=1), tmp_path, progress=False)
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     dets = [r["eval_det_mse"] for r in rows]

@@ -55,8 +55,8 @@ def _check_cuts_differ(seen) -> None:
 
 
 def test_ppo_rollout_bootstraps_from_the_pre_reset_observation(spec, tmp_path):
-    cfg = ppo.PPOConfig(scenario=2, n_sensors=3, n_channels=2, seed=0, episodes=E,
-                        num_envs=E, episode_length=T, eval_slots=10, eval_envs=1)
+    cfg = ppo.PPOConfig.build(scenario=2, n_sensors=3, n_channels=2, seed=0, episodes=E,
+                              num_envs=E, episode_length=T, eval_slots=10, eval_envs=1)
     algo = ppo.PPO(cfg, spec, Run(tmp_path / "ppo", "ppo", cfg, spec, resume=False))
     seen = _spy(algo.envs, "step")
     buf = algo.rollout(0)
@@ -66,9 +66,9 @@ def test_ppo_rollout_bootstraps_from_the_pre_reset_observation(spec, tmp_path):
 
 
 def test_dqn_replay_stores_the_pre_reset_observation_as_next(spec, tmp_path):
-    cfg = dqn.DQNConfig(n_sensors=3, n_channels=2, seed=0, episodes=E, num_envs=E,
-                        episode_length=T, learning_starts=10**6, minibatch_size=4,
-                        buffer_per_nm=100)
+    cfg = dqn.DQNConfig.build(n_sensors=3, n_channels=2, seed=0, episodes=E, num_envs=E,
+                              episode_length=T, learning_starts=10**6, minibatch_size=4,
+                              buffer_per_nm=100)
     algo = dqn.DQN(cfg, spec, Run(tmp_path / "dqn", "dqn", cfg, spec, resume=False))
     seen = _spy(algo.envs, "step_allocation")
     algo.update(0)

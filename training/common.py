@@ -257,7 +257,8 @@ def open_run(out_dir, algo: str, cfg, spec: SystemSpec, resume: bool):
 @dataclasses.dataclass
 class ConfigDict:
     """The base of the learners' hyperparameter dataclasses (each with a ``finalize()``): the
-    recipe that composed the run (``training.recipes``), ``to_dict`` and ``from_dict``."""
+    recipe that composed the run (``training.recipes``), nested sections (fields whose default
+    is a dataclass: ``cfg.selection.eval_every``), ``build``, ``to_dict`` and ``from_dict``."""
 
     recipe: str = "paper"
     """The recipe of ``training.recipes`` the run was composed from ("ours", "paper", "dqn");
@@ -267,12 +268,158 @@ class ConfigDict:
         return dataclasses.asdict(self)
 
     @classmethod
+    def sections(cls) -> dict:
+        """The nested configs: field name -> its dataclass."""
+        return {f.name: f.default_factory for f in dataclasses.fields(cls)
+                if dataclasses.is_dataclass(f.default_factory)}
+
+    @classmethod
+    def path(cls, key: str) -> tuple:
+        """``(section or None, field)`` of ``key``: a top-level field, a section's field by its
+        dotted name ("cloning.bc_rounds") or by its own name alone ("bc_rounds": every field
+        name is unique across the sections). KeyError if it names none."""
+        sections = cls.sections()
+        top = {f.name for f in dataclasses.fields(cls)} - set(sections)
+        section, dot, name = key.rpartition(".")
+        if dot:
+            if section in sections and name in _names(sections[section]):
+                return section, name
+        elif key in top:
+            return None, key
+        else:
+            for section, section_cls in sections.items():
+                if key in _names(section_cls):
+                    return section, key
+        raise KeyError(key)
+
+    @classmethod
+    def build(cls, strict: bool = True, **values):
+        """The config of ``values``: top-level fields, a section as a dataclass or a dict, and
+        a section's fields by flat or dotted name (:meth:`path`). This is also the migration of
+        the flat form that configs had before the sections (``bc_rounds`` rather than
+        ``cloning.bc_rounds``). ``strict=False`` ignores unknown keys."""
+        sections = cls.sections()
+        top, nested = {}, {name: {} for name in sections}
+        for key, value in values.items():
+            if key in sections:
+                nested[key].update(dataclasses.asdict(value) if dataclasses.is_dataclass(value)
+                                   else value)
+                continue
+            try:
+                section, name = cls.path(key)
+            except KeyError:
+                if strict:
+                    raise TypeError(f"{cls.__name__}: unknown field {key!r}") from None
+                continue
+            if section is None:
+                top[name] = value
+            else:
+                nested[section][name] = value
+        for name, section_cls in sections.items():
+            known = _names(section_cls)
+            top[name] = section_cls(**{k: v for k, v in nested[name].items()
+                                       if strict or k in known})
+        return cls(**top)
+
+    def get(self, key: str):
+        """The value of a field by flat or dotted name (:meth:`path`)."""
+        section, name = self.path(key)
+        return getattr(getattr(self, section) if section else self, name)
+
+    @classmethod
     def from_dict(cls, d: dict):
-        """Rebuild (and finalise) from ``to_dict`` output; unknown keys are ignored. A config
-        saved before ``recipe`` was a field gets the one its fields make (no actor field: the
-        DQN's; the paper's flat MLP from scratch: "paper"; else "ours")."""
-        names = {f.name for f in dataclasses.fields(cls)}
+        """Rebuild (and finalise) from ``to_dict`` output, nested or in the flat form saved
+        before the sections (:meth:`build`); unknown keys are ignored. A config saved before
+        ``recipe`` was a field gets the one its fields make (no actor field: the DQN's; the
+        paper's flat MLP from scratch: "paper"; else "ours")."""
         if "recipe" not in d:
-            paper = d.get("actor", "mlp") == "mlp" and d.get("expert", "none") == "none"
+            expert = d.get("expert", (d.get("cloning") or {}).get("expert", "none"))
+            paper = d.get("actor", "mlp") == "mlp" and expert == "none"
+            names = {f.name for f in dataclasses.fields(cls)}
             d = {**d, "recipe": "dqn" if "actor" not in names else "paper" if paper else "ours"}
-        return cls(**{k: v for k, v in d.items() if k in names}).finalize()
+        return cls.build(strict=False, **d).finalize()
+
+
+def _names(section_cls) -> set:
+    return {f.name for f in dataclasses.fields(section_cls)}
+
+
+@dataclasses.dataclass
+class SelectionConfig:
+    """Model selection (``training.runner.Selection``, SB3's EvalCallback habit; a deviation:
+    the paper ships the last actor). Nested as ``cfg.selection``."""
+
+    eval_every: int = 25
+    """Every this many updates the deterministic policy is evaluated for eval_slots slots on
+    fixed seeds (CRN); the best weights are kept in the checkpoint and are what export ships.
+    0 = off (ship the last)."""
+    eval_slots: int = 500
+    """Slots per env of the periodic deterministic evaluation."""
+    eval_envs: int = 4
+    """Envs of the periodic deterministic evaluation."""
+    confirm_slots: int = 2000
+    """After a start phase (the expert start), when the run ends, the selected weights are
+    evaluated against the start for this many slots per env on another seed, and the start is
+    kept unless the selected ones are better there too (a selection on eval_slots can be
+    noise)."""
+
+
+@dataclasses.dataclass
+class BaseConfig(ConfigDict):
+    """The fields every learner shares (PPO's and the DQN's configs extend it): the system,
+    the seed, the episodes, the network's widths, the observation and reward scaling, the
+    checkpoint cadence, the threads, and model selection."""
+
+    scenario: int = 3
+    """Multiple-access scheme: 1 (OMA), 2 (NOMA + SIC per channel), 3 (NOMA + IRC + SIC)."""
+    n_sensors: int = 10
+    """N, the number of sensors (plants)."""
+    n_channels: int = 5
+    """M, the number of frequency channels."""
+    seed: int = 0
+    """Seeds torch (init, action noise, minibatches, exploration) and every rollout's env
+    streams."""
+    episodes: int = 0
+    """E, training episodes of T slots; 0 = Table II's ceil(250 N/M sqrt(N M))."""
+    episode_length: int = 128
+    """T, slots per episode (= rollout length per env)."""
+    num_envs: int = 8
+    """Deviation (paper: 1): parallel envs per rollout; E/num_envs updates, same gradient
+    steps per sample. Only wall time changes (fewer, batched forward passes)."""
+    gamma: float = 0.95
+    """Discount factor beta."""
+    minibatch_size: int = 128
+    """Minibatch size B."""
+    max_grad_norm: float = 1.0
+    """Gradient-norm threshold (each network's gradient clipped to this global norm)."""
+    hidden_multipliers: tuple[int, int, int] = (70, 50, 30)
+    """Hidden widths are ceil(c K) for these c."""
+    obs_norm: str = "log"
+    """Deviation (paper: "none", raw state): "log" feeds tau/aoi_scale and standardised
+    log10 gains; it is a layer of the network, so it is inside the exported ONNX graph."""
+    aoi_scale: float = 10.0
+    """AoI divisor of the "log" observation normalisation."""
+    reward_scale: str = "floor"
+    """Deviation (paper: "none", r = -sum MSE): "floor" divides the cost by the floor
+    sum_n J_n(1) (same optimum, O(1) values); "log" uses -log(cost / floor) (changes the
+    objective; kept as an option for the measurements in the README)."""
+    checkpoint_every: int = 25
+    """Updates between atomic checkpoints (and always at the end)."""
+    torch_threads: int = 1
+    """torch intra-op threads (the machine is shared; small MLPs)."""
+    selection: SelectionConfig = dataclasses.field(default_factory=SelectionConfig)
+    """Model selection (:class:`SelectionConfig`)."""
+
+    # derived (filled by finalize) ------------------------------------------------------
+    hidden: tuple[int, ...] = dataclasses.field(default=(), metadata={"derived": True})
+    """Hidden layer widths."""
+    num_updates: int = dataclasses.field(default=0, metadata={"derived": True})
+    """ceil(episodes / num_envs)."""
+
+    def finalize_base(self) -> None:
+        """Fill the shared derived fields (each learner's ``finalize`` calls it)."""
+        if self.episodes <= 0:
+            self.episodes = paper_episodes(self.n_sensors, self.n_channels)
+        self.hidden_multipliers = tuple(self.hidden_multipliers)
+        self.hidden = tuple(hidden_sizes(self.n_sensors, self.n_channels, self.hidden_multipliers))
+        self.num_updates = math.ceil(self.episodes / self.num_envs)

@@ -27,8 +27,8 @@ from core.evaluate import evaluate_policy
 from core.mapping import Allocation
 from core.plant import CostTable
 from core.spec import SystemSpec
-from training.common import (ConfigDict, ObsNorm, hidden_sizes, load_run, mlp, paper_episodes,
-                             rollout_seed, set_torch_threads, split_obs, transform_reward)
+from training.common import (BaseConfig, ObsNorm, load_run, mlp, rollout_seed, set_torch_threads,
+                             split_obs, transform_reward)
 from training.runner import EVAL_SEED, Run
 from training.runner import train as runner_train
 
@@ -36,8 +36,10 @@ MAX_ACTIONS = 200_000
 
 
 @dataclass
-class DQNConfig(ConfigDict):
-    """Hyperparameters; defaults are Table II's DQN column unless a docstring says otherwise."""
+class DQNConfig(BaseConfig):
+    """Hyperparameters; defaults are Table II's DQN column unless a docstring says otherwise.
+    The shared fields (system, seed, episodes, widths, scaling, checkpoints, ``selection``:
+    the greedy Q policy's model selection) are :class:`training.common.BaseConfig`'s."""
 
     scenario: int = 1
     """Always 1: the enumerated OMA assignment."""
@@ -45,62 +47,25 @@ class DQNConfig(ConfigDict):
     """N."""
     n_channels: int = 3
     """M."""
-    seed: int = 0
-    """Seeds the network init, exploration, replay sampling and the env streams."""
-    episodes: int = 0
-    """E episodes of T slots; 0 = ceil(250 N/M sqrt(N M)) as for PPO."""
-    episode_length: int = 128
-    """T."""
     num_envs: int = 4
     """Parallel envs (deviation, for wall time); one gradient step per vector step."""
-    gamma: float = 0.95
-    """Discount factor."""
     eps_start: float = 1.0
     """Initial exploration epsilon."""
     eps_decay: float = 0.999
     """Epsilon is multiplied by this every vector step."""
     eps_min: float = 0.01
     """Minimum epsilon."""
-    minibatch_size: int = 128
-    """Minibatch size B."""
     buffer_per_nm: int = 1000
     """Replay buffer length is this times N M."""
     target_every: int = 24
     """Gradient steps between target network copies."""
     lr: float = 1e-3
     """Adam learning rate (not in the paper; the PPO critic's)."""
-    max_grad_norm: float = 1.0
-    """Gradient-norm threshold."""
     learning_starts: int = 512
     """Transitions in the buffer before learning starts."""
-    hidden_multipliers: tuple[int, int, int] = (70, 50, 30)
-    """Hidden widths ceil(c K)."""
-    obs_norm: str = "log"
-    """As PPOConfig.obs_norm."""
-    aoi_scale: float = 10.0
-    """As PPOConfig.aoi_scale."""
-    reward_scale: str = "floor"
-    """As PPOConfig.reward_scale."""
-    eval_every: int = 25
-    """Model selection (training.runner.Selection): every this many updates the greedy Q
-    policy is evaluated on fixed seeds; the best Q network is what is loaded. 0 = off."""
-    eval_slots: int = 500
-    """Slots per env of the periodic deterministic evaluation."""
-    eval_envs: int = 4
-    """Envs of the periodic deterministic evaluation."""
-    confirm_slots: int = 2000
-    """Slots per env of the final check against a start phase (DQN has none: unused)."""
-    checkpoint_every: int = 25
-    """Updates (episodes per env) between checkpoints."""
-    torch_threads: int = 1
-    """torch intra-op threads."""
 
     n_actions: int = field(default=0, metadata={"derived": True})
     """N!/(N-M)!."""
-    hidden: tuple[int, ...] = field(default=(), metadata={"derived": True})
-    """Hidden widths."""
-    num_updates: int = field(default=0, metadata={"derived": True})
-    """ceil(episodes / num_envs)."""
     buffer_size: int = field(default=0, metadata={"derived": True})
     """buffer_per_nm N M."""
 
@@ -108,16 +73,11 @@ class DQNConfig(ConfigDict):
         if self.scenario != 1:
             raise ValueError("scenario: the DQN benchmark is for scenario 1 only")
         n, m = self.n_sensors, self.n_channels
-        k = min(n, m)
-        self.n_actions = math.perm(n, k)
+        self.n_actions = math.perm(n, min(n, m))
         if self.n_actions > MAX_ACTIONS:
             raise ValueError(f"N!/(N-M)! = {self.n_actions} actions: too many for the DQN "
                              f"benchmark (limit {MAX_ACTIONS})")
-        if self.episodes <= 0:
-            self.episodes = paper_episodes(n, m)
-        self.hidden_multipliers = tuple(self.hidden_multipliers)
-        self.hidden = tuple(hidden_sizes(n, m, self.hidden_multipliers))
-        self.num_updates = math.ceil(self.episodes / self.num_envs)
+        self.finalize_base()
         self.buffer_size = self.buffer_per_nm * n * m
         return self
 
@@ -209,8 +169,9 @@ class DQN:
             q = QNetwork(self.cfg, self.spec.gain_levels_array)
             q.load_state_dict(weights)
         policy = greedy_policy(q, self.table, self.spec.radio.p_max_w)
-        mse = float(evaluate_policy(self.spec, 1, policy, slots=slots or self.cfg.eval_slots,
-                                    seed=seed, num_envs=self.cfg.eval_envs).mean)
+        sel = self.cfg.selection
+        mse = float(evaluate_policy(self.spec, 1, policy, slots=slots or sel.eval_slots,
+                                    seed=seed, num_envs=sel.eval_envs).mean)
         return mse if math.isfinite(mse) else math.inf
 
     def update(self, update: int) -> dict:

@@ -12,6 +12,7 @@ to the data set and refits, so the actor learns to recover from its own mistakes
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -20,21 +21,54 @@ from core.env import RemoteEstimationVectorEnv, split_observation
 from core.mapping import to_virtual
 from core.policies import BASELINES, make_policy
 
-#: What ``cfg.expert`` may name: a baseline of ``core.policies`` or the lookahead teacher.
+@dataclass
+class CloningConfig:
+    """The expert start: behaviour cloning with DAgger (:func:`clone`) and the teacher's
+    options. Nested as ``cfg.cloning`` (``PPOConfig``)."""
+
+    expert: str = "none"
+    """"none" (the paper: PPO from scratch) or a core.policies baseline ("greedy") or
+    "teacher" (core.teacher, Scenarios 2 and 3: expert iteration) cloned with DAgger before
+    PPO."""
+    teacher_rollout_slots: int = 0
+    """expert "teacher": slots of greedy rollouts after each candidate (0: the one-slot best)."""
+    teacher_rollouts: int = 8
+    """expert "teacher": rollouts per shortlisted candidate (common random numbers)."""
+    teacher_keep: int = 8
+    """expert "teacher": candidates passed from the one-slot cost to the rollouts."""
+    bc_rounds: int = 4
+    """Behaviour-cloning rounds: round 0 on the expert's states, then DAgger rounds."""
+    bc_envs: int = 32
+    """Envs per cloning round."""
+    bc_steps: int = 64
+    """Slots per env per cloning round."""
+    bc_grad_steps: int = 400
+    """Adam steps per cloning round, on all states so far."""
+    bc_batch: int = 128
+    """Cloning minibatch size."""
+    bc_lr: float = 1e-3
+    """Cloning learning rate."""
+    bc_priority_weight: float = 1.0
+    """Mapping "pack": weight of the priorities' squared errors in the cloning loss (the
+    others' is 1; :func:`loss_weights`). Above 1 where the expert reorders the packing, as the
+    teacher does."""
+
+
+#: What ``cfg.cloning.expert`` may name: a baseline of ``core.policies`` or the lookahead teacher.
 EXPERTS = (*BASELINES, "teacher")
 
 
 def make_expert(cfg, spec, costs=None):
-    """The expert ``cfg.expert`` for ``spec``: a ``core.policies`` baseline, or
+    """The expert ``cfg.cloning.expert`` for ``spec``: a ``core.policies`` baseline, or
     ``core.teacher.Teacher`` with ``cfg.teacher_*`` options (imported here, not in
     ``core.policies``: the teacher is built on the greedy). Either has ``urgency(aoi)``, the
     weights :func:`expert_targets` inverts the ``pack`` mapping with."""
-    if cfg.expert == "teacher":
+    if cfg.cloning.expert == "teacher":
         from core.teacher import Teacher
-        return Teacher(spec, cfg.scenario, rollout_slots=cfg.teacher_rollout_slots,
-                       rollouts=cfg.teacher_rollouts, keep=cfg.teacher_keep,
+        return Teacher(spec, cfg.scenario, rollout_slots=cfg.cloning.teacher_rollout_slots,
+                       rollouts=cfg.cloning.teacher_rollouts, keep=cfg.cloning.teacher_keep,
                        seed=cfg.seed, costs=costs)
-    return make_policy(cfg.expert, spec, cfg.scenario, costs)
+    return make_policy(cfg.cloning.expert, spec, cfg.scenario, costs)
 
 
 def expert_targets(expert, scenario: int, mapping: str, spec, aoi, csi,
@@ -47,20 +81,21 @@ def expert_targets(expert, scenario: int, mapping: str, spec, aoi, csi,
 
 
 def loss_weights(cfg, n_sensors: int, n_channels: int) -> torch.Tensor:
-    """(D,) weights of the cloning loss per virtual dim: ``cfg.bc_priority_weight`` on the
+    """(D,) weights of the cloning loss per virtual dim: ``cfg.cloning.bc_priority_weight`` on the
     ``pack`` mapping's priorities, 1 elsewhere. A priority acts as ``exp(PRIORITY_SCALE a)``:
     an error of 0.01 in it is a factor e in a weight, where a mask score or a power cap
     tolerates errors of tenths, so an unweighted squared error hardly sees the priorities."""
     if cfg.mapping != "pack":
         return torch.ones(())
     weight = torch.ones(n_sensors, n_channels + 2)
-    weight[:, 0] = cfg.bc_priority_weight
+    weight[:, 0] = cfg.cloning.bc_priority_weight
     return weight.reshape(-1)
 
 
 def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
           progress: bool = False) -> dict:
-    """Behaviour-clone ``cfg.expert`` into ``actor`` (in place) with ``cfg.bc_rounds`` rounds.
+    """Behaviour-clone ``cfg.cloning.expert`` into ``actor`` (in place) with
+    ``cfg.cloning.bc_rounds`` rounds.
 
     Parameters
     ----------
@@ -78,22 +113,24 @@ def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
     t0 = time.perf_counter()
     n, m = spec.n_sensors, spec.n_channels
     expert = make_expert(cfg, spec)
-    env = RemoteEstimationVectorEnv(spec, cfg.scenario, num_envs=cfg.bc_envs, mapping=cfg.mapping,
+    env = RemoteEstimationVectorEnv(spec, cfg.scenario, num_envs=cfg.cloning.bc_envs,
+                                    mapping=cfg.mapping,
                                     episode_length=cfg.episode_length)
     gen = torch.Generator().manual_seed(seed)
-    opt = torch.optim.Adam(actor.parameters(), lr=cfg.bc_lr)
+    opt = torch.optim.Adam(actor.parameters(), lr=cfg.cloning.bc_lr)
     dim_weight = loss_weights(cfg, n, m)
     states_aoi, states_csi, targets = [], [], []
     done, loss = 0, float("nan")
-    rounds = range(cfg.bc_rounds)
+    rounds = range(cfg.cloning.bc_rounds)
     if progress:
         from tqdm import tqdm
-        rounds = tqdm(rounds, unit="round", dynamic_ncols=True, desc=f"expert start ({cfg.expert})")
+        rounds = tqdm(rounds, unit="round", dynamic_ncols=True,
+                      desc=f"expert start ({cfg.cloning.expert})")
     for round_ in rounds:
         if time.perf_counter() > deadline:
             break
-        obs, _ = env.reset(seed=seed * 7919 + round_ * cfg.bc_envs)
-        for _ in range(cfg.bc_steps):
+        obs, _ = env.reset(seed=seed * 7919 + round_ * cfg.cloning.bc_envs)
+        for _ in range(cfg.cloning.bc_steps):
             aoi, csi = split_observation(obs, n, m)
             states_aoi.append(aoi.astype(np.float32))
             states_csi.append(csi.astype(np.float32))
@@ -111,8 +148,8 @@ def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
         x_csi = torch.from_numpy(np.concatenate(states_csi))
         y = torch.as_tensor(np.concatenate(targets), dtype=torch.float32)
         losses = []
-        for _ in range(cfg.bc_grad_steps):
-            idx = torch.randint(0, y.shape[0], (cfg.bc_batch,), generator=gen)
+        for _ in range(cfg.cloning.bc_grad_steps):
+            idx = torch.randint(0, y.shape[0], (cfg.cloning.bc_batch,), generator=gen)
             err = (dim_weight * (actor.mean(x_aoi[idx], x_csi[idx]) - y[idx]) ** 2).mean()
             opt.zero_grad()
             err.backward()

@@ -270,7 +270,7 @@ def _refuse_existing(models_dir, model_id: str, replace: bool) -> None:
 
 
 def _actor_summary(actor: nn.Module, cfg) -> dict:
-    return {"structure": cfg.actor, "expert_start": cfg.expert,
+    return {"structure": cfg.actor, "expert_start": cfg.cloning.expert,
             "parameters": sum(p.numel() for p in actor.parameters())}
 
 
@@ -307,7 +307,7 @@ def generalist_card(actor: nn.Module, cfg, checkpoint,
     ``validation``: the held-out drawn systems of the training's periodic evaluation and the
     selected actor's mean ratio to the greedy on them (``training.generalist``)."""
     from training.generalist import VAL_DRAWS, draw_system
-    val = [draw_system(cfg, VAL_DRAWS + k) for k in range(cfg.val_systems)]
+    val = [draw_system(cfg, VAL_DRAWS + k) for k in range(cfg.draws.val_systems)]
     selected = getattr(actor, "selected", None) or {}
     return GeneralistCard.model_validate({
         "id": model_name or generalist_id(cfg.scenario), "kind": KIND,
@@ -319,15 +319,16 @@ def generalist_card(actor: nn.Module, cfg, checkpoint,
         "training": {**_training_summary(cfg, Path(checkpoint).parent),
                      "selected": getattr(actor, "selected", None),
                      "checkpoint": str(checkpoint),
-                     "systems": {"sensors": list(cfg.sensors_range),
-                                 "channels": list(cfg.channels_range),
-                                 "scr": list(cfg.scr_range), "families": list(cfg.families),
+                     "systems": {"sensors": list(cfg.draws.sensors_range),
+                                 "channels": list(cfg.draws.channels_range),
+                                 "scr": list(cfg.draws.scr_range),
+                                 "families": list(cfg.draws.families),
                                  "seed": cfg.seed, "generator": "core.spec.generate"}},
         "validation": {
             "systems": [{"n_sensors": v.n_sensors, "n_channels": v.n_channels,
                          "channels": "transition" if is_hard(v) else "paper"} for v in val],
-            "ratio_to_greedy": selected.get("eval_det_mse"), "slots": cfg.eval_slots,
-            "num_envs": cfg.eval_envs},
+            "ratio_to_greedy": selected.get("eval_det_mse"), "slots": cfg.selection.eval_slots,
+            "num_envs": cfg.selection.eval_envs},
         "onnx": {"opset": OPSET, "tolerance": TOLERANCE, "torch": torch.__version__},
         "version": __version__, "format": FORMAT_VERSION,
     })

@@ -40,12 +40,13 @@ def draw_system(cfg: PPOConfig, index: int) -> SystemSpec:
     for attempt in range(MAX_REDRAWS):
         seq = np.random.SeedSequence([cfg.seed, index, attempt])
         rng = np.random.default_rng(seq)
-        family = str(rng.choice(cfg.families))
-        n = int(rng.integers(cfg.sensors_range[0], cfg.sensors_range[1] + 1))
-        top = cfg.channels_range[1]
+        family = str(rng.choice(cfg.draws.families))
+        n = int(rng.integers(cfg.draws.sensors_range[0], cfg.draws.sensors_range[1] + 1))
+        top = cfg.draws.channels_range[1]
         if family == "transition":
             top = min(top, TRANSITION_MAX_CHANNELS)
-        m = int(np.clip(round(n / rng.uniform(*cfg.scr_range)), cfg.channels_range[0], top))
+        m = int(np.clip(round(n / rng.uniform(*cfg.draws.scr_range)),
+                        cfg.draws.channels_range[0], top))
         try:
             return generate(n, m, seq.spawn(1)[0], gain_levels=family)
         except ValueError:
@@ -63,7 +64,7 @@ class Generalist(PPO):
     """PPO over drawn systems (see the module docstring); the same Algorithm as :class:`PPO`."""
 
     def __init__(self, cfg: PPOConfig, spec: SystemSpec, run: Run, progress: bool = False):
-        self.val = [draw_system(cfg, VAL_DRAWS + k) for k in range(cfg.val_systems)]
+        self.val = [draw_system(cfg, VAL_DRAWS + k) for k in range(cfg.draws.val_systems)]
         self._greedy: dict = {}
         super().__init__(cfg, spec, run, progress)
 
@@ -73,7 +74,7 @@ class Generalist(PPO):
         self.critic.load_system(spec)
 
     def _expert_start(self, run: Run, progress: bool) -> None:
-        for k in range(self.cfg.bc_systems):
+        for k in range(self.cfg.draws.bc_systems):
             spec = draw_system(self.cfg, BC_DRAWS + k)
             self.actor.load_system(spec)
             clone(self.actor, spec, self.cfg, self.cfg.seed + k, run.deadline, run.log.write,
@@ -89,15 +90,16 @@ class Generalist(PPO):
         """Mean over the validation systems of the actor's average sum MSE / the greedy's."""
         cfg = self.cfg
         actor = self._actor_for(weights)
-        slots = slots or cfg.eval_slots
+        slots = slots or cfg.selection.eval_slots
         ratios = []
         for k, spec in enumerate(self.val):
             actor.load_system(spec)
             key = (k, slots, seed)
             if key not in self._greedy:
                 greedy = make_policy("greedy", spec, cfg.scenario)
-                self._greedy[key] = evaluate_policy(spec, cfg.scenario, greedy, slots=slots,
-                                                    seed=seed, num_envs=cfg.eval_envs).mean
+                self._greedy[key] = evaluate_policy(
+                    spec, cfg.scenario, greedy, slots=slots, seed=seed,
+                    num_envs=cfg.selection.eval_envs).mean
             ratios.append(self._mse(actor, spec, slots, seed) / self._greedy[key])
         actor.load_system(self.spec)
         ratio = float(np.mean(ratios))

@@ -36,9 +36,9 @@ from core.plant import CostTable
 from core.policies import virtual_action_policy
 from core.spec import SystemSpec
 from training.actors import FlatFeatures, PairActor, PairCritic
-from training.common import (ConfigDict, ObsNorm, hidden_sizes, load_run, mlp, paper_episodes,
-                             rollout_seed, set_torch_threads, split_obs, transform_reward)
-from training.expert import EXPERTS, clone, expert_targets, make_expert
+from training.common import (BaseConfig, ObsNorm, load_run, mlp, rollout_seed, set_torch_threads,
+                             split_obs, transform_reward)
+from training.expert import EXPERTS, CloningConfig, clone, expert_targets, make_expert
 from training.runner import EVAL_SEED, Run
 from training.runner import train as runner_train
 
@@ -48,28 +48,35 @@ VALUE_TARGETS = ("gae", "td0")
 
 
 @dataclass
-class PPOConfig(ConfigDict):
-    """Hyperparameters; defaults are Table II unless a docstring says "deviation"."""
+class DrawConfig:
+    """Generalist draws (``training.generalist``, with ``PPOConfig.generalist``): the ranges a
+    fresh system is drawn from every update, and the start and validation systems. Nested as
+    ``cfg.draws``."""
 
-    scenario: int = 3
-    """Multiple-access scheme: 1 (OMA), 2 (NOMA + SIC per channel), 3 (NOMA + IRC + SIC)."""
-    n_sensors: int = 10
-    """N, the number of sensors (plants)."""
-    n_channels: int = 5
-    """M, the number of frequency channels."""
+    sensors_range: tuple[int, int] = (6, 50)
+    """N is drawn uniformly from this closed range."""
+    channels_range: tuple[int, int] = (2, 25)
+    """M = round(N / SCR), clipped to this closed range."""
+    scr_range: tuple[float, float] = (1.5, 3.0)
+    """The sensor-to-channel ratio N / M is drawn uniformly from this range."""
+    families: tuple[str, ...] = ("paper", "transition")
+    """Channel families (core.spec.GAIN_LEVEL_PRESETS), drawn uniformly."""
+    bc_systems: int = 12
+    """Systems cloned in turn at the expert start (cloning.bc_rounds rounds each)."""
+    val_systems: int = 4
+    """Held-out drawn systems of the periodic evaluation, which is then the mean ratio of the
+    actor's average sum MSE to the greedy's on them (same seeds)."""
+
+
+@dataclass
+class PPOConfig(BaseConfig):
+    """Hyperparameters; defaults are Table II unless a docstring says "deviation". The shared
+    fields (system, seed, episodes, widths, scaling, checkpoints, ``selection``) are
+    :class:`training.common.BaseConfig`'s; the expert start is ``cloning``, the generalist's
+    draws ``draws``."""
+
     mapping: str = "proposed"
     """Scenario-2 virtual action mapping: "proposed" (binary code) or "naive" (benchmark)."""
-    seed: int = 0
-    """Seeds torch (init, action noise, minibatches) and every rollout's env streams."""
-    episodes: int = 0
-    """E, training episodes of T slots; 0 = Table II's ceil(250 N/M sqrt(N M))."""
-    episode_length: int = 128
-    """T, slots per episode (= rollout length per env)."""
-    num_envs: int = 8
-    """Deviation (paper: 1): parallel envs per rollout; E/num_envs updates, same gradient
-    steps per sample. Only wall time changes (fewer, batched forward passes)."""
-    gamma: float = 0.95
-    """Discount factor beta."""
     gae_lambda: float = 0.95
     """GAE smoothing factor alpha."""
     clip_coef: float = 0.2
@@ -80,23 +87,8 @@ class PPOConfig(ConfigDict):
     """Adam learning rate of the actor."""
     critic_lr: float = 1e-3
     """Adam learning rate of the critic."""
-    max_grad_norm: float = 1.0
-    """Gradient-norm threshold (each network's gradient clipped to this global norm)."""
     update_epochs: int = 3
     """Epochs (passes over the rollout) per update."""
-    minibatch_size: int = 128
-    """Minibatch size B."""
-    hidden_multipliers: tuple[int, int, int] = (70, 50, 30)
-    """Hidden widths are ceil(c K) for these c."""
-    obs_norm: str = "log"
-    """Deviation (paper: "none", raw state): "log" feeds tau/aoi_scale and standardised
-    log10 gains; it is a layer of the actor, so it is inside the exported ONNX graph."""
-    aoi_scale: float = 10.0
-    """AoI divisor of the "log" observation normalisation."""
-    reward_scale: str = "floor"
-    """Deviation (paper: "none", r = -sum MSE): "floor" divides the cost by the floor
-    sum_n J_n(1) (same optimum, O(1) values); "log" uses -log(cost / floor) (changes the
-    objective; kept as an option for the measurements in the README)."""
     entropy_per_dim: bool = True
     """Deviation (paper: not stated, the sum): the entropy bonus is the mean over the D virtual
     dims, which keeps ent_coef's effect independent of D (measured: training/README.md)."""
@@ -109,22 +101,6 @@ class PPOConfig(ConfigDict):
     """Initial policy std (softplus bias at init; the paper does not say). Small, so that the
     deterministic (mean) policy schedules every sensor from the start (measured:
     training/README.md)."""
-    eval_every: int = 25
-    """Deviation (model selection, SB3 EvalCallback habit): every this many updates the
-    deterministic policy is evaluated for eval_slots slots on fixed seeds (CRN); the best
-    actor is kept in the checkpoint and is what export ships. 0 = off (ship the last)."""
-    eval_slots: int = 500
-    """Slots per env of the periodic deterministic evaluation."""
-    eval_envs: int = 4
-    """Envs of the periodic deterministic evaluation."""
-    confirm_slots: int = 2000
-    """After an expert start, when the run ends, the selected actor is evaluated against the
-    start for this many slots per env on another seed, and the start is kept unless the
-    selected actor is better there too (a selection on eval_slots can be noise)."""
-    checkpoint_every: int = 25
-    """Updates between atomic checkpoints (and always at the end)."""
-    torch_threads: int = 1
-    """torch intra-op threads (the machine is shared; small MLPs)."""
     actor: str = "mlp"
     """Network: "mlp" (the paper's flat MLP over the N(M+1) inputs, via obs_norm), "features"
     (the same flat MLP over training.actors' in-graph system features, an ablation) or "pairs"
@@ -135,32 +111,8 @@ class PPOConfig(ConfigDict):
     """Warm start (recipe "ours"): a PPO checkpoint of a "pairs" actor, e.g. trained on a
     smaller system, whose weights (not its system's baked constants) initialise this actor
     before the expert start. The pair network has no N- or M-sized weight."""
-    expert: str = "none"
-    """Expert start (training.expert): "none" (the paper: PPO from scratch) or a
-    core.policies baseline ("greedy") or "teacher" (core.teacher, Scenarios 2 and 3: expert
-    iteration) cloned with DAgger before PPO."""
-    teacher_rollout_slots: int = 0
-    """expert "teacher": slots of greedy rollouts after each candidate (0: the one-slot best)."""
-    teacher_rollouts: int = 8
-    """expert "teacher": rollouts per shortlisted candidate (common random numbers)."""
-    teacher_keep: int = 8
-    """expert "teacher": candidates passed from the one-slot cost to the rollouts."""
-    bc_rounds: int = 4
-    """Behaviour-cloning rounds: round 0 on the expert's states, then DAgger rounds."""
-    bc_envs: int = 32
-    """Envs per cloning round."""
-    bc_steps: int = 64
-    """Slots per env per cloning round."""
-    bc_grad_steps: int = 400
-    """Adam steps per cloning round, on all states so far."""
-    bc_batch: int = 128
-    """Cloning minibatch size."""
-    bc_lr: float = 1e-3
-    """Cloning learning rate."""
-    bc_priority_weight: float = 1.0
-    """Mapping "pack": weight of the priorities' squared errors in the cloning loss (the
-    others' is 1; training.expert.loss_weights). Above 1 where the expert reorders the
-    packing, as the teacher does."""
+    cloning: CloningConfig = field(default_factory=CloningConfig)
+    """The expert start (:class:`training.expert.CloningConfig`)."""
     expert_coef: float = 0.0
     """Weight of a behaviour-cloning term ||mean - expert action||^2 in the PPO actor loss,
     on the rollout's states labelled by the expert (0 = off, pure PPO after the start)."""
@@ -179,54 +131,36 @@ class PPOConfig(ConfigDict):
     in its first update). Below the cap nothing changes."""
     generalist: bool = False
     """Train one "pairs" actor across systems (training.generalist): every update draws a
-    fresh generated system from the ranges below; n_sensors, n_channels are then those of
-    the run's reference system (the first validation system)."""
-    sensors_range: tuple[int, int] = (6, 50)
-    """Generalist: N is drawn uniformly from this closed range."""
-    channels_range: tuple[int, int] = (2, 25)
-    """Generalist: M = round(N / SCR), clipped to this closed range."""
-    scr_range: tuple[float, float] = (1.5, 3.0)
-    """Generalist: the sensor-to-channel ratio N / M is drawn uniformly from this range."""
-    families: tuple[str, ...] = ("paper", "transition")
-    """Generalist: channel families (core.spec.GAIN_LEVEL_PRESETS), drawn uniformly."""
-    bc_systems: int = 12
-    """Generalist: systems cloned in turn at the expert start (bc_rounds rounds each)."""
-    val_systems: int = 4
-    """Generalist: held-out drawn systems of the periodic evaluation, which is then the mean
-    ratio of the actor's average sum MSE to the greedy's on them (same seeds)."""
+    fresh generated system from ``draws``; n_sensors, n_channels are then those of the run's
+    reference system (the first validation system)."""
+    draws: DrawConfig = field(default_factory=DrawConfig)
+    """The generalist's draws (:class:`DrawConfig`)."""
 
     # derived (filled by finalize) ------------------------------------------------------
     action_dim: int = field(default=0, metadata={"derived": True})
     """D, the virtual action size (core.mapping.virtual_dim)."""
-    hidden: tuple[int, ...] = field(default=(), metadata={"derived": True})
-    """Hidden layer widths."""
-    num_updates: int = field(default=0, metadata={"derived": True})
-    """ceil(episodes / num_envs)."""
 
     def finalize(self) -> "PPOConfig":
         """Validate and fill the derived fields, in one place."""
+        expert = self.cloning.expert
         if self.reward_scale not in REWARD_SCALES:
             raise ValueError(f"reward_scale: must be one of {REWARD_SCALES}")
         if self.value_target not in VALUE_TARGETS:
             raise ValueError(f"value_target: must be one of {VALUE_TARGETS}")
         if self.actor not in ACTORS:
             raise ValueError(f"actor: must be one of {ACTORS}, got {self.actor!r}")
-        if self.expert not in ("none", *EXPERTS):
-            raise ValueError(f"expert: must be 'none' or one of {EXPERTS}, got {self.expert!r}")
-        if self.expert == "teacher" and self.scenario == 1:
+        if expert not in ("none", *EXPERTS):
+            raise ValueError(f"expert: must be 'none' or one of {EXPERTS}, got {expert!r}")
+        if expert == "teacher" and self.scenario == 1:
             raise ValueError("expert: the teacher searches SIC plans, scenarios 2 and 3 only")
         check_scenario(self.scenario, self.mapping)
         if self.generalist and (self.actor != "pairs" or self.mapping not in ("assign", "pack")):
             raise ValueError("generalist: needs actor 'pairs' and mapping 'assign' or 'pack' (no "
                              "weight of theirs depends on N or M)")
         for name in ("sensors_range", "channels_range", "scr_range", "families"):
-            setattr(self, name, tuple(getattr(self, name)))
-        if self.episodes <= 0:
-            self.episodes = paper_episodes(self.n_sensors, self.n_channels)
-        self.hidden_multipliers = tuple(self.hidden_multipliers)
+            setattr(self.draws, name, tuple(getattr(self.draws, name)))
+        self.finalize_base()
         self.action_dim = virtual_dim(self.scenario, self.n_sensors, self.n_channels, self.mapping)
-        self.hidden = tuple(hidden_sizes(self.n_sensors, self.n_channels, self.hidden_multipliers))
-        self.num_updates = math.ceil(self.episodes / self.num_envs)
         return self
 
 
@@ -342,18 +276,18 @@ class PPO:
             self.actor_opt.load_state_dict(ckpt["actor_opt"])
             self.critic_opt.load_state_dict(ckpt["critic_opt"])
             self.gen.set_state(ckpt["generator"])
-        self.use_expert = cfg.expert != "none" and cfg.expert_coef > 0
+        self.use_expert = cfg.cloning.expert != "none" and cfg.expert_coef > 0
         self._use_system(spec)
         self.window = deque(maxlen=20)
         if ckpt is None and cfg.init_from:
             self._warm_start(cfg.init_from)
-        if ckpt is None and cfg.expert != "none":
+        if ckpt is None and cfg.cloning.expert != "none":
             # Expert start, then the start is the best so far: selection never ships worse.
             self._expert_start(run, progress)
             mse = run.selection.mark_start(self)
             run.log.write({"update": 0, "episodes": 0, "slots": 0, "eval_det_mse": mse,
                            "eval_best_mse": mse, "eval_best_update": 0, "update_s": 0.0,
-                           "expert_start": cfg.expert})
+                           "expert_start": cfg.cloning.expert})
             run.checkpoint(self, 0, False)
 
     def _use_system(self, spec: SystemSpec) -> None:
@@ -399,7 +333,8 @@ class PPO:
     def deterministic_eval(self, weights: dict | None = None, slots: int | None = None,
                            seed: int = EVAL_SEED) -> float:
         """Average sum MSE of the actor's mean (or of ``weights``) on a fixed seed (CRN)."""
-        mse = self._mse(self._actor_for(weights), self.spec, slots or self.cfg.eval_slots, seed)
+        slots = slots or self.cfg.selection.eval_slots
+        mse = self._mse(self._actor_for(weights), self.spec, slots, seed)
         return mse if math.isfinite(mse) else math.inf
 
     def _actor_for(self, weights: dict | None) -> nn.Module:
@@ -419,7 +354,7 @@ class PPO:
                 return actor.mean(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
         policy = virtual_action_policy(mean_fn, spec, cfg.scenario, cfg.mapping)
         return float(evaluate_policy(spec, cfg.scenario, policy, slots=slots, seed=seed,
-                                     num_envs=cfg.eval_envs).mean)
+                                     num_envs=cfg.selection.eval_envs).mean)
 
     def finish(self) -> None:
         return None  # model selection's final check is the runner's (runner.Selection)
@@ -484,7 +419,7 @@ class PPO:
         b_adv, b_ret, b_val = adv.reshape(-1), returns.reshape(-1), values.reshape(-1)
         b_expert = buf["expert"].reshape(T * E, D)
         expert_w = cfg.expert_coef * cfg.expert_decay ** update if self.use_expert else 0.0
-        warming_up = cfg.expert != "none" and update < cfg.critic_warmup
+        warming_up = cfg.cloning.expert != "none" and update < cfg.critic_warmup
         n_batch = T * E
         stats = {"pg_loss": [], "v_loss": [], "entropy": [], "approx_kl": [], "clipfrac": []}
         for _ in range(cfg.update_epochs):

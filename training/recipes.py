@@ -78,8 +78,8 @@ def config(recipe: str, scenario: int, n_sensors: int, n_channels: int, *,
     if episodes is not None:
         fields["episodes"] = episodes
     fields.update(overrides)
-    return config_cls(recipe=recipe, scenario=scenario, n_sensors=n_sensors,
-                      n_channels=n_channels, seed=seed, **fields)
+    return config_cls.build(recipe=recipe, scenario=scenario, n_sensors=n_sensors,
+                            n_channels=n_channels, seed=seed, **fields)
 
 
 def run_id(cfg, spec: SystemSpec) -> str:
@@ -131,7 +131,7 @@ def compose_generalist(scenario: int, *, episodes: int | None = None, seed: int 
     if episodes is not None:
         fields["episodes"] = episodes
     fields.update(overrides)
-    cfg = PPOConfig(recipe="ours", scenario=scenario, seed=seed, **fields)
+    cfg = PPOConfig.build(recipe="ours", scenario=scenario, seed=seed, **fields)
     spec = reference_system(cfg.finalize())
     cfg.n_sensors, cfg.n_channels = spec.n_sensors, spec.n_channels
     return Run(partial(train, algorithm=Generalist), cfg, spec, generalist_id(scenario))
@@ -170,14 +170,18 @@ def add_run_options(p, *, scenario_required: bool = True, generalist: bool = Tru
 
 def parse_sets(config_cls, items: list[str], num_envs: int | None = None) -> dict:
     """The overrides of ``--set FIELD=VALUE`` options (and ``--num-envs``), typed by the
-    field's default."""
-    fields = {f.name for f in dataclasses.fields(config_cls)}
+    field's default. A nested config's field is named dotted (``cloning.bc_rounds``) or by its
+    own name (``bc_rounds``; ``ConfigDict.path``)."""
     out = {}
     for item in items:
         key, _, value = item.partition("=")
-        if key not in fields:
-            raise SystemExit(f"--set: unknown field {key!r} of {config_cls.__name__}")
-        default = getattr(config_cls(), key)
+        try:
+            default = config_cls().get(key)
+        except KeyError:
+            raise SystemExit(f"--set: unknown field {key!r} of {config_cls.__name__}") from None
+        if dataclasses.is_dataclass(default):
+            raise SystemExit(f"--set: {key!r} is a nested config; set its fields "
+                             f"({key}.FIELD=VALUE)")
         if isinstance(default, bool):
             out[key] = value.lower() in ("1", "true", "yes")
         elif isinstance(default, tuple):

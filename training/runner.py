@@ -13,7 +13,7 @@ An algorithm supplies its own state and one update::
         def finish(self) -> dict | None              # once, when the run ends (last update
                                                      # or time budget): a last log record
         def describe(self) -> str                    # the progress bar's label
-        # model selection (:class:`Selection`), with eval_every > 0 in its config:
+        # model selection (:class:`Selection`), with cfg.selection.eval_every > 0:
         def deterministic_eval(self, weights=None, slots=None, seed=EVAL_SEED) -> float
         def policy_weights(self) -> dict             # a copy of the weights that act
 
@@ -53,18 +53,18 @@ class Selection:
     """Model selection as a callback of :meth:`Run.learn` (SB3's ``EvalCallback``), the same for
     every algorithm.
 
-    Every ``cfg.eval_every`` updates (and after the last) the algorithm's deterministic policy
-    is evaluated (``algo.deterministic_eval()``: fixed seeds, CRN); the best weights so far are
-    kept as ``best = {"mse", "update", "actor"}`` (``"actor"``: ``algo.policy_weights()``), which
-    is what the checkpoint's ``"best"`` holds and export ships. ``eval_every = 0``: off (ship
-    the last). After a start phase (:meth:`mark_start`) the start is the best at update 0, and
-    when the run ends the selected weights must also beat the start for ``cfg.confirm_slots``
-    slots on another seed, or the start is kept (a selection on eval_slots can be noise).
+    Every ``cfg.selection.eval_every`` updates (and after the last) the algorithm's
+    deterministic policy is evaluated (``algo.deterministic_eval()``: fixed seeds, CRN); the
+    best weights so far are kept as ``best = {"mse", "update", "actor"}`` (``"actor"``:
+    ``algo.policy_weights()``), which is what the checkpoint's ``"best"`` holds and export
+    ships. ``eval_every = 0``: off (ship the last). After a start phase (:meth:`mark_start`)
+    the start is the best at update 0, and when the run ends the selected weights must also
+    beat the start for ``cfg.selection.confirm_slots`` slots on another seed, or the start is
+    kept (a selection on eval_slots can be noise).
     """
 
     def __init__(self, cfg, ckpt: dict | None = None):
-        self.every = getattr(cfg, "eval_every", 0)
-        self.confirm_slots = getattr(cfg, "confirm_slots", 0)
+        self.every, self.confirm_slots = cfg.selection.eval_every, cfg.selection.confirm_slots
         self.best = (ckpt or {}).get("best") or {"mse": math.inf, "update": 0, "actor": None}
         self.start = (ckpt or {}).get("start")  # the start phase's weights, for the final check
 
