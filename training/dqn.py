@@ -23,20 +23,23 @@ import torch
 from torch import nn
 
 from core.env import RemoteEstimationVectorEnv
+from core.evaluate import evaluate_policy
 from core.mapping import Allocation
 from core.plant import CostTable
 from core.spec import SystemSpec
-from training.common import (ConfigDict, ObsNorm, hidden_sizes, load_run, mlp, paper_episodes,
-                             rollout_seed, set_torch_threads, split_obs, transform_reward)
-from training.runner import Run
+from training.common import (BaseConfig, ObsNorm, load_run, mlp, rollout_seed, set_torch_threads,
+                             split_obs, transform_reward)
+from training.runner import EVAL_SEED, Run
 from training.runner import train as runner_train
 
 MAX_ACTIONS = 200_000
 
 
 @dataclass
-class DQNConfig(ConfigDict):
-    """Hyperparameters; defaults are Table II's DQN column unless a docstring says otherwise."""
+class DQNConfig(BaseConfig):
+    """Hyperparameters; defaults are Table II's DQN column unless a docstring says otherwise.
+    The shared fields (system, seed, episodes, widths, scaling, checkpoints, ``selection``:
+    the greedy Q policy's model selection) are :class:`training.common.BaseConfig`'s."""
 
     scenario: int = 1
     """Always 1: the enumerated OMA assignment."""
@@ -44,53 +47,25 @@ class DQNConfig(ConfigDict):
     """N."""
     n_channels: int = 3
     """M."""
-    seed: int = 0
-    """Seeds the network init, exploration, replay sampling and the env streams."""
-    episodes: int = 0
-    """E episodes of T slots; 0 = ceil(250 N/M sqrt(N M)) as for PPO."""
-    episode_length: int = 128
-    """T."""
     num_envs: int = 4
     """Parallel envs (deviation, for wall time); one gradient step per vector step."""
-    gamma: float = 0.95
-    """Discount factor."""
     eps_start: float = 1.0
     """Initial exploration epsilon."""
     eps_decay: float = 0.999
     """Epsilon is multiplied by this every vector step."""
     eps_min: float = 0.01
     """Minimum epsilon."""
-    minibatch_size: int = 128
-    """Minibatch size B."""
     buffer_per_nm: int = 1000
     """Replay buffer length is this times N M."""
     target_every: int = 24
     """Gradient steps between target network copies."""
     lr: float = 1e-3
     """Adam learning rate (not in the paper; the PPO critic's)."""
-    max_grad_norm: float = 1.0
-    """Gradient-norm threshold."""
     learning_starts: int = 512
     """Transitions in the buffer before learning starts."""
-    hidden_multipliers: tuple[int, int, int] = (70, 50, 30)
-    """Hidden widths ceil(c K)."""
-    obs_norm: str = "log"
-    """As PPOConfig.obs_norm."""
-    aoi_scale: float = 10.0
-    """As PPOConfig.aoi_scale."""
-    reward_scale: str = "floor"
-    """As PPOConfig.reward_scale."""
-    checkpoint_every: int = 25
-    """Updates (episodes per env) between checkpoints."""
-    torch_threads: int = 1
-    """torch intra-op threads."""
 
     n_actions: int = field(default=0, metadata={"derived": True})
     """N!/(N-M)!."""
-    hidden: tuple[int, ...] = field(default=(), metadata={"derived": True})
-    """Hidden widths."""
-    num_updates: int = field(default=0, metadata={"derived": True})
-    """ceil(episodes / num_envs)."""
     buffer_size: int = field(default=0, metadata={"derived": True})
     """buffer_per_nm N M."""
 
@@ -98,16 +73,11 @@ class DQNConfig(ConfigDict):
         if self.scenario != 1:
             raise ValueError("scenario: the DQN benchmark is for scenario 1 only")
         n, m = self.n_sensors, self.n_channels
-        k = min(n, m)
-        self.n_actions = math.perm(n, k)
+        self.n_actions = math.perm(n, min(n, m))
         if self.n_actions > MAX_ACTIONS:
             raise ValueError(f"N!/(N-M)! = {self.n_actions} actions: too many for the DQN "
                              f"benchmark (limit {MAX_ACTIONS})")
-        if self.episodes <= 0:
-            self.episodes = paper_episodes(n, m)
-        self.hidden_multipliers = tuple(self.hidden_multipliers)
-        self.hidden = tuple(hidden_sizes(n, m, self.hidden_multipliers))
-        self.num_updates = math.ceil(self.episodes / self.num_envs)
+        self.finalize_base()
         self.buffer_size = self.buffer_per_nm * n * m
         return self
 
@@ -188,6 +158,22 @@ class DQN:
     def finish(self) -> None:
         return None
 
+    def policy_weights(self) -> dict:
+        return {k: v.clone() for k, v in self.q.state_dict().items()}
+
+    def deterministic_eval(self, weights: dict | None = None, slots: int | None = None,
+                           seed: int = EVAL_SEED) -> float:
+        """Average sum MSE of the greedy Q policy (of ``weights``) on a fixed seed (CRN)."""
+        q = self.q
+        if weights is not None:
+            q = QNetwork(self.cfg, self.spec.gain_levels_array)
+            q.load_state_dict(weights)
+        policy = greedy_policy(q, self.table, self.spec.radio.p_max_w)
+        sel = self.cfg.selection
+        mse = float(evaluate_policy(self.spec, 1, policy, slots=slots or sel.eval_slots,
+                                    seed=seed, num_envs=sel.eval_envs).mean)
+        return mse if math.isfinite(mse) else math.inf
+
     def update(self, update: int) -> dict:
         cfg, q, target, rng, state, buf = self.cfg, self.q, self.target, self.rng, self.state, \
             self.buffer
@@ -246,15 +232,8 @@ def train(cfg: DQNConfig, spec: SystemSpec, out_dir, **options) -> dict:
     return runner_train(DQN, cfg, spec, out_dir, **options)
 
 
-def load_dqn_policy(checkpoint_path):
-    """(policy(aoi, csi, slot) -> Allocation, spec) acting greedily on the trained Q network."""
-    ckpt, cfg, spec = load_run(checkpoint_path, DQN.name, DQNConfig)
-    q = QNetwork(cfg, spec.gain_levels_array)
-    q.load_state_dict(ckpt["q"])
-    q.eval()
-    table = action_table(cfg.n_sensors, cfg.n_channels)
-    p_max = spec.radio.p_max_w
-
+def greedy_policy(q: QNetwork, table: np.ndarray, p_max: float):
+    """policy(aoi, csi, slot) -> Allocation acting greedily on ``q``."""
     def policy(aoi, csi, slot=0):
         aoi_t = torch.as_tensor(np.asarray(aoi), dtype=torch.float32)
         csi_t = torch.as_tensor(np.asarray(csi), dtype=torch.float32)
@@ -262,5 +241,15 @@ def load_dqn_policy(checkpoint_path):
             channel = table[q(aoi_t, csi_t).argmax(-1).numpy()]
         return Allocation(channel, np.where(channel >= 0, p_max, 0.0))
 
-    return policy, spec
+    return policy
 
+
+def load_dqn_policy(checkpoint_path, which: str = "best"):
+    """(policy(aoi, csi, slot) -> Allocation, spec) acting greedily on the trained Q network:
+    ``which="best"`` the model selection's (falls back to the last), ``"last"`` the final."""
+    ckpt, cfg, spec = load_run(checkpoint_path, DQN.name, DQNConfig)
+    q = QNetwork(cfg, spec.gain_levels_array)
+    best = (ckpt.get("best") or {}).get("actor")
+    q.load_state_dict(best if which == "best" and best is not None else ckpt["q"])
+    q.eval()
+    return greedy_policy(q, action_table(cfg.n_sensors, cfg.n_channels), spec.radio.p_max_w), spec
