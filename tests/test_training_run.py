@@ -228,7 +228,7 @@ def test_warm_start_from_a_smaller_system(system, tmp_path):
              *OURS, "--set", f"init_from={small / 'checkpoint.pt'}", "--set", "bc_rounds=1"])
     before = torch.load(small / "checkpoint.pt", weights_only=False)["best"]["actor"]
     after = torch.load(big / "checkpoint.pt", weights_only=False)["actor"]
-    drift = (after["net.embed.0.weight"] - before["net.embed.0.weight"]).abs().max()
+    drift = (after["net.pair_embed.weight"] - before["net.pair_embed.weight"]).abs().max()
     assert drift < 0.05  # a few cloning and PPO steps away from the source, not a fresh init
     paper = tmp_path / "paper"
     tr.main(["--scenario", "1", "--system", system, "--recipe", "paper", "--out", str(paper),
