@@ -21,6 +21,7 @@ Bounded: ``--states`` decisions per policy, model and repeat (default 60).
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import json
 import subprocess
@@ -34,14 +35,20 @@ DEFAULT_MODELS = ("s1-n50-m25", "s2-n50-m25", "s3-n50-m25")
 KINDS = ("actor", "onnx", "non_ort", "greedy")
 
 
-def measure(folder: Path, states: int, seed: int = 0) -> dict:
-    """Median us per decision (batch 1) of each of :data:`KINDS` for the model in ``folder``:
-    this checkout's ``core.timing.decision_times``, run on whatever checkout ``core`` is
-    imported from (it is loaded from its file, so a baseline without ``core.timing`` works)."""
+@functools.cache
+def _timing():
+    """This checkout's ``core/timing.py``, loaded from its file once, its imports resolved
+    against whatever checkout ``core`` comes from (so a baseline without it works)."""
     loader = importlib.util.spec_from_file_location("_timing", ROOT / "core" / "timing.py")
     timing = importlib.util.module_from_spec(loader)
     loader.loader.exec_module(timing)
-    return {k: 1e3 * v for k, v in timing.decision_times(folder, states, seed).items()}
+    return timing
+
+
+def measure(folder: Path, states: int, seed: int = 0) -> dict:
+    """Median us per decision (batch 1) of each of :data:`KINDS` for the model in ``folder``:
+    this checkout's ``core.timing.decision_times``, run on the checkout ``core`` is from."""
+    return {k: 1e3 * v for k, v in _timing().decision_times(folder, states, seed).items()}
 
 
 def worker(root: str) -> None:
