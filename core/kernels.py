@@ -195,6 +195,15 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
 
     Candidate groups are padded to the batch's largest group + 1, as the numpy version's
     (B, M, L, k) tensors were, because numpy's summation order depends on that length.
+
+    The scan of a sensor's candidates (in index order, channel-major) stops early where the
+    result is already decided: no candidate's rise exceeds the sensor's weight ``ws`` (its own
+    term is at most ``ws``, and a sensor added to a SIC group lowers every other member's
+    success: more interference above it, one more step in the chain below it) by more than the
+    rounding ``slack``, so the final threshold ``top - tie ws`` is at most ``ws + slack - tie
+    ws``. A rise at or above that, with no earlier rise within ``tie ws`` of the best so far,
+    is the one the full scan would pick. Rows with a negative or non-finite weight, or a
+    non-finite gain (where a NaN can win), always scan in full.
     """
     b, n, m = csi.shape
     n_levels = levels.shape[-1]
@@ -211,11 +220,17 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
     log_ok = np.empty(n + 1)
     terms = np.empty(n + 1)
     scratch = np.empty(n + 1)
+    group_weight = np.zeros((b, m))  # the members' weights, the scale of the rounding
+    early = _can_stop_early(weight, csi, levels)
     largest = 0
     for rank in range(n):
         k = largest + 1
         for r in range(b):
             s = order[r, rank]
+            ws = weight[r, s]
+            slack = 1e-12 * (group_weight[r].max() + ws)  # 100x the rounding of any rise
+            decided = ws + slack - tie * ws
+            best, top = -1, -np.inf
             for c in range(m):
                 if not allowed[r, s, c]:
                     for lvl in range(n_levels):
@@ -224,20 +239,28 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
                 _candidate(members[r, c], received[r, c], s, k, n, weight[r], ids, rx, w)
                 at = _slot_of(members[r, c], s, k)
                 for lvl in range(n_levels):
+                    i = c * n_levels + lvl
                     rx[at] = csi[r, s, c] * levels[r, s, lvl]
-                    rise[c * n_levels + lvl] = (_group_value(
+                    rise[i] = (_group_value(
                         rx, w, count[r, c] + 1, k, noise, radio, log_ok, terms, scratch)
                         - value[r, c])
-            top = rise[0]
-            for i in range(1, rise.size):  # numpy's max: a NaN wins
-                if rise[i] > top or math.isnan(rise[i]):
-                    top = rise[i]
-            threshold = top - tie * weight[r, s]
-            best = 0
-            for i in range(rise.size):
-                if rise[i] >= threshold:
-                    best = i
+                    top = max(top, rise[i])
+                    if early[r] and rise[i] >= decided and _first_within(rise, i, top - tie * ws):
+                        best = i
+                        break
+                if best >= 0:
                     break
+            if best < 0:
+                top = rise[0]
+                for i in range(1, rise.size):  # numpy's max: a NaN wins
+                    if rise[i] > top or math.isnan(rise[i]):
+                        top = rise[i]
+                threshold = top - tie * ws
+                best = 0
+                for i in range(rise.size):
+                    if rise[i] >= threshold:
+                        best = i
+                        break
             if not rise[best] > 0:
                 continue
             c, lvl = best // n_levels, best % n_levels
@@ -247,10 +270,32 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
             received[r, c, :k] = rx[:k]
             count[r, c] += 1
             value[r, c] += rise[best]
+            group_weight[r, c] += ws
             channel[r, s] = c
             power[r, s] = levels[r, s, lvl]
         largest = count.max()
     return channel, power
+
+
+@njit(cache=True, nogil=True)
+def _can_stop_early(weight, csi, levels):
+    """(B,) bool: :func:`pack`'s early stop holds on the row: its weights are >= 0 and they,
+    their sum, the gains and the levels are finite."""
+    b = csi.shape[0]
+    out = np.empty(b, dtype=np.bool_)
+    for r in range(b):
+        out[r] = (weight[r].min() >= 0 and math.isfinite(weight[r].sum())
+                  and np.isfinite(csi[r]).all() and np.isfinite(levels[r]).all())
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _first_within(rise, i, threshold):
+    """Whether ``rise[i]`` is the first of ``rise[:i + 1]`` at or above ``threshold``."""
+    for j in range(i):
+        if rise[j] >= threshold:
+            return False
+    return rise[i] >= threshold
 
 
 @njit(cache=True, nogil=True)

@@ -118,6 +118,33 @@ def test_pack_equals_the_numpy_version_bit_for_bit(family, n, m):
                 np.testing.assert_array_equal(got, exp)
 
 
+@pytest.mark.parametrize("eps, want", [((5e-10, 0.0), 0), ((2.5e-9, 0.0), 1),
+                                       ((1.5e-9, 6e-10), 0), ((2.5e-9, 6e-10), 1)])
+def test_pack_early_stop_keeps_the_tie_rule(eps, want):
+    """The packing's early stop (a rise within TIE of the sensor's whole weight decides the
+    scan) picks what the full scan does: one sensor, channel c failing with ``eps[c]`` at full
+    power; rises within TIE (1e-9 of the weight) of the best tie to the lower channel."""
+    from scipy.optimize import brentq
+
+    from core.bler import block_error_rate
+    radio = generate(2, 2, seed=0).radio
+    cap = radio.p_max_w
+
+    def gain(e):  # the gain whose SNR at full power fails with probability e (0: surely ok)
+        if e == 0.0:
+            return 1e-3
+        snr = brentq(lambda x: np.log(block_error_rate(x, radio.blocklength, radio.rate) / e),
+                     1.0, 20.0, xtol=1e-14)
+        return snr * radio.noise_w / cap
+
+    csi = np.array([[[gain(eps[0]), gain(eps[1])]]])
+    weight = np.array([[3.0]])
+    levels = np.array([[[cap, cap / 2]]])
+    channel, _ = pack(weight, csi, levels, radio)
+    assert channel[0, 0] == want
+    np.testing.assert_array_equal(channel, pack_v2(weight, csi, levels, radio)[0])
+
+
 @pytest.mark.parametrize("scenario", [2, 3])
 @pytest.mark.parametrize("n, m", [(10, 5), (50, 25)])
 def test_greedy_equals_the_numpy_version(scenario, n, m):
