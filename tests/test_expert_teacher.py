@@ -15,7 +15,7 @@ from core.policies import make_policy, virtual_action_policy  # noqa: E402
 from core.spec import generate  # noqa: E402
 from core.teacher import Teacher  # noqa: E402
 from training.common import set_torch_threads  # noqa: E402
-from training.expert import EXPERTS, clone, expert_targets, make_expert  # noqa: E402
+from training.expert import EXPERTS, clone, expert_targets, loss_weights, make_expert  # noqa: E402
 from training.ppo import PPOConfig, make_actor  # noqa: E402
 
 
@@ -56,6 +56,14 @@ def test_the_teachers_targets_map_back_to_its_allocations(n, m):
     back = to_allocation(2, target, n, m, spec.radio.p_max_w, "pack", csi=csi, radio=spec.radio)
     np.testing.assert_array_equal(back.channel, allocation.channel)
     np.testing.assert_allclose(back.power, allocation.power)
+
+
+def test_the_cloning_loss_weighs_priorities_and_power_caps_per_sensor():
+    """pack's virtual action is [priority, power cap, M channel scores] per sensor."""
+    w = loss_weights(_cfg(3, 2, bc_priority_weight=100.0, bc_power_weight=20.0), 3, 2)
+    np.testing.assert_array_equal(w.numpy(), np.tile([100.0, 20.0, 1.0, 1.0], 3))
+    assert loss_weights(_cfg(3, 2, mapping="assign", scenario=1, expert="greedy"),
+                        3, 2).shape == ()
 
 
 def test_a_short_dagger_round_from_the_teacher_runs():

@@ -52,6 +52,16 @@ class CloningConfig:
     """Mapping "pack": weight of the priorities' squared errors in the cloning loss (the
     others' is 1; :func:`loss_weights`). Above 1 where the expert reorders the packing, as the
     teacher does."""
+    bc_priority_loss: str = "l2"
+    """Mapping "pack": "l2" (squared error) or "l1" (absolute error) on the priorities. The
+    teacher raises one sensor above the rest where its search finds that better; where the
+    state does not tell which sensor, a squared error learns the mean, a small raise of every
+    sensor, which scrambles the greedy's order; an absolute error learns the median, no raise
+    unless one is likely, and keeps the order."""
+    bc_power_weight: float = 1.0
+    """Mapping "pack": weight of the power caps' squared errors in the cloning loss. Above 1
+    where a cap short of ``core.mapping.POWER_REACH`` must not lower a full-power sensor's
+    levels."""
 
 
 #: What ``cfg.cloning.expert`` may name: a baseline of ``core.policies`` or the lookahead teacher.
@@ -81,15 +91,28 @@ def expert_targets(expert, scenario: int, mapping: str, spec, aoi, csi,
 
 
 def loss_weights(cfg, n_sensors: int, n_channels: int) -> torch.Tensor:
-    """(D,) weights of the cloning loss per virtual dim: ``cfg.cloning.bc_priority_weight`` on the
-    ``pack`` mapping's priorities, 1 elsewhere. A priority acts as ``exp(PRIORITY_SCALE a)``:
-    an error of 0.01 in it is a factor e in a weight, where a mask score or a power cap
-    tolerates errors of tenths, so an unweighted squared error hardly sees the priorities."""
+    """(D,) weights of the cloning loss per virtual dim: ``cfg.cloning.bc_priority_weight`` on
+    the ``pack`` mapping's priorities, ``bc_power_weight`` on its power caps, 1 elsewhere. A
+    priority acts as ``exp(PRIORITY_SCALE a)``: an error of 0.01 in it is a factor e in a
+    weight, where a mask score tolerates errors of tenths, so an unweighted squared error
+    hardly sees the priorities; a cap below ``POWER_REACH`` lowers every level of a
+    full-power sensor."""
     if cfg.mapping != "pack":
         return torch.ones(())
     weight = torch.ones(n_sensors, n_channels + 2)
     weight[:, 0] = cfg.cloning.bc_priority_weight
+    weight[:, 1] = cfg.cloning.bc_power_weight
     return weight.reshape(-1)
+
+
+def absolute_error_dims(cfg, n_sensors: int, n_channels: int) -> torch.Tensor:
+    """(D,) bool: the virtual dims whose cloning loss is the absolute error (the ``pack``
+    priorities with ``bc_priority_loss = "l1"``), the squared error elsewhere."""
+    if cfg.mapping != "pack" or cfg.cloning.bc_priority_loss == "l2":
+        return torch.zeros((), dtype=torch.bool)
+    dims = torch.zeros(n_sensors, n_channels + 2, dtype=torch.bool)
+    dims[:, 0] = True
+    return dims.reshape(-1)
 
 
 def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
@@ -119,6 +142,7 @@ def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(actor.parameters(), lr=cfg.cloning.bc_lr)
     dim_weight = loss_weights(cfg, n, m)
+    absolute = absolute_error_dims(cfg, n, m)
     states_aoi, states_csi, targets = [], [], []
     done, loss = 0, float("nan")
     rounds = range(cfg.cloning.bc_rounds)
@@ -150,7 +174,8 @@ def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
         losses = []
         for _ in range(cfg.cloning.bc_grad_steps):
             idx = torch.randint(0, y.shape[0], (cfg.cloning.bc_batch,), generator=gen)
-            err = (dim_weight * (actor.mean(x_aoi[idx], x_csi[idx]) - y[idx]) ** 2).mean()
+            diff = actor.mean(x_aoi[idx], x_csi[idx]) - y[idx]
+            err = (dim_weight * torch.where(absolute, diff.abs(), diff ** 2)).mean()
             opt.zero_grad()
             err.backward()
             opt.step()

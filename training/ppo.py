@@ -153,6 +153,9 @@ class PPOConfig(BaseConfig):
             raise ValueError(f"expert: must be 'none' or one of {EXPERTS}, got {expert!r}")
         if expert == "teacher" and self.scenario == 1:
             raise ValueError("expert: the teacher searches SIC plans, scenarios 2 and 3 only")
+        if self.cloning.bc_priority_loss not in ("l1", "l2"):
+            raise ValueError("bc_priority_loss: must be 'l1' or 'l2', got "
+                             f"{self.cloning.bc_priority_loss!r}")
         check_scenario(self.scenario, self.mapping)
         if self.generalist and (self.actor != "pairs" or self.mapping not in ("assign", "pack")):
             raise ValueError("generalist: needs actor 'pairs' and mapping 'assign' or 'pack' (no "
