@@ -200,9 +200,10 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
     result is already decided: no candidate's rise exceeds the sensor's weight ``ws`` (its own
     term is at most ``ws``, and a sensor added to a SIC group lowers every other member's
     success: more interference above it, one more step in the chain below it) by more than the
-    rounding ``slack``, so the final threshold ``top - tie ws`` is at most ``ws + slack - tie
-    ws``. A rise at or above that, with no earlier rise within ``tie ws`` of the best so far,
-    is the one the full scan would pick. Rows with a negative or non-finite weight, or a
+    rounding slack (of the heaviest group among the channels not scanned yet), so the final
+    threshold ``top - tie ws`` is at most the larger of the best rise so far and ``ws +
+    slack``, less ``tie ws``. A rise at or above that, with no earlier rise within ``tie ws``
+    of the best so far, is the one the full scan would pick. Rows with a negative or non-finite weight, or a
     non-finite gain (where a NaN can win), always scan in full.
     """
     b, n, m = csi.shape
@@ -221,6 +222,7 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
     terms = np.empty(n + 1)
     scratch = np.empty(n + 1)
     group_weight = np.zeros((b, m))  # the members' weights, the scale of the rounding
+    heavier = np.empty(m)
     early = _can_stop_early(weight, csi, levels)
     largest = 0
     for rank in range(n):
@@ -228,10 +230,13 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
         for r in range(b):
             s = order[r, rank]
             ws = weight[r, s]
-            slack = 1e-12 * (group_weight[r].max() + ws)  # 100x the rounding of any rise
-            decided = ws + slack - tie * ws
+            heaviest = 0.0  # the heaviest group from channel c on: the scale of the slack
+            for c in range(m - 1, -1, -1):
+                heaviest = max(heaviest, group_weight[r, c])
+                heavier[c] = heaviest
             best, top = -1, -np.inf
             for c in range(m):
+                decided = ws + 1e-12 * (heavier[c] + ws) - tie * ws  # 100x any rise's rounding
                 if not allowed[r, s, c]:
                     for lvl in range(n_levels):
                         rise[c * n_levels + lvl] = -np.inf
@@ -245,7 +250,9 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
                         rx, w, count[r, c] + 1, k, noise, radio, log_ok, terms, scratch)
                         - value[r, c])
                     top = max(top, rise[i])
-                    if early[r] and rise[i] >= decided and _first_within(rise, i, top - tie * ws):
+                    threshold = top - tie * ws
+                    if early[r] and rise[i] >= max(decided, threshold) and _first_within(
+                            rise, i, threshold):
                         best = i
                         break
                 if best >= 0:
