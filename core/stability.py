@@ -23,7 +23,7 @@ Kronecker structured, so it is applied factor by factor without forming it. Beca
 is entrywise non-negative, dropping the neglected psi can only lower lambda_n; the error is of
 the order of ``tol`` (1e-12 by default).
 
-Above :data:`MAX_STATES` kept states (``transition`` channels keep 4 levels: 4^M states, M > 11)
+Above :data:`MAX_STATES` kept states (``transition`` channels keep 4 levels: 4^M states, M > 8)
 lambda_n is bounded instead, with the same rigour as the power iteration's stopping rule. For a
 *product* vector ``x = kron(x_0, ..., x_{M-1})`` > 0 the Collatz-Wielandt ratios of
 ``B = diag(psi) kron(P_m)`` are ``(B x)_i / x_i = psi(max_m i_m) prod_m r_m(i_m)`` with
@@ -50,9 +50,9 @@ if TYPE_CHECKING:  # spec imports this module (generate keeps only stable system
 
 DEFAULT_TOLERANCE = 1e-12
 #: Largest number of kept channel states (per sensor) on which lambda_n is computed (one state
-#: vector is 32 MiB at this size, and one Kronecker matvec costs M small GEMMs over it); above
+#: vector is 512 KiB at this size, and one Kronecker matvec costs M small GEMMs over it); above
 #: it, lambda_n is bounded with product vectors (module docstring).
-MAX_STATES = 2**22
+MAX_STATES = 2**16
 #: At or below this many kept states lambda_n comes from dense eigenvalues.
 DENSE_MAX_STATES = 512
 

@@ -210,7 +210,7 @@ def test_no_state_above_tolerance_gives_zero_lambda():
 
 
 def test_too_many_states_are_bounded_not_refused():
-    # All 8 levels useless (psi ~ 1) on 8 channels: 8^8 = 16.7M states > 2^22. Every P = J/8
+    # All 8 levels useless (psi ~ 1) on 8 channels: 8^8 = 16.7M states > MAX_STATES. Every P = J/8
     # (rank one), so lambda = (1/8^8) sum_i psi(max i) is known in closed form.
     gains = [1e-12 * (i + 1) for i in range(8)]
     trans = np.full((1, 8, 8, 8), 1 / 8)
@@ -249,6 +249,15 @@ def test_channel_lambdas_bounds_above_max_states_agree_with_exact_below():
     assert (bounded.lower <= exact.lam * (1 + 1e-10)).all()
     assert (exact.lam <= bounded.upper * (1 + 1e-10)).all()
     np.testing.assert_array_equal(bounded.lam, bounded.upper)
+
+
+@pytest.mark.parametrize("m, exact", [(8, True), (9, False), (11, False)])
+def test_transition_channels_are_exact_up_to_8_channels_then_bounded(m, exact):
+    """4^M kept states per sensor: the power iteration up to M = 8 (65,536 states, a second),
+    the product bounds above (at M = 11, 4^11 states, the power iteration took over 30
+    minutes for 33 sensors)."""
+    report = stability_report(generate(2, m, seed=0, gain_levels="transition"))
+    assert report.states_kept == 4**m and ("bounded" in report.method) != exact
 
 
 def test_transition_systems_generate_at_the_papers_scale():
