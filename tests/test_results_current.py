@@ -35,7 +35,18 @@ def test_the_sweep_tables_are_what_the_committed_cells_give(tmp_path, capsys):
             f"rerun: python -m training.sweep --grid paper --tables-only ({name})"
 
 
-@pytest.mark.parametrize("name", ["shipped.md", "table3.md", "table4.md"])
+def test_the_hard_grid_tables_are_what_its_committed_cells_give(tmp_path):
+    """The hard grid's, its estimate priced from the paper grid's cells (the sweep's default)."""
+    shutil.copytree(RESULTS / "hard" / "cells", tmp_path / "cells")
+    written = tables.write_tables("hard", tmp_path, timing=False, reference=RESULTS)
+    names = {p.name for p in written} - {"fig5a.png", "fig5b.png"}
+    assert names == {"table3.md", "table3.csv", "estimate.md"}
+    for name in names:
+        assert (tmp_path / name).read_text() == (RESULTS / "hard" / name).read_text(), \
+            f"rerun: python -m training.sweep --grid hard --tables-only --no-timing ({name})"
+
+
+@pytest.mark.parametrize("name", ["shipped.md", "table3.md", "table4.md", "hard/table3.md"])
 def test_the_results_page_includes_the_generated_file(name):
     page = (REPO / "docs" / "results.md").read_text()
     assert re.search(rf'^--8<-- "results/{re.escape(name)}"$', page, re.M)

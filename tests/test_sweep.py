@@ -168,6 +168,21 @@ def test_estimate_scales_measured_cells_by_the_input_size():
     assert "| 2 | 0.0 h |" in tb.estimate(grid, cells, machines=(2,), cores=1)
 
 
+def test_estimate_borrows_the_columns_it_has_not_measured_from_a_reference_grid():
+    grid = gr.Grid(((4, 2), (8, 4)))
+    own = {((8, 4), "baselines-s1"): _baseline((8, 4), wall_s=50.0)}
+    reference = {((4, 2), "baselines-s1"): _baseline((4, 2), wall_s=36.0),
+                 ((4, 2), "baselines-s2"): dict(_baseline((4, 2), wall_s=10.0),
+                                                column="baselines-s2", scenario=2)}
+    total, _, count, unknown = tb.estimate_seconds(grid, own, reference)
+    # baselines-s1 is measured here ((8,4) done, (4,2): 50 s scaled by 1/4); baselines-s2
+    # only in the reference ((4,2): 10 s, (8,4): 40 s)
+    assert count == 3 and total == pytest.approx(12.5 + 10.0 + 40.0)
+    assert "n4-m2 baselines-s2" not in unknown and "n4-m2 paper-s1" in unknown
+    assert "(here or in paper)" in tb.estimate(grid, own, reference=reference,
+                                              reference_name="paper")
+
+
 def test_estimate_of_a_cell_run_at_a_smaller_budget_uses_its_own_cost():
     grid = gr.Grid(((6, 3),))
     e = paper_episodes(6, 3)  # 2122

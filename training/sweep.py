@@ -194,6 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="multiply every training budget (quick looks; kept in the results)")
     p.add_argument("--tables-only", action="store_true", help="only rewrite the tables")
     p.add_argument("--no-timing", action="store_true", help="skip Table IV's measurements")
+    p.add_argument("--reference", help="another grid's results folder whose cells estimate the "
+                                       "columns this grid has not measured (default: results/ "
+                                       "for the hard grid, where it has cells)")
     return p
 
 
@@ -209,7 +212,9 @@ def main(argv=None) -> list[Path]:
         if not args.tables_only:
             sweep(args.grid, out, cells=args.cells, scale=args.budget_scale,
                   address=args.address, cpus=args.cpus)
-        written = write_tables(args.grid, out, timing=not args.no_timing)
+        reference = Path(args.reference) if args.reference else (
+            Path("results") if args.grid == "hard" and Path("results/cells").is_dir() else None)
+        written = write_tables(args.grid, out, timing=not args.no_timing, reference=reference)
     for path in written:
         print(path)
     failed = [f"{row_name(r)}/{c.name}" for r, c in chosen

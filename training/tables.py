@@ -222,9 +222,11 @@ def _figure(picked: list, path: Path, title: str, scaled: str) -> list[Path]:
     return [plot([f for f, _ in picked], path, smooth=20, log=True, title=title.format(note))]
 
 
-def estimate_seconds(grid: Grid, cells: dict) -> tuple[float, float, int, list[str]]:
+def estimate_seconds(grid: Grid, cells: dict,
+                     reference: dict | None = None) -> tuple[float, float, int, list[str]]:
     """(total CPU seconds, longest cell, cells estimated, cells without an estimate) of the
-    cells not run at full budget, from the measured ones.
+    cells not run at full budget, from the measured ones (``reference``: another grid's
+    cells, for the columns this one has not measured: the hard grid's from the paper's).
 
     A cell run at a smaller budget gives its own cost per training slot (its evaluation does
     not scale). Otherwise a column's cost per slot and its evaluation (or a baseline cell)
@@ -232,9 +234,12 @@ def estimate_seconds(grid: Grid, cells: dict) -> tuple[float, float, int, list[s
     networks' widths and the env step grow about so); not so the DQN, whose output layer
     grows with N!/(N-M)!: it needs a measured cell of its own row."""
     measured: dict = {}  # column -> (row, record) of its largest full-budget row
-    for (row, column), r in sorted(cells.items(), key=lambda kv: kv[0][0][0] * kv[0][0][1]):
-        if r["budget_scale"] == 1:
-            measured[column] = (row, r)
+    for source in (reference or {}, cells):  # this grid's own cells win
+        own: dict = {}
+        for (row, column), r in sorted(source.items(), key=lambda kv: kv[0][0][0] * kv[0][0][1]):
+            if r["budget_scale"] == 1:
+                own[column] = (row, r)
+        measured |= own
     total, longest, count, unknown = 0.0, 0.0, 0, []
     for row, col in grid_cells(grid):
         r = cells.get((row, col.name))
@@ -255,14 +260,16 @@ def estimate_seconds(grid: Grid, cells: dict) -> tuple[float, float, int, list[s
     return total, longest, count, unknown
 
 
-def estimate(grid: Grid, cells: dict, machines=(1, 4, 16), cores: int = 16) -> str:
+def estimate(grid: Grid, cells: dict, machines=(1, 4, 16), cores: int = 16,
+             reference: dict | None = None, reference_name: str = "") -> str:
     """Markdown: :func:`estimate_seconds` and the wall time on k machines of ``cores`` cores,
     about max(total / (k cores), longest cell) (one CPU per cell)."""
-    total, longest, count, unknown = estimate_seconds(grid, cells)
+    total, longest, count, unknown = estimate_seconds(grid, cells, reference)
     lines = [f"Cells not run at full budget: {count} estimated, {len(unknown)} without a "
-             "measured cell of their column.", "",
-             f"Estimated CPU time of the rest: {total / 3600:.1f} core-hours; the longest cell "
-             f"{longest / 3600:.1f} h.", "",
+             "measured cell of their column"
+             + (f" (here or in {reference_name})." if reference else "."), "",
+             f"Estimated CPU time of the {count} estimated cells: {total / 3600:.1f} "
+             f"core-hours; the longest cell {longest / 3600:.1f} h.", "",
              f"| machines ({cores} cores each) | wall time |", "|---|---|"]
     for k in machines:
         lines.append(f"| {k} | {max(total / (k * cores), longest) / 3600:.1f} h |")
@@ -271,16 +278,22 @@ def estimate(grid: Grid, cells: dict, machines=(1, 4, 16), cores: int = 16) -> s
     return "\n".join(lines)
 
 
-def write_tables(grid_name: str, out, *, timing: bool = True) -> list[Path]:
-    """Table III (md, csv), Table IV, the figures and the estimate from the finished cells."""
+def write_tables(grid_name: str, out, *, timing: bool = True,
+                 reference: Path | None = None) -> list[Path]:
+    """Table III (md, csv), Table IV, the figures and the estimate from the finished cells
+    (``reference``: another grid's results folder, whose cells estimate the columns this grid
+    has not measured)."""
     grid, out = GRIDS[grid_name], Path(out)
     cells = load_cells(out)
+    ref = load_cells(reference) if reference is not None else None
     header = (f"<!-- python -m training.sweep --grid {grid_name}: {len(cells)} finished cells; "
               f"{grid.channels} channels, generate(N, M, seed={SYSTEM_SEED}), evaluation "
               f"{grid.eval_slots} slots x {grid.eval_envs} runs, seed {EVAL_SEED} -->\n\n")
     files = {out / "table3.md": header + table3_markdown(grid, cells),
              out / "table3.csv": table3_csv(grid, cells),
-             out / "estimate.md": header + estimate(grid, cells) + "\n"}
+             out / "estimate.md": header + estimate(grid, cells, reference=ref,
+                                                    reference_name=f"{reference.name}/"
+                                                    if reference else "") + "\n"}
     if timing:
         files[out / "table4.md"] = header + table4_markdown(grid, cells,
                                                            timings(cells, out)) + "\n"
