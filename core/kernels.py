@@ -203,8 +203,8 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
     rounding slack (of the heaviest group among the channels not scanned yet), so the final
     threshold ``top - tie ws`` is at most the larger of the best rise so far and ``ws +
     slack``, less ``tie ws``. A rise at or above that, with no earlier rise within ``tie ws``
-    of the best so far, is the one the full scan would pick. Rows with a negative or non-finite weight, or a
-    non-finite gain (where a NaN can win), always scan in full.
+    of the best so far, is the one the full scan would pick. Rows with a negative or
+    non-finite weight, or a non-finite gain (where a NaN can win), always scan in full.
     """
     b, n, m = csi.shape
     n_levels = levels.shape[-1]
