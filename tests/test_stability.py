@@ -253,9 +253,8 @@ def test_channel_lambdas_bounds_above_max_states_agree_with_exact_below():
 
 @pytest.mark.parametrize("m, exact", [(8, True), (9, False), (11, False)])
 def test_transition_channels_are_exact_up_to_8_channels_then_bounded(m, exact):
-    """4^M kept states per sensor: the power iteration up to M = 8 (65,536 states, a second),
-    the product bounds above (at M = 11, 4^11 states, the power iteration took over 30
-    minutes for 33 sensors)."""
+    """4^M kept states per sensor: the power iteration up to M = 8 (65,536 states), the
+    product bounds above (docs/design.md says why)."""
     report = stability_report(generate(2, m, seed=0, gain_levels="transition"))
     assert report.states_kept == 4**m and ("bounded" in report.method) != exact
 
