@@ -1,6 +1,7 @@
 """Expert iteration on small systems: optimum / greedy / teacher / learner, exact.
 
     python benchmarks/learner_small.py [--seeds 0 1 2 3 4] [--rounds 6] [--grad-steps 600]
+    python benchmarks/learner_small.py --generalist models/generalist-s2 [--sensors 3]
 
 Per ``generate(2, 1, seed, gain_levels="transition")``, Scenario 2, AoI cap 30: the optimum
 and the greedy (``core.optimal``), the rollout teacher (``core.teacher.Teacher``, one slot of
@@ -10,28 +11,58 @@ rounds on the actor's own), each evaluated exactly (the actor through its ``pack
 "agree" columns: on 16 x 400 slots of the learner's own simulated states, the share where the
 policy's allocation is the optimum's (its action table), for the greedy, the teacher and the
 learner. One JSON line per seed, then a markdown table.
+
+``--generalist FOLDER``: the shipped generalist baked for each system (``core.bake``, no
+training) instead of a learner distilled on it; the "learner" columns are then the baked
+generalist's.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from core.bake import bake
 from core.env import RemoteEstimationVectorEnv, split_observation
 from core.optimal import CappedMDP
 from core.policies import make_policy, virtual_action_policy
 from core.spec import generate
 from training.common import set_torch_threads
+from training.evaluate import onnx_mean_fn
 from training.expert import clone, make_expert
 from training.ppo import PPOConfig, make_actor
 
 
 def same(a, b) -> np.ndarray:
     return (a.channel == b.channel).all(-1) & np.isclose(a.power, b.power).all(-1)
+
+
+def distilled(spec, cfg, seed: int):
+    """The pair actor cloned from the teacher on ``spec`` (DAgger), as a policy."""
+    torch.manual_seed(seed)
+    actor = make_actor(cfg, spec)
+    clone(actor, [spec], cfg, seed=seed)
+
+    def mean(aoi, csi):
+        with torch.no_grad():
+            return actor.mean(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
+
+    return virtual_action_policy(mean, spec, 2, "pack")
+
+
+def baked(spec, folder: str):
+    """The generalist in ``folder`` baked for ``spec``, its ONNX session as a policy."""
+    graph = (Path(folder) / "actor.onnx").read_bytes()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "actor.onnx"
+        path.write_bytes(bake(graph, spec, 2, "pack"))
+        return virtual_action_policy(onnx_mean_fn(path), spec, 2, "pack")
 
 
 def row(seed: int, args) -> dict:
@@ -41,30 +72,23 @@ def row(seed: int, args) -> dict:
                           actor="pairs", expert="teacher", teacher_rollout_slots=1,
                           bc_rounds=args.rounds, bc_grad_steps=args.grad_steps,
                           bc_priority_weight=100.0, seed=seed).finalize()
-    torch.manual_seed(seed)
-    actor = make_actor(cfg, spec)
-    clone(actor, spec, cfg, seed=seed)
-
-    def mean(aoi, csi):
-        with torch.no_grad():
-            return actor.mean(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
-
-    learner = virtual_action_policy(mean, spec, 2, "pack")
+    learner = baked(spec, args.generalist) if args.generalist else distilled(spec, cfg, seed)
     mdp = CappedMDP(spec, 2, args.aoi_cap)
     opt = mdp.solve()
-    greedy = make_policy("greedy", spec, 2, mdp.costs)
-    teacher = make_expert(cfg, spec, mdp.costs)
+    policies = {"greedy": make_policy("greedy", spec, 2, mdp.costs), "learner": learner}
+    if args.teacher:
+        policies["teacher"] = make_expert(cfg, spec, mdp.costs)
     out = {"seed": seed, "optimal": opt.cost}
-    for name, policy in (("greedy", greedy), ("teacher", teacher), ("learner", learner)):
+    for name, policy in policies.items():
         out[name] = mdp.evaluate(policy, v0=opt.value).cost
     best = mdp.table_policy(opt.policy)
     env = RemoteEstimationVectorEnv(spec, 2, num_envs=16, mapping="pack", episode_length=400)
     obs, _ = env.reset(seed=1000 + seed)
-    agree = {"greedy": 0, "teacher": 0, "learner": 0}
+    agree = dict.fromkeys(policies, 0)
     for _ in range(400):
         aoi, csi = split_observation(obs, args.sensors, 1)
         want = best(aoi, csi)
-        for name, policy in (("greedy", greedy), ("teacher", teacher), ("learner", learner)):
+        for name, policy in policies.items():
             agree[name] += int(same(policy(aoi, csi), want).sum())
         obs, *_ = env.step_allocation(learner(aoi, csi))
     out |= {f"agree_{k}": v / (16 * 400) for k, v in agree.items()}
@@ -79,20 +103,31 @@ def main() -> None:
     p.add_argument("--aoi-cap", type=int, default=30)
     p.add_argument("--rounds", type=int, default=6)
     p.add_argument("--grad-steps", type=int, default=600)
+    p.add_argument("--teacher", action=argparse.BooleanOptionalAction, default=True,
+                   help="the teacher's columns (its exact evaluation is the slow one at (3,1))")
+    p.add_argument("--generalist", metavar="FOLDER",
+                   help="evaluate this generalist baked for each system instead of a learner")
     args = p.parse_args()
     set_torch_threads(1)
     rows = []
     for seed in args.seeds:
         rows.append(row(seed, args))
         print(json.dumps(rows[-1]), flush=True)
-    print("| system | optimum | greedy | teacher | learner | agree with the optimum: greedy "
-          "/ teacher / learner | s |")
+    who = "baked generalist" if args.generalist else "learner"
+    print(f"| system | optimum | greedy | teacher | {who} | agree with the optimum: greedy "
+          f"/ teacher / {who} | s |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         o = r["optimal"]
+        teacher = (f"{r['teacher'] / o:.4f}", f"{r['agree_teacher']:.3f}") if args.teacher \
+            else ("-", "-")
         print(f"| `generate({args.sensors}, 1, {r['seed']})` | {o:.3f} | {r['greedy'] / o:.4f} | "
-              f"{r['teacher'] / o:.4f} | {r['learner'] / o:.4f} | {r['agree_greedy']:.3f} / "
-              f"{r['agree_teacher']:.3f} / {r['agree_learner']:.3f} | {r['seconds']:.0f} |")
+              f"{teacher[0]} | {r['learner'] / o:.4f} | {r['agree_greedy']:.3f} / "
+              f"{teacher[1]} / {r['agree_learner']:.3f} | {r['seconds']:.0f} |")
+    ratios = {k: [r[k] / r["optimal"] for r in rows] for k in ("greedy", "learner")}
+    g, lr = ratios["greedy"], ratios["learner"]
+    print(f"| mean / worst | | {np.mean(g):.4f} / {max(g):.4f} | | {np.mean(lr):.4f} / "
+          f"{max(lr):.4f} | | |")
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from core.artifact import Card, Optimum  # noqa: E402
+from core.features import CONSTANTS, feature_constants  # noqa: E402
 from core.mapping import to_allocation  # noqa: E402
 from core.optimal import CappedMDP, card_optimum  # noqa: E402
 from core.policies import make_policy, virtual_action_policy  # noqa: E402
@@ -73,9 +74,32 @@ def test_a_short_dagger_round_from_the_teacher_runs():
     set_torch_threads(1)
     torch.manual_seed(0)
     records = []
-    stats = clone(make_actor(cfg, spec), spec, cfg, seed=0, log=records.append)
+    stats = clone(make_actor(cfg, spec), [spec], cfg, seed=0, log=records.append)
     assert stats["rounds"] == 2 and stats["states"] == 2 * 4 * 16
     assert np.isfinite(stats["loss"]) and len(records) == 2
+
+
+def test_pooled_cloning_takes_the_systems_in_turn_each_with_its_own_constants():
+    specs = [generate(3, 1, seed=0, gain_levels="transition"), generate(4, 2, seed=1)]
+    cfg = _cfg(3, 1, pair_hidden=8, bc_rounds=2, bc_envs=2, bc_steps=4, bc_grad_steps=6)
+    set_torch_threads(1)
+    torch.manual_seed(0)
+    actor = make_actor(cfg, specs[0])
+    seen, mean = [], actor.mean
+
+    def recording_mean(aoi, csi, system=None):
+        seen.append((aoi.shape[1], system))
+        return mean(aoi, csi, system)
+
+    actor.mean = recording_mean
+    stats = clone(actor, specs, cfg, seed=0)
+    assert stats["rounds"] == 2 and stats["states"] == 2 * 2 * 2 * 4
+    steps = seen[-6:]  # round 2's Adam steps, after its rollouts
+    assert [n for n, _ in steps] == [3, 4, 3, 4, 3, 4]
+    for n, system in steps:
+        want = feature_constants(specs[n - 3])
+        for name, value in zip(CONSTANTS, system):
+            np.testing.assert_array_equal(value.numpy(), want[name])
 
 
 @pytest.mark.slow
@@ -89,7 +113,7 @@ def test_a_learner_distilled_from_the_teacher_closes_most_of_the_greedys_gap_at_
     set_torch_threads(1)
     torch.manual_seed(0)
     actor = make_actor(cfg, spec)
-    clone(actor, spec, cfg, seed=0)
+    clone(actor, [spec], cfg, seed=0)
 
     def mean(aoi, csi):
         with torch.no_grad():

@@ -110,7 +110,8 @@ def generalist_run(tmp_path_factory):
 
 def test_generalist_trains_on_a_new_system_every_update(generalist_run):
     recs = [json.loads(x) for x in (generalist_run / "metrics.jsonl").read_text().splitlines()]
-    assert sum("bc_round" in r for r in recs) == 2  # one round on each of 2 start systems
+    rounds = [r for r in recs if "bc_round" in r]
+    assert len(rounds) == 1 and rounds[0]["bc_states"] == 2 * 2 * 8  # 2 systems pooled, one round
     updates = [r for r in recs if r.get("update", 0) > 0]
     assert [r["update"] for r in updates] == [1, 2]
     assert all(3 <= r["n_sensors"] <= 5 and 2 <= r["n_channels"] <= 3 for r in updates)

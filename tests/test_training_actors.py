@@ -105,6 +105,6 @@ def test_cloning_keeps_the_greedy_assignment():
                           bc_grad_steps=300).finalize()
     torch.manual_seed(0)
     actor = make_actor(cfg, spec)
-    stats = clone(actor, spec, cfg, seed=0)
+    stats = clone(actor, [spec], cfg, seed=0)
     assert stats["rounds"] == 2 and stats["states"] == 2 * 8 * 32
     assert 0.98 <= _assignment_value_ratio(actor, spec) <= 1 + 1e-9  # never beats the best

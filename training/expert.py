@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from core.env import RemoteEstimationVectorEnv, split_observation
+from core.features import CONSTANTS, feature_constants
 from core.mapping import to_virtual
 from core.policies import BASELINES, make_policy
 
@@ -115,15 +116,22 @@ def absolute_error_dims(cfg, n_sensors: int, n_channels: int) -> torch.Tensor:
     return dims.reshape(-1)
 
 
-def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
+def clone(actor, specs, cfg, seed: int, deadline: float = float("inf"), log=None,
           progress: bool = False) -> dict:
     """Behaviour-clone ``cfg.cloning.expert`` into ``actor`` (in place) with
-    ``cfg.cloning.bc_rounds`` rounds.
+    ``cfg.cloning.bc_rounds`` rounds, on one system or on several pooled.
+
+    Every round rolls out ``cfg.cloning.bc_envs`` envs of every system and labels their
+    states; the Adam steps then take their minibatches from the systems in turn (step ``i``
+    from system ``i mod K``), each with its own constants (``actor.mean``'s ``system``), so a
+    generalist fits all of them at once instead of forgetting the earlier ones.
 
     Parameters
     ----------
-    actor : a training.ppo / training.actors actor (``mean(aoi, csi)``, ``parameters()``).
-    spec : core.spec.SystemSpec; cfg : training.ppo.PPOConfig (the ``bc_*`` fields).
+    actor : a training.ppo / training.actors actor (``mean(aoi, csi)``, ``parameters()``);
+        with more than one system a pair actor (``mean(aoi, csi, system)``).
+    specs : sequence of core.spec.SystemSpec (K >= 1); cfg : training.ppo.PPOConfig (the
+        ``bc_*`` fields).
     seed : seeds the rollouts and the minibatches.
     deadline : ``time.perf_counter()`` value after which no new round starts.
     log : optional callable(record dict), one record per round.
@@ -131,61 +139,93 @@ def clone(actor, spec, cfg, seed: int, deadline: float = float("inf"), log=None,
 
     Returns
     -------
-    dict: ``rounds``, ``states``, ``loss`` (last round's mean squared error), ``wall_s``.
+    dict: ``rounds``, ``states`` (over all systems), ``loss`` (last round's mean weighted
+    error), ``wall_s``.
     """
     t0 = time.perf_counter()
-    n, m = spec.n_sensors, spec.n_channels
-    expert = make_expert(cfg, spec)
-    env = RemoteEstimationVectorEnv(spec, cfg.scenario, num_envs=cfg.cloning.bc_envs,
-                                    mapping=cfg.mapping,
-                                    episode_length=cfg.episode_length)
+    c = cfg.cloning
+    systems = [_ClonedSystem(actor, spec, cfg, pooled=len(specs) > 1) for spec in specs]
     gen = torch.Generator().manual_seed(seed)
-    opt = torch.optim.Adam(actor.parameters(), lr=cfg.cloning.bc_lr)
-    dim_weight = loss_weights(cfg, n, m)
-    absolute = absolute_error_dims(cfg, n, m)
-    states_aoi, states_csi, targets = [], [], []
+    opt = torch.optim.Adam(actor.parameters(), lr=c.bc_lr)
     done, loss = 0, float("nan")
-    rounds = range(cfg.cloning.bc_rounds)
+    rounds = range(c.bc_rounds)
     if progress:
         from tqdm import tqdm
-        rounds = tqdm(rounds, unit="round", dynamic_ncols=True,
-                      desc=f"expert start ({cfg.cloning.expert})")
+        rounds = tqdm(rounds, unit="round", dynamic_ncols=True, desc=f"expert start ({c.expert})")
     for round_ in rounds:
         if time.perf_counter() > deadline:
             break
-        obs, _ = env.reset(seed=seed * 7919 + round_ * cfg.cloning.bc_envs)
-        for _ in range(cfg.cloning.bc_steps):
-            aoi, csi = split_observation(obs, n, m)
-            states_aoi.append(aoi.astype(np.float32))
-            states_csi.append(csi.astype(np.float32))
-            allocation = expert(aoi, csi)
-            targets.append(expert_targets(expert, cfg.scenario, cfg.mapping, spec, aoi, csi,
-                                          allocation))
-            if round_ == 0:
-                obs, *_ = env.step_allocation(allocation)
-            else:
-                with torch.no_grad():
-                    action = actor.mean(torch.from_numpy(states_aoi[-1]),
-                                        torch.from_numpy(states_csi[-1])).numpy()
-                obs, *_ = env.step(action)
-        x_aoi = torch.from_numpy(np.concatenate(states_aoi))
-        x_csi = torch.from_numpy(np.concatenate(states_csi))
-        y = torch.as_tensor(np.concatenate(targets), dtype=torch.float32)
+        for k, system in enumerate(systems):
+            system.collect(seed * 7919 + round_ * c.bc_envs + k * 1_000_003, dagger=round_ > 0)
+        data = [system.data() for system in systems]
         losses = []
-        for _ in range(cfg.cloning.bc_grad_steps):
-            idx = torch.randint(0, y.shape[0], (cfg.cloning.bc_batch,), generator=gen)
-            diff = actor.mean(x_aoi[idx], x_csi[idx]) - y[idx]
-            err = (dim_weight * torch.where(absolute, diff.abs(), diff ** 2)).mean()
+        for step in range(c.bc_grad_steps):
+            system, (x_aoi, x_csi, y) = systems[step % len(systems)], data[step % len(systems)]
+            idx = torch.randint(0, y.shape[0], (c.bc_batch,), generator=gen)
+            diff = system.mean(x_aoi[idx], x_csi[idx]) - y[idx]
+            err = (system.dim_weight * torch.where(system.absolute, diff.abs(), diff ** 2)).mean()
             opt.zero_grad()
             err.backward()
             opt.step()
             losses.append(err.item())
         loss = float(np.mean(losses[-max(1, len(losses) // 10):]))
         done = round_ + 1
+        states = sum(int(y.shape[0]) for _, _, y in data)
         if progress:
-            rounds.set_postfix(loss=f"{loss:.4f}", states=int(y.shape[0]))
+            rounds.set_postfix(loss=f"{loss:.4f}", states=states)
         if log is not None:
-            log({"bc_round": done, "bc_states": int(y.shape[0]), "bc_loss": loss,
+            log({"bc_round": done, "bc_states": states, "bc_loss": loss,
                  "bc_s": round(time.perf_counter() - t0, 2)})
-    return {"rounds": done, "states": sum(len(a) for a in states_aoi), "loss": loss,
+    return {"rounds": done, "states": sum(system.states for system in systems), "loss": loss,
             "wall_s": time.perf_counter() - t0}
+
+
+class _ClonedSystem:
+    """One system of :func:`clone`: its env, expert, loss weights and labelled states."""
+
+    def __init__(self, actor, spec, cfg, pooled: bool):
+        n, m = spec.n_sensors, spec.n_channels
+        self.spec, self.cfg, self.n, self.m = spec, cfg, n, m
+        self.expert = make_expert(cfg, spec)
+        self.env = RemoteEstimationVectorEnv(spec, cfg.scenario, num_envs=cfg.cloning.bc_envs,
+                                             mapping=cfg.mapping,
+                                             episode_length=cfg.episode_length)
+        self.dim_weight = loss_weights(cfg, n, m)
+        self.absolute = absolute_error_dims(cfg, n, m)
+        if pooled:  # its own constants, whatever system the actor has loaded
+            consts = feature_constants(spec)
+            system = tuple(torch.from_numpy(consts[name]) for name in CONSTANTS)
+            self.mean = lambda aoi, csi: actor.mean(aoi, csi, system)
+        else:
+            self.mean = actor.mean
+        self.aoi, self.csi, self.targets = [], [], []
+
+    @property
+    def states(self) -> int:
+        return sum(len(a) for a in self.aoi)
+
+    def collect(self, seed: int, dagger: bool) -> None:
+        """One round's ``bc_steps`` slots: the expert's rollouts, or (``dagger``) the actor's
+        deterministic ones; every state labelled by the expert."""
+        cfg, n, m = self.cfg, self.n, self.m
+        obs, _ = self.env.reset(seed=seed)
+        for _ in range(cfg.cloning.bc_steps):
+            aoi, csi = split_observation(obs, n, m)
+            self.aoi.append(aoi.astype(np.float32))
+            self.csi.append(csi.astype(np.float32))
+            allocation = self.expert(aoi, csi)
+            self.targets.append(expert_targets(self.expert, cfg.scenario, cfg.mapping,
+                                               self.spec, aoi, csi, allocation))
+            if not dagger:
+                obs, *_ = self.env.step_allocation(allocation)
+                continue
+            with torch.no_grad():
+                action = self.mean(torch.from_numpy(self.aoi[-1]),
+                                   torch.from_numpy(self.csi[-1])).numpy()
+            obs, *_ = self.env.step(action)
+
+    def data(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(aoi, csi, targets) of every state so far."""
+        return (torch.from_numpy(np.concatenate(self.aoi)),
+                torch.from_numpy(np.concatenate(self.csi)),
+                torch.as_tensor(np.concatenate(self.targets), dtype=torch.float32))

@@ -74,12 +74,8 @@ class Generalist(PPO):
         self.critic.load_system(spec)
 
     def _expert_start(self, run: Run, progress: bool) -> None:
-        for k in range(self.cfg.draws.bc_systems):
-            spec = draw_system(self.cfg, BC_DRAWS + k)
-            self.actor.load_system(spec)
-            clone(self.actor, spec, self.cfg, self.cfg.seed + k, run.deadline, run.log.write,
-                  progress)
-        self.actor.load_system(self.spec)
+        specs = [draw_system(self.cfg, BC_DRAWS + k) for k in range(self.cfg.draws.bc_systems)]
+        clone(self.actor, specs, self.cfg, self.cfg.seed, run.deadline, run.log.write, progress)
 
     def update(self, update: int) -> dict:
         self._use_system(draw_system(self.cfg, update))

@@ -62,7 +62,8 @@ class DrawConfig:
     families: tuple[str, ...] = ("paper", "transition")
     """Channel families (core.spec.GAIN_LEVEL_PRESETS), drawn uniformly."""
     bc_systems: int = 12
-    """Systems cloned in turn at the expert start (cloning.bc_rounds rounds each)."""
+    """Systems cloned at the expert start, pooled: every cloning round labels states of each
+    and the Adam steps take them in turn (``training.expert.clone``)."""
     val_systems: int = 4
     """Held-out drawn systems of the periodic evaluation, which is then the mean ratio of the
     actor's average sum MSE to the greedy's on them (same seeds)."""
@@ -305,7 +306,7 @@ class PPO:
         self.expert = make_expert(cfg, spec) if self.use_expert else None
 
     def _expert_start(self, run: Run, progress: bool) -> None:
-        clone(self.actor, self.spec, self.cfg, self.cfg.seed, run.deadline, run.log.write,
+        clone(self.actor, [self.spec], self.cfg, self.cfg.seed, run.deadline, run.log.write,
               progress)
 
     def _warm_start(self, path) -> None:
