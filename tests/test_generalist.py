@@ -96,6 +96,19 @@ def test_draws_are_deterministic_and_in_range():
     assert {is_hard(s) for s in specs} == {True, False}  # both families are drawn
 
 
+def test_log_scale_draws_as_many_systems_per_doubling_of_n():
+    cfg = PPOConfig.build(scenario=2, actor="pairs", mapping="pack", generalist=True,
+                          sensors_range=(2, 15), channels_range=(1, 8), sensors_scale="log",
+                          families=("paper",)).finalize()
+    n = np.array([draw_system(cfg, k).n_sensors for k in range(600)])
+    assert n.min() == 2 and n.max() <= 15
+    counts = [np.sum((n >= lo) & (n < 2 * lo)) for lo in (2, 4, 8)]  # 2-3, 4-7, 8-15
+    assert all(abs(c - 200) < 45 for c in counts), counts  # uniform N: 86, 171, 343
+    with pytest.raises(ValueError, match="sensors_scale"):
+        PPOConfig.build(scenario=2, actor="pairs", mapping="pack", generalist=True,
+                        sensors_scale="square").finalize()
+
+
 def test_generalist_config_refuses_a_size_bound_actor():
     with pytest.raises(ValueError, match="generalist: needs actor 'pairs'"):
         PPOConfig.build(scenario=2, actor="mlp", mapping="proposed", generalist=True).finalize()

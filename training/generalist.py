@@ -32,7 +32,8 @@ MAX_REDRAWS = 20
 
 
 def draw_system(cfg: PPOConfig, index: int) -> SystemSpec:
-    """The ``index``-th system of the run: N, SCR, family from the config's ranges.
+    """The ``index``-th system of the run: N (``sensors_scale``), SCR, family from the config's
+    ranges.
 
     A draw whose system cannot be made stabilisable (``core.spec.generate`` gives up) is
     redrawn, up to ``MAX_REDRAWS`` times.
@@ -41,7 +42,11 @@ def draw_system(cfg: PPOConfig, index: int) -> SystemSpec:
         seq = np.random.SeedSequence([cfg.seed, index, attempt])
         rng = np.random.default_rng(seq)
         family = str(rng.choice(cfg.draws.families))
-        n = int(rng.integers(cfg.draws.sensors_range[0], cfg.draws.sensors_range[1] + 1))
+        lo, hi = cfg.draws.sensors_range
+        if cfg.draws.sensors_scale == "log":
+            n = min(hi, int(np.exp(rng.uniform(np.log(lo), np.log(hi + 1)))))
+        else:
+            n = int(rng.integers(lo, hi + 1))
         top = cfg.draws.channels_range[1]
         if family == "transition":
             top = min(top, TRANSITION_MAX_CHANNELS)

@@ -54,7 +54,11 @@ class DrawConfig:
     ``cfg.draws``."""
 
     sensors_range: tuple[int, int] = (6, 50)
-    """N is drawn uniformly from this closed range."""
+    """N is drawn from this closed range (``sensors_scale``)."""
+    sensors_scale: str = "linear"
+    """"linear": N uniform over the range; "log": log N uniform (N = floor(exp(u)), u uniform
+    on [log lo, log(hi + 1))), as many draws per doubling of N, so small systems, where the
+    teacher's targets differ most from system to system, are not outnumbered."""
     channels_range: tuple[int, int] = (2, 25)
     """M = round(N / SCR), clipped to this closed range."""
     scr_range: tuple[float, float] = (1.5, 3.0)
@@ -161,6 +165,9 @@ class PPOConfig(BaseConfig):
         if self.generalist and (self.actor != "pairs" or self.mapping not in ("assign", "pack")):
             raise ValueError("generalist: needs actor 'pairs' and mapping 'assign' or 'pack' (no "
                              "weight of theirs depends on N or M)")
+        if self.draws.sensors_scale not in ("linear", "log"):
+            raise ValueError("sensors_scale: must be 'linear' or 'log', got "
+                             f"{self.draws.sensors_scale!r}")
         for name in ("sensors_range", "channels_range", "scr_range", "families"):
             setattr(self.draws, name, tuple(getattr(self.draws, name)))
         self.finalize_base()
