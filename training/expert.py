@@ -170,7 +170,7 @@ def clone(actor, specs, cfg, seed: int, deadline: float = float("inf"), log=None
             losses.append(err.item())
         loss = float(np.mean(losses[-max(1, len(losses) // 10):]))
         done = round_ + 1
-        states = sum(int(y.shape[0]) for _, _, y in data)
+        states = sum(system.states for system in systems)
         if progress:
             rounds.set_postfix(loss=f"{loss:.4f}", states=states)
         if log is not None:

@@ -235,11 +235,9 @@ def estimate_seconds(grid: Grid, cells: dict,
     grows with N!/(N-M)!: it needs a measured cell of its own row."""
     measured: dict = {}  # column -> (row, record) of its largest full-budget row
     for source in (reference or {}, cells):  # this grid's own cells win
-        largest: dict = {}
         for (row, column), r in sorted(source.items(), key=lambda kv: kv[0][0][0] * kv[0][0][1]):
             if r["budget_scale"] == 1:
-                largest[column] = (row, r)
-        measured |= largest
+                measured[column] = (row, r)
     total, longest, count, unknown = 0.0, 0.0, 0, []
     for row, col in grid_cells(grid):
         r = cells.get((row, col.name))
