@@ -35,10 +35,14 @@ the commit before a change, ``git archive <commit> | tar -x -C DIR``) by a secon
 this one, and measures each model's HTTP runs on both servers one after the other; the table
 then adds the baseline's p50 and CPU per request and the ratios new / baseline (the ratios
 are what to compare: both servers see the same load at nearly the same time).
+``--baseline-models DIR`` has the baseline server serve that models folder instead (the
+models before a retraining, under the same ids), with this checkout's code unless
+``--baseline`` names another.
 
     .venv/bin/python benchmarks/service_latency.py            # ~5 minutes
     .venv/bin/python benchmarks/service_latency.py --seconds 2 --sizes 10x5
     .venv/bin/python benchmarks/service_latency.py --baseline /tmp/before --only 'n10-m5'
+    .venv/bin/python benchmarks/service_latency.py --baseline-models /tmp/before/models
 """
 
 from __future__ import annotations
@@ -78,6 +82,21 @@ def build_standins(root: Path, sizes, scenarios) -> None:
         for s in scenarios:
             write_model(root, f"s{s}-n{n}-m{m}-standin", s, n, m, seed=s,
                         hidden=hidden_sizes(n, m))
+
+
+def link_models(source: Path, dest: Path) -> set:
+    """Link every model folder of ``source`` into ``dest`` (made if missing); the (N, M) of
+    the servable ones (generalists are baked, not served)."""
+    dest.mkdir(parents=True, exist_ok=True)
+    have = set()
+    folders = sorted(p for p in source.iterdir() if p.is_dir()) if source.is_dir() else []
+    for folder in folders:
+        if (folder / "actor.onnx").is_file() and (folder / "card.json").is_file():
+            (dest / folder.name).symlink_to(folder.resolve(), target_is_directory=True)
+            card = orjson.loads((folder / "card.json").read_bytes())
+            if card.get("kind") != "generalist":
+                have.add((card["n_sensors"], card["n_channels"]))
+    return have
 
 
 def random_states(model, rng, count):
@@ -315,29 +334,32 @@ def main(argv=None) -> int:
     ap.add_argument("--only", default=None, help="regex: time only the models whose id matches")
     ap.add_argument("--baseline", type=Path, default=None,
                     help="another checkout to serve beside this one (before/after ratios)")
+    ap.add_argument("--baseline-models", type=Path, default=None,
+                    help="the baseline server's models folder, under the same ids (default: "
+                         "the same models; alone: this checkout serves both)")
     ap.add_argument("--seconds", type=float, default=3.0, help="length of each HTTP run")
     ap.add_argument("--client", choices=("auto", "wrk", "lean"), default="auto")
     args = ap.parse_args(argv)
     use_wrk = args.client == "wrk" or (args.client == "auto" and shutil.which("wrk") is not None)
 
-    # One folder to serve: the shipped models (linked) plus stand-ins for the sizes they miss.
+    # One folder to serve: the shipped models (linked) plus stand-ins for the sizes they miss;
+    # with --baseline-models, a second one for the baseline server, the same stand-ins in it.
     tmp = Path(tempfile.mkdtemp(prefix="service-bench-"))
     shipped_dir = args.models or DEFAULT_MODELS_DIR
-    have = set()
-    folders = sorted(p for p in shipped_dir.iterdir() if p.is_dir()) if shipped_dir.is_dir() else []
-    for folder in folders:
-        if (folder / "actor.onnx").is_file() and (folder / "card.json").is_file():
-            (tmp / folder.name).symlink_to(folder.resolve(), target_is_directory=True)
-            card = orjson.loads((folder / "card.json").read_bytes())
-            if card.get("kind") != "generalist":  # generalists are baked, not served
-                have.add((card["n_sensors"], card["n_channels"]))
+    have = link_models(shipped_dir, tmp / "new")
     sizes = [tuple(int(x) for x in s.split("x")) for s in args.sizes.split(",")]
     missing = [nm for nm in sizes if nm not in have] if args.standins is None else \
         [tuple(int(x) for x in s.split("x")) for s in args.standins.split(",")]
-    build_standins(tmp, missing, [int(s) for s in args.scenarios.split(",")])
+    build_standins(tmp / "standins", missing, [int(s) for s in args.scenarios.split(",")])
+    link_models(tmp / "standins", tmp / "new")
+    base_dir = tmp / "new"
+    if args.baseline_models is not None:
+        base_dir = tmp / "base"
+        link_models(args.baseline_models, base_dir)
+        link_models(tmp / "standins", base_dir)
     source = (f"shipped models of {shipped_dir} at {sorted(have) or 'no size'}; untrained "
               f"stand-ins (paper actor sizes, onnx.helper) at {missing or 'no size'}")
-    models_dir = tmp
+    models_dir = tmp / "new"
     try:
         registry = load_registry(Settings(models_dir=models_dir))
         in_process = InProcessApp(models_dir)
@@ -346,8 +368,9 @@ def main(argv=None) -> int:
         rng = np.random.default_rng(0)
         rows = []
         proc = start_server(models_dir, free_port())
-        base = None if args.baseline is None else start_server(models_dir, free_port(),
-                                                               args.baseline.resolve())
+        compare = args.baseline is not None or args.baseline_models is not None
+        base = None if not compare else start_server(base_dir, free_port(),
+                                                     (args.baseline or REPO).resolve())
         servers = [proc] if base is None else [proc, base]
 
         def runs(path, bodies, conns):
@@ -395,14 +418,14 @@ def main(argv=None) -> int:
     head = ["model", "(N,M)", "sc", "mapping", "ort p50", "decide p50", "app p50", "HTTP p50",
             "HTTP p99", "server CPU/req", "req/s 8c", "B", "batch dec/s", "batch CPU/dec",
             "non-2xx"]
-    if args.baseline is not None:
+    if compare:
         head += ["base HTTP p50", "p50 new/base", "base CPU/req", "CPU new/base",
                  "base batch dec/s", "batch dec/s new/base"]
     print("| " + " | ".join(head) + " |")
     print("|" + "|".join("---" for _ in head) + "|")
 
     def ratio_cells(lat, bat, b):
-        if args.baseline is None:
+        if not compare:
             return ""
         new, old = lat
         return (f" {old['p50'] / 1e3:.3f} ms | {new['p50'] / old['p50']:.2f} | "
@@ -414,7 +437,7 @@ def main(argv=None) -> int:
     print(f"| no-op GET /healthz | - | - | - | - | - | - | {noop_1[0]['p50'] / 1e3:.3f} ms | "
           f"{noop_1[0]['p99'] / 1e3:.3f} ms | {noop_1[0]['cpu_us']:.0f} us | "
           f"{noop_8[0]['rps']:.0f} | - | - | - | {bad} |"
-          + ratio_cells(noop_1, None, 0) + (" - | - |" if args.baseline is not None else ""))
+          + ratio_cells(noop_1, None, 0) + (" - | - |" if compare else ""))
     for mid, nm, sc, mapping, o, d, a, lat, thr, b, bat, bad in rows:
         print(f"| {mid} | {nm} | {sc} | {mapping} | {o:.0f} us | {d:.0f} us | {a:.0f} us | "
               f"{lat[0]['p50'] / 1e3:.3f} ms | {lat[0]['p99'] / 1e3:.3f} ms | "
@@ -427,10 +450,11 @@ def main(argv=None) -> int:
           "server CPU/req: the server process's CPU time per request over that run (robust to "
           "a loaded machine, unlike wall-clock figures). req/s 8c: 8 connections. batch dec/s: "
           "B states per request, one connection; batch CPU/dec: server CPU per decision there."
-          + ("" if args.baseline is None else
-             f" base: the same runs against the checkout {args.baseline}, served beside this "
-             "one, each right after this one's; new/base: this checkout's figure over the "
-             "baseline's (below 1: faster, for p50 and CPU; above 1 for dec/s)."))
+          + ("" if not compare else
+             f" base: the same runs against the checkout {args.baseline or REPO} serving "
+             f"{args.baseline_models or shipped_dir}, beside this one, each right after this "
+             "one's; new/base: this one's figure over the baseline's (below 1: faster, for p50 "
+             "and CPU; above 1 for dec/s)."))
     return 0
 
 

@@ -28,7 +28,7 @@ def test_both_learners_extend_one_base_and_each_section_is_defined_once():
     assert len(names) == len(set(names)) and not set(names) & top
 
 
-@pytest.mark.parametrize("model", ["s2-n10-m5", "hard-s2-n10-m5"])
+@pytest.mark.parametrize("model", ["s2-n20-m10", "small-s2-n3-m1"])
 def test_a_shipped_cards_flat_config_migrates(model):
     flat = json.loads((ROOT / "models" / model / "card.json").read_text())["training"]["config"]
     assert "bc_rounds" in flat and "cloning" not in flat  # saved before the nesting
