@@ -28,9 +28,11 @@ def test_both_learners_extend_one_base_and_each_section_is_defined_once():
     assert len(names) == len(set(names)) and not set(names) & top
 
 
-@pytest.mark.parametrize("model", ["s2-n20-m10", "small-s2-n3-m1"])
+@pytest.mark.parametrize("model", ["s2-n10-m5", "hard-s2-n10-m5"])
 def test_a_shipped_cards_flat_config_migrates(model):
-    flat = json.loads((ROOT / "models" / model / "card.json").read_text())["training"]["config"]
+    """The training configs of two cards as shipped before the nesting (tests/data, kept from
+    d4903ed: the shipped models have since been retrained)."""
+    flat = json.loads((ROOT / "tests" / "data" / f"flat-config-{model}.json").read_text())
     assert "bc_rounds" in flat and "cloning" not in flat  # saved before the nesting
     cfg = PPOConfig.from_dict(flat)
     for key, value in flat.items():
