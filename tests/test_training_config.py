@@ -29,7 +29,7 @@ def test_both_learners_extend_one_base_and_each_section_is_defined_once():
 
 
 @pytest.mark.parametrize("model", ["s2-n10-m5", "hard-s2-n10-m5"])
-def test_a_shipped_cards_flat_config_migrates(model):
+def test_a_flat_config_saved_before_the_nesting_migrates(model):
     """The training configs of two cards as shipped before the nesting (tests/data, kept from
     d4903ed: the shipped models have since been retrained)."""
     flat = json.loads((ROOT / "tests" / "data" / f"flat-config-{model}.json").read_text())
