@@ -1,6 +1,7 @@
 """Expert iteration on small systems: optimum / greedy / teacher / learner, exact.
 
     python benchmarks/learner_small.py [--seeds 0 1 2 3 4] [--rounds 6] [--grad-steps 600]
+        [--set FIELD=VALUE ...]
     python benchmarks/learner_small.py --generalist models/generalist-s2 [--sensors 3]
 
 Per ``generate(2, 1, seed, gain_levels="transition")``, Scenario 2, AoI cap 30: the optimum
@@ -37,6 +38,7 @@ from training.common import set_torch_threads
 from training.evaluate import onnx_mean_fn
 from training.expert import clone, make_expert
 from training.ppo import PPOConfig, make_actor
+from training.recipes import parse_sets
 
 
 def same(a, b) -> np.ndarray:
@@ -68,10 +70,11 @@ def baked(spec, folder: str):
 def row(seed: int, args) -> dict:
     t0 = time.perf_counter()
     spec = generate(args.sensors, 1, seed=seed, gain_levels="transition")
-    cfg = PPOConfig.build(scenario=2, n_sensors=args.sensors, n_channels=1, mapping="pack",
-                          actor="pairs", expert="teacher", teacher_rollout_slots=1,
-                          bc_rounds=args.rounds, bc_grad_steps=args.grad_steps,
-                          bc_priority_weight=100.0, seed=seed).finalize()
+    fields = dict(scenario=2, n_sensors=args.sensors, n_channels=1, mapping="pack",
+                  actor="pairs", expert="teacher", teacher_rollout_slots=1,
+                  bc_rounds=args.rounds, bc_grad_steps=args.grad_steps,
+                  bc_priority_weight=100.0, seed=seed)
+    cfg = PPOConfig.build(**(fields | parse_sets(PPOConfig, args.set))).finalize()
     learner = baked(spec, args.generalist) if args.generalist else distilled(spec, cfg, seed)
     mdp = CappedMDP(spec, 2, args.aoi_cap)
     opt = mdp.solve()
@@ -103,6 +106,9 @@ def main() -> None:
     p.add_argument("--aoi-cap", type=int, default=30)
     p.add_argument("--rounds", type=int, default=6)
     p.add_argument("--grad-steps", type=int, default=600)
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a field of the learner's PPOConfig (repeatable), e.g. "
+                        "bc_lr_end=0.05")
     p.add_argument("--teacher", action=argparse.BooleanOptionalAction, default=True,
                    help="the teacher's columns (its exact evaluation is the slow one at (3,1))")
     p.add_argument("--generalist", metavar="FOLDER",

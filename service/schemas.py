@@ -252,7 +252,7 @@ def parse_body(model: type[_Request], body: bytes) -> _Request:
         # every member; the one that got deepest into the input is the one meant.
         first = max(errors, key=lambda e: e["field"].count("["))
         raise ApiError(422, first["field"], first["message"], errors=errors) from None
-    twice = _repeated_key(model, body)
+    twice = _repeated_key(model, body, len(parsed.model_fields_set))
     if twice is not None:
         raise ApiError(422, twice, "given twice in the body; give each key once")
     return parsed
@@ -271,13 +271,17 @@ def _reject_repeats(pairs: list) -> dict:
     return dict(pairs)
 
 
-def _repeated_key(model: type[_Request], body: bytes) -> str | None:
-    """A key that occurs twice in an object of the (valid) JSON ``body``, or None.
+def _repeated_key(model: type[_Request], body: bytes, given: int) -> str | None:
+    """A key that occurs twice in an object of the (valid) JSON ``body`` that holds ``given``
+    distinct keys, or None.
 
     A flat body without escapes (the allocate routes' bodies: every string is a key) is
-    checked by counting its keys, ~1 us; any other by a second parse, keeping every pair.
+    checked by counting its quotes (two per key, each key once: ``2 given``), and the key
+    named by counting each; any other by a second parse, keeping every pair.
     """
     if model.flat and b"\\" not in body:
+        if body.count(b'"') == 2 * given:
+            return None
         return next((k for k in model.model_fields if body.count(f'"{k}"'.encode()) > 1), None)
     try:
         json.loads(body, object_pairs_hook=_reject_repeats)

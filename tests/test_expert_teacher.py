@@ -79,6 +79,23 @@ def test_a_short_dagger_round_from_the_teacher_runs():
     assert np.isfinite(stats["loss"]) and len(records) == 2
 
 
+def test_the_cloning_rate_decays_linearly_to_its_last_value():
+    spec = generate(3, 1, seed=0, gain_levels="transition")
+    set_torch_threads(1)
+    rates = {}
+    for end in (1.0, 0.1):
+        cfg = _cfg(3, 1, pair_hidden=8, bc_rounds=2, bc_envs=2, bc_steps=4, bc_grad_steps=5,
+                   bc_lr=1e-3, bc_lr_end=end)
+        records = []
+        clone(make_actor(cfg, spec), [spec], cfg, seed=0, log=records.append)
+        rates[end] = [r["bc_lr"] for r in records]
+    assert rates[1.0] == [1e-3, 1e-3]  # constant, bit for bit: the recipes of before
+    # 10 steps, 9 decays of 0.9e-3 / 9: after round 1's 5 steps 1e-3 - 5e-4, the last at 1e-4
+    np.testing.assert_allclose(rates[0.1], [5e-4, 1e-4], rtol=1e-9)
+    with pytest.raises(ValueError, match="bc_lr_end"):
+        _cfg(3, 1, bc_lr_end=1.5)
+
+
 def test_pooled_cloning_takes_the_systems_in_turn_each_with_its_own_constants():
     specs = [generate(3, 1, seed=0, gain_levels="transition"), generate(4, 2, seed=1)]
     cfg = _cfg(3, 1, pair_hidden=8, bc_rounds=2, bc_envs=2, bc_steps=4, bc_grad_steps=6)

@@ -236,3 +236,21 @@ def test_a_cell_line_prints_its_mean_as_the_tables_do():
     assert sw._summary(record) == "1.55e+25 after 16 episodes"
     baselines = {"kind": "baselines", "best": "greedy", "results": {"greedy": {"mean": 22.6949}}}
     assert sw._summary(baselines) == "best baseline greedy 22.69"
+
+
+def test_the_hard_grid_distils_our_recipe_from_the_teacher_in_scenarios_2_and_3():
+    from training.recipes import compose
+    for grid_name, experts in (("hard", ("greedy", "teacher", "teacher")),
+                               ("paper", ("greedy", "greedy", "greedy"))):
+        grid = gr.GRIDS[grid_name]
+        for scenario, want in zip((1, 2, 3), experts):
+            col = gr.COLUMN[f"ours-s{scenario}"]
+            overrides = gr.cell_overrides(grid, col)
+            cfg = compose(col.recipe, scenario, gr.system(grid, ROW), **overrides).cfg
+            assert cfg.cloning.expert == want, (grid_name, scenario)
+            if want == "teacher":
+                assert cfg.cloning.bc_rounds == 10 and cfg.cloning.bc_envs == 16
+    both = gr.Grid(((4, 2),), overrides={"ours": {"bc_rounds": 1, "bc_envs": 4},
+                                         "ours-s2": {"bc_rounds": 10}})
+    assert gr.cell_overrides(both, gr.COLUMN["ours-s2"]) == {"bc_rounds": 10, "bc_envs": 4}
+    assert gr.cell_overrides(both, gr.COLUMN["ours-s3"]) == {"bc_rounds": 1, "bc_envs": 4}

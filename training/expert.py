@@ -49,6 +49,10 @@ class CloningConfig:
     """Cloning minibatch size."""
     bc_lr: float = 1e-3
     """Cloning learning rate."""
+    bc_lr_end: float = 1.0
+    """The learning rate of the last cloning step, as a fraction of ``bc_lr``: decayed
+    linearly over every round's steps (1: constant). Adam's steps at a constant rate leave
+    the priorities a noise the ``pack`` mapping amplifies (``loss_weights``)."""
     bc_priority_weight: float = 1.0
     """Mapping "pack": weight of the priorities' squared errors in the cloning loss (the
     others' is 1; :func:`loss_weights`). Above 1 where the expert reorders the packing, as the
@@ -147,6 +151,8 @@ def clone(actor, specs, cfg, seed: int, deadline: float = float("inf"), log=None
     systems = [_ClonedSystem(actor, spec, cfg, pooled=len(specs) > 1) for spec in specs]
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(actor.parameters(), lr=c.bc_lr)
+    decay = torch.optim.lr_scheduler.LinearLR(opt, 1.0, c.bc_lr_end,
+                                              max(1, c.bc_rounds * c.bc_grad_steps - 1))
     done, loss = 0, float("nan")
     rounds = range(c.bc_rounds)
     if progress:
@@ -167,6 +173,7 @@ def clone(actor, specs, cfg, seed: int, deadline: float = float("inf"), log=None
             opt.zero_grad()
             err.backward()
             opt.step()
+            decay.step()
             losses.append(err.item())
         loss = float(np.mean(losses[-max(1, len(losses) // 10):]))
         done = round_ + 1
@@ -175,7 +182,7 @@ def clone(actor, specs, cfg, seed: int, deadline: float = float("inf"), log=None
             rounds.set_postfix(loss=f"{loss:.4f}", states=states)
         if log is not None:
             log({"bc_round": done, "bc_states": states, "bc_loss": loss,
-                 "bc_s": round(time.perf_counter() - t0, 2)})
+                 "bc_lr": opt.param_groups[0]["lr"], "bc_s": round(time.perf_counter() - t0, 2)})
     return {"rounds": done, "states": sum(system.states for system in systems), "loss": loss,
             "wall_s": time.perf_counter() - t0}
 

@@ -85,7 +85,8 @@ COLUMN = {c.name: c for c in COLUMNS}
 @dataclass(frozen=True)
 class Grid:
     """Rows (N, M), their channel family, the evaluation, and config overrides per learner
-    ("paper", "ours", "dqn") that stand before ``--budget-scale`` (only the smoke grid has any)."""
+    ("paper", "ours", "dqn") or per column ("ours-s2", over its learner's) that stand before
+    ``--budget-scale`` (:func:`cell_overrides`)."""
     rows: tuple[tuple[int, int], ...]
     channels: str = "paper"
     eval_slots: int = 10_000
@@ -93,9 +94,16 @@ class Grid:
     overrides: dict = field(default_factory=dict)
 
 
+#: Our recipe on transition channels in Scenarios 2 and 3: the learner the optimum's work ships
+#: (``hard-s2-n10-m5``'s), distilled from the one-slot teacher (``core.teacher``) before PPO.
+#: In Scenario 1 the teacher has nothing to search (no SIC plans): the greedy start stays.
+TEACHER_START = {"expert": "teacher", "bc_rounds": 10, "bc_envs": 16, "bc_grad_steps": 400,
+                 "bc_priority_weight": 100.0}
+
 GRIDS = {
     "paper": Grid(tuple(PAPER_TABLE3)),
-    "hard": Grid(tuple(PAPER_TABLE3), channels="transition"),
+    "hard": Grid(tuple(PAPER_TABLE3), channels="transition",
+                 overrides={"ours-s2": TEACHER_START, "ours-s3": TEACHER_START}),
     "smoke": Grid(((4, 2),), eval_slots=200, eval_envs=2, overrides={
         "paper": {"episodes": 16, "eval_every": 1, "eval_slots": 50},
         "ours": {"episodes": 16, "eval_every": 1, "eval_slots": 50, "confirm_slots": 100,
@@ -153,10 +161,15 @@ def system(grid: Grid, row) -> SystemSpec:
     return generate(row[0], row[1], seed=SYSTEM_SEED, gain_levels=grid.channels)
 
 
+def cell_overrides(grid: Grid, col: Column) -> dict:
+    """The config overrides of ``col``'s cells on ``grid``: its learner's, then its own."""
+    return {**grid.overrides.get(col.recipe, {}), **grid.overrides.get(col.name, {})}
+
+
 def full_episodes(grid: Grid, row, col: Column) -> int:
     """A learner cell's training episodes at budget scale 1: the grid's override, else 800
     for our recipe (PPO after its expert start), else the paper's E (Table II)."""
-    override = grid.overrides.get(col.recipe, {})
+    override = cell_overrides(grid, col)
     if "episodes" in override:
         return override["episodes"]
     return default_episodes(col.recipe, *row)

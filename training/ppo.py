@@ -161,6 +161,8 @@ class PPOConfig(BaseConfig):
         if self.cloning.bc_priority_loss not in ("l1", "l2"):
             raise ValueError("bc_priority_loss: must be 'l1' or 'l2', got "
                              f"{self.cloning.bc_priority_loss!r}")
+        if not 0.0 <= self.cloning.bc_lr_end <= 1.0:
+            raise ValueError(f"bc_lr_end: must be in [0, 1], got {self.cloning.bc_lr_end!r}")
         check_scenario(self.scenario, self.mapping)
         if self.generalist and (self.actor != "pairs" or self.mapping not in ("assign", "pack")):
             raise ValueError("generalist: needs actor 'pairs' and mapping 'assign' or 'pack' (no "

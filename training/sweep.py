@@ -44,8 +44,8 @@ from pathlib import Path
 from core.cli import user_errors
 from training.common import atomic_write_json, read_jsonl
 from training.grid import (COLUMN, EPISODE_SLOTS, EVAL_SEED, GRIDS, Column, Grid,
-                           cell_model_id, cell_name, cell_path, full_episodes, grid_cells,
-                           row_name, select, system)
+                           cell_model_id, cell_name, cell_overrides, cell_path, full_episodes,
+                           grid_cells, row_name, select, system)
 from training.tables import fmt, write_tables
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -92,7 +92,7 @@ def _learner(grid_name: str, spec, row, col: Column, scale: float, out: Path) ->
     grid = GRIDS[grid_name]
     run_dir = out / "runs" / row_name(row) / cell_name(col.name, scale)
     ckpt = run_dir / "checkpoint.pt"
-    overrides = {k: v for k, v in grid.overrides.get(col.recipe, {}).items() if k != "episodes"}
+    overrides = {k: v for k, v in cell_overrides(grid, col).items() if k != "episodes"}
     episodes = max(1, round(full_episodes(grid, row, col) * scale))
     run = compose(col.recipe, col.scenario, spec, mapping=col.mapping, episodes=episodes,
                   **overrides)
