@@ -16,7 +16,7 @@ from training.grid import cell_model_id
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "results"
-SWEEP_FILES = ("table3.md", "table3.csv", "table4.md", "estimate.md")
+SWEEP_FILES = ("table3.md", "table3.csv", "claims.md", "table4.md", "estimate.md")
 
 
 def test_the_shipped_models_table_is_the_report_of_their_cards():
@@ -40,13 +40,14 @@ def test_the_hard_grid_tables_are_what_its_committed_cells_give(tmp_path):
     shutil.copytree(RESULTS / "hard" / "cells", tmp_path / "cells")
     written = tables.write_tables("hard", tmp_path, timing=False, reference=RESULTS)
     names = {p.name for p in written} - {"fig5a.png", "fig5b.png"}
-    assert names == {"table3.md", "table3.csv", "estimate.md"}
+    assert names == {"table3.md", "table3.csv", "claims.md", "estimate.md"}
     for name in names:
         assert (tmp_path / name).read_text() == (RESULTS / "hard" / name).read_text(), \
             f"rerun: python -m training.sweep --grid hard --tables-only --no-timing ({name})"
 
 
-@pytest.mark.parametrize("name", ["shipped.md", "table3.md", "table4.md", "hard/table3.md"])
+@pytest.mark.parametrize("name", ["shipped.md", "table3.md", "claims.md", "table4.md",
+                                  "hard/table3.md", "hard/claims.md"])
 def test_the_results_page_includes_the_generated_file(name):
     page = (REPO / "docs" / "results.md").read_text()
     assert re.search(rf'^--8<-- "results/{re.escape(name)}"$', page, re.M)

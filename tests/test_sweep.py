@@ -2,6 +2,7 @@
 selection, tables and the estimate."""
 
 import csv
+import math
 import io
 import json
 import re
@@ -67,8 +68,8 @@ def test_tables_and_figures_from_the_cells(smoke):
     out, _ = smoke
     files = tb.write_tables("smoke", out)
     names = {p.name for p in files}
-    assert names == {"table3.md", "table3.csv", "table4.md", "estimate.md", "fig5a.png",
-                     "fig5b.png"}
+    assert names == {"table3.md", "table3.csv", "claims.md", "table4.md", "estimate.md",
+                     "fig5a.png", "fig5b.png"}
     table3 = (out / "table3.md").read_text()
     assert "| (4, 2, 2) |" in table3 and "not run" not in table3
     rows = list(csv.DictReader(io.StringIO((out / "table3.csv").read_text())))
@@ -254,3 +255,33 @@ def test_the_hard_grid_distils_our_recipe_from_the_teacher_in_scenarios_2_and_3(
                                          "ours-s2": {"bc_rounds": 10}})
     assert gr.cell_overrides(both, gr.COLUMN["ours-s2"]) == {"bc_rounds": 10, "bc_envs": 4}
     assert gr.cell_overrides(both, gr.COLUMN["ours-s3"]) == {"bc_rounds": 1, "bc_envs": 4}
+
+
+def _cell(column: str, mean: float, half: float, scale: float = 1.0) -> dict:
+    """A finished cell's record as the tables read it: ``mean`` +- ``half`` (95%)."""
+    ci = [mean - half, mean + half]
+    if gr.COLUMN[column].kind == "baselines":
+        return {"kind": "baselines", "best": "greedy", "budget_scale": scale,
+                "results": {"greedy": {"mean": mean, "ci95": ci}}, "lower_bounds": {"floor": 1.0}}
+    return {"kind": "ppo", "mean": mean, "ci95": ci, "budget_scale": scale,
+            "lower_bounds": {"floor": 1.0}}
+
+
+def test_a_claim_is_held_refuted_a_tie_or_not_run_by_the_cells_intervals():
+    row = (6, 3)
+    cells = {(row, c): _cell(c, m, h) for c, m, h in (
+        ("paper-s1", 50.0, 1.0), ("paper-s2", 40.0, 1.0), ("paper-s3", 30.0, 1.0),
+        ("s2naive", 40.5, 1.0), ("baselines-s2", 24.0, 0.5), ("baselines-s3", 24.2, 0.5))}
+    assert tb._claim(cells, row, [("paper-s3", "paper-s2"), ("paper-s2", "paper-s1")]) == \
+        "held (0.75x, 0.80x)"
+    assert tb._claim(cells, row, [("paper-s2", "s2naive")]) == "tie (0.99x)"  # overlapping
+    assert tb._claim(cells, row, [("paper-s1", "paper-s3")]) == "refuted (1.67x)"
+    assert tb._claim(cells, row, [("ours-s3", "ours-s2")]) == "not run (ours-s3)"
+    assert tb._best(cells, row, 3) == "baselines-s3"  # the cheapest S3 cell of the row
+    cells[(row, "paper-s3")] = _cell("paper-s3", math.inf, math.nan, scale=0.05)
+    assert tb._claim(cells, row, [("paper-s3", "paper-s2")]) == \
+        "refuted (diverged) [budget x0.05]"
+    table = tb.claims_markdown(gr.Grid((row, (10, 5))), cells)
+    assert "| (6, 3, 2) | tie (0.99x) | refuted (diverged, 0.80x) [budget x0.05] |" in table
+    assert "| (10, 5, 2) | not run (paper-s2) |" in table
+    assert "| rows | 0 held / 0 refuted / 1 tie / 1 not run |" in table

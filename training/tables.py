@@ -1,5 +1,6 @@
 """The sweep's tables and figures from its finished cells: ``OUT/table3.md`` and ``.csv``
-(ours beside the paper's numbers, the baselines, the ratio to the bound), ``OUT/table4.md``
+(ours beside the paper's numbers, the baselines, the ratio to the bound), ``OUT/claims.md``
+(the paper's claims about them, row by row: held, refuted or not run), ``OUT/table4.md``
 (decision time per slot: the actor's onnxruntime call and the service's whole decision beside
 the greedy's, ``core.timing``), ``OUT/fig5a.png`` and ``OUT/fig5b.png`` (training curves),
 ``OUT/estimate.md`` (what the rest would take). ``python -m training.sweep --tables-only``
@@ -140,6 +141,76 @@ def table3_csv(grid: Grid, cells: dict) -> str:
                         **{k: r.get(k) for k in ("episodes", "train_s", "eval_s", "model")})
         w.writerow(line)
     return buf.getvalue()
+
+
+# ------------------------------------------------------------------- the paper's claims
+
+
+def _ci(cells: dict, row, column: str) -> tuple[float, float]:
+    r = cells[(row, column)]  # a diverged cell's interval is stored as strings ("nan", "inf")
+    return tuple(map(float, (r["results"][r["best"]] if r["kind"] == "baselines" else r)["ci95"]))
+
+
+def _claim(cells: dict, row, pairs) -> str:
+    """The verdict on ``row`` that each pair of (better, worse) columns costs less in its
+    first: "held" (every pair's 95% intervals apart, in that order), "refuted" (some pair's
+    apart the other way), else "tie"; the cost ratios after it; "not run" naming the first
+    missing cell. A cell trained on part of its budget marks the verdict with its scale."""
+    missing = [c for pair in pairs for c in pair if (row, c) not in cells]
+    if missing:
+        return f"not run ({missing[0]})"
+    ratios, order = [], []
+    for a, b in pairs:
+        va, vb = _value(cells, row, a), _value(cells, row, b)
+        ratios.append(va / vb if math.isfinite(va) and math.isfinite(vb) else math.nan)
+        (a_lo, a_hi), (b_lo, b_hi) = _ci(cells, row, a), _ci(cells, row, b)
+        order.append("held" if a_hi < b_lo or (math.isfinite(va) and not math.isfinite(vb))
+                     else "refuted" if b_hi < a_lo or not math.isfinite(va) else "tie")
+    verdict = "refuted" if "refuted" in order else "tie" if "tie" in order else "held"
+    shown = ", ".join("diverged" if math.isnan(x) else f"{x:.2f}x" if 0.01 <= x < 100
+                      else f"{x:.3g}x" for x in ratios)
+    scales = {cells[(row, c)]["budget_scale"] for pair in pairs for c in pair} - {1}
+    return f"{verdict} ({shown})" + (f" [budget x{min(scales):g}]" if scales else "")
+
+
+def _best(cells: dict, row, scenario: int) -> str | None:
+    """The column of ``row`` with the lowest cost in ``scenario`` (learners and baselines)."""
+    found = [(v, c.name) for c in COLUMNS if c.scenario == scenario
+             for v in [_value(cells, row, c.name)] if v is not None and math.isfinite(v)]
+    return min(found)[1] if found else None
+
+
+#: The paper's claims about Table III that its cells can test (section VI), in its words.
+CLAIMS = (
+    ("the proposed S2 mapping beats the naive one (\"25% average reduction\")",
+     lambda cells, row: _claim(cells, row, [("paper-s2", "s2naive")])),
+    ("S3 < S2 < S1 with the paper's recipe (\"S3 outperforms S2, which performs better than "
+     "S1\")", lambda cells, row: _claim(cells, row, [("paper-s3", "paper-s2"),
+                                                       ("paper-s2", "paper-s1")])),
+    ("S3 < S2 with the best policy of each, learner or baseline (\"gains ... increase "
+     "significantly with the scale\", \"50%\" at (51,17))",
+     lambda cells, row: _claim(cells, row, [(_best(cells, row, 3) or "paper-s3",
+                                             _best(cells, row, 2) or "paper-s2")])),
+)
+
+
+def claims_markdown(grid: Grid, cells: dict) -> str:
+    """Each claim of :data:`CLAIMS` row by row (:func:`_claim`'s verdicts, with the cost
+    ratios), then how many rows hold it."""
+    head = ["(N, M, SCR)", *(f"{i + 1}" for i in range(len(CLAIMS)))]
+    lines = [f"{i + 1}. {text}" for i, (text, _) in enumerate(CLAIMS)]
+    lines += ["", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    verdicts = [[test(cells, row) for _, test in CLAIMS] for row in grid.rows]
+    for row, texts in zip(grid.rows, verdicts):
+        lines.append(f"| ({row[0]}, {row[1]}, {row[0] / row[1]:g}) | " + " | ".join(texts)
+                     + " |")
+    counts = []
+    for i in range(len(CLAIMS)):
+        words = [v[i].split()[0] for v in verdicts]
+        counts.append(f"{words.count('held')} held / {words.count('refuted')} refuted / "
+                      f"{words.count('tie')} tie / {words.count('not')} not run")
+    lines.append("| rows | " + " | ".join(counts) + " |")
+    return "\n".join(lines) + "\n"
 
 
 # ------------------------------------------------------------------------------ Table IV
@@ -289,6 +360,7 @@ def write_tables(grid_name: str, out, *, timing: bool = True,
               f"{grid.eval_slots} slots x {grid.eval_envs} runs, seed {EVAL_SEED} -->\n\n")
     files = {out / "table3.md": header + table3_markdown(grid, cells),
              out / "table3.csv": table3_csv(grid, cells),
+             out / "claims.md": header + claims_markdown(grid, cells),
              out / "estimate.md": header + estimate(grid, cells, reference=ref,
                                                     reference_name=f"{reference.name}/"
                                                     if reference else "") + "\n"}
