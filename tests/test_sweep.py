@@ -267,7 +267,7 @@ def _cell(column: str, mean: float, half: float, scale: float = 1.0) -> dict:
             "lower_bounds": {"floor": 1.0}}
 
 
-def test_a_claim_is_held_refuted_a_tie_or_not_run_by_the_cells_intervals():
+def test_a_claim_is_held_refuted_a_tie_untestable_or_not_run_by_the_cells():
     row = (6, 3)
     cells = {(row, c): _cell(c, m, h) for c, m, h in (
         ("paper-s1", 50.0, 1.0), ("paper-s2", 40.0, 1.0), ("paper-s3", 30.0, 1.0),
@@ -281,7 +281,11 @@ def test_a_claim_is_held_refuted_a_tie_or_not_run_by_the_cells_intervals():
     cells[(row, "paper-s3")] = _cell("paper-s3", math.inf, math.nan, scale=0.05)
     assert tb._claim(cells, row, [("paper-s3", "paper-s2")]) == \
         "refuted (diverged) [budget x0.05]"
+    cells[(row, "s2naive")] = _cell("s2naive", 1e30, 1e31)  # diverged: its interval says nothing
+    assert tb._claim(cells, row, [("paper-s2", "s2naive")]) == "held (4e-29x)"
+    assert tb._claim(cells, row, [("paper-s3", "s2naive")]).startswith("untestable")
+    cells[(row, "s2naive")] = _cell("s2naive", 40.5, 1.0)
     table = tb.claims_markdown(gr.Grid((row, (10, 5))), cells)
     assert "| (6, 3, 2) | tie (0.99x) | refuted (diverged, 0.80x) [budget x0.05] |" in table
     assert "| (10, 5, 2) | not run (paper-s2) |" in table
-    assert "| rows | 0 held / 0 refuted / 1 tie / 1 not run |" in table
+    assert "| rows | 0 held / 0 refuted / 1 tie / 0 untestable / 1 not run |" in table

@@ -151,22 +151,32 @@ def _ci(cells: dict, row, column: str) -> tuple[float, float]:
     return tuple(map(float, (r["results"][r["best"]] if r["kind"] == "baselines" else r)["ci95"]))
 
 
+#: A learner whose cost is above this many times its row's lower bound has diverged: its 95%
+#: interval, from the evaluation's few runs, then says nothing (it spans decades).
+DIVERGED = 100.0
+
+
 def _claim(cells: dict, row, pairs) -> str:
     """The verdict on ``row`` that each pair of (better, worse) columns costs less in its
-    first: "held" (every pair's 95% intervals apart, in that order), "refuted" (some pair's
-    apart the other way), else "tie"; the cost ratios after it; "not run" naming the first
-    missing cell. A cell trained on part of its budget marks the verdict with its scale."""
+    first: "held" (every pair's 95% intervals apart in that order, or only the worse one
+    diverged), "refuted" (some pair's apart the other way, or only the better one diverged),
+    "untestable" (some pair both diverged), else "tie"; the cost ratios after it; "not run"
+    naming the first missing cell. A cell trained on part of its budget marks the verdict with
+    its scale."""
     missing = [c for pair in pairs for c in pair if (row, c) not in cells]
     if missing:
         return f"not run ({missing[0]})"
     ratios, order = [], []
     for a, b in pairs:
         va, vb = _value(cells, row, a), _value(cells, row, b)
+        limit = DIVERGED * bound(cells, row, COLUMN[a].scenario)
+        gone_a, gone_b = not va <= limit, not vb <= limit  # NaN and inf are gone too
         ratios.append(va / vb if math.isfinite(va) and math.isfinite(vb) else math.nan)
         (a_lo, a_hi), (b_lo, b_hi) = _ci(cells, row, a), _ci(cells, row, b)
-        order.append("held" if a_hi < b_lo or (math.isfinite(va) and not math.isfinite(vb))
-                     else "refuted" if b_hi < a_lo or not math.isfinite(va) else "tie")
-    verdict = "refuted" if "refuted" in order else "tie" if "tie" in order else "held"
+        order.append("untestable" if gone_a and gone_b else "held" if gone_b
+                     else "refuted" if gone_a else "held" if a_hi < b_lo
+                     else "refuted" if b_hi < a_lo else "tie")
+    verdict = next((v for v in ("refuted", "untestable", "tie") if v in order), "held")
     shown = ", ".join("diverged" if math.isnan(x) else f"{x:.2f}x" if 0.01 <= x < 100
                       else f"{x:.3g}x" for x in ratios)
     scales = {cells[(row, c)]["budget_scale"] for pair in pairs for c in pair} - {1}
@@ -207,8 +217,9 @@ def claims_markdown(grid: Grid, cells: dict) -> str:
     counts = []
     for i in range(len(CLAIMS)):
         words = [v[i].split()[0] for v in verdicts]
-        counts.append(f"{words.count('held')} held / {words.count('refuted')} refuted / "
-                      f"{words.count('tie')} tie / {words.count('not')} not run")
+        counts.append(" / ".join(f"{words.count(w)} {w}" for w in
+                                 ("held", "refuted", "tie", "untestable")) +
+                      f" / {words.count('not')} not run")
     lines.append("| rows | " + " | ".join(counts) + " |")
     return "\n".join(lines) + "\n"
 
