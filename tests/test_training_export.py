@@ -95,6 +95,17 @@ def test_check_onnx_accepts_and_reports_difference(exported):
     assert check_onnx(data, actor, spec) <= 1e-5
 
 
+def test_check_onnx_refuses_a_graph_that_is_not_the_actors(exported):
+    import copy
+    spec, _, actor, data = exported
+    other = copy.deepcopy(actor)
+    with torch.no_grad():
+        for p in other.parameters():
+            p.add_(0.05)
+    with pytest.raises(ValueError, match="differs from torch"):
+        check_onnx(data, other, spec)
+
+
 def test_verdict_of_a_diverging_actor_is_a_sentence():
     from training.export import verdict
     ev = {"results": {"ppo": {"mean": "inf"}, "greedy": {"mean": 57.2},

@@ -50,7 +50,10 @@ from training.common import (FORMAT_VERSION, generalist_id, is_hard,
                              set_torch_threads)
 from training import recipes
 
-TOLERANCE = 1e-5
+#: The largest |onnxruntime - torch| an export accepts on the actions (each in [-1, 1]): the
+#: two sum in different orders in float32, and a prior near saturation (its atanh) amplifies
+#: that rounding; a wrong graph is off by tenths.
+TOLERANCE = 1e-4
 OPSET = 20
 
 

@@ -1,10 +1,10 @@
 """The sweep's tables and figures from its finished cells: ``OUT/table3.md`` and ``.csv``
 (ours beside the paper's numbers, the baselines, the ratio to the bound), ``OUT/claims.md``
-(the paper's claims about them, row by row: held, refuted or not run), ``OUT/table4.md``
-(decision time per slot: the actor's onnxruntime call and the service's whole decision beside
-the greedy's, ``core.timing``), ``OUT/fig5a.png`` and ``OUT/fig5b.png`` (training curves),
-``OUT/estimate.md`` (what the rest would take). ``python -m training.sweep --tables-only``
-rewrites them.
+(the paper's claims about them, row by row: held, refuted, a tie, untestable or not run),
+``OUT/table4.md`` (decision time per slot: the actor's onnxruntime call and the service's
+whole decision beside the greedy's, ``core.timing``), ``OUT/fig5a.png`` and ``OUT/fig5b.png``
+(training curves), ``OUT/estimate.md`` (what the rest would take). ``python -m training.sweep
+--tables-only`` rewrites them.
 """
 
 from __future__ import annotations
@@ -169,8 +169,8 @@ def _claim(cells: dict, row, pairs) -> str:
     ratios, order = [], []
     for a, b in pairs:
         va, vb = _value(cells, row, a), _value(cells, row, b)
-        limit = DIVERGED * bound(cells, row, COLUMN[a].scenario)
-        gone_a, gone_b = not va <= limit, not vb <= limit  # NaN and inf are gone too
+        gone_a, gone_b = (not v <= DIVERGED * bound(cells, row, COLUMN[c].scenario)
+                          for v, c in ((va, a), (vb, b)))  # NaN and inf are gone too
         ratios.append(va / vb if math.isfinite(va) and math.isfinite(vb) else math.nan)
         (a_lo, a_hi), (b_lo, b_hi) = _ci(cells, row, a), _ci(cells, row, b)
         order.append("untestable" if gone_a and gone_b else "held" if gone_b
