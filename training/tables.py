@@ -55,6 +55,12 @@ def _value(cells: dict, row, column: str) -> float | None:
     return float(r["mean"])
 
 
+def _ci(cells: dict, row, column: str) -> tuple[float, float]:
+    """The 95% interval of a finished cell's cost (the best baseline's for the baselines)."""
+    r = cells[(row, column)]  # a diverged cell's interval is stored as strings ("nan", "inf")
+    return tuple(map(float, (r["results"][r["best"]] if r["kind"] == "baselines" else r)["ci95"]))
+
+
 def fmt(x: float | None) -> str:
     """A table's number: 2 decimals, 3 significant digits from 1e6 (and "-" for none)."""
     if x is None:
@@ -134,7 +140,7 @@ def table3_csv(grid: Grid, cells: dict) -> str:
                 "paper": _paper(grid, row, col.name)}
         if r is not None:
             v = _value(cells, row, col.name)
-            ci = (r["results"][r["best"]] if r["kind"] == "baselines" else r)["ci95"]
+            ci = _ci(cells, row, col.name)
             line.update(mean=v, ci95_lo=ci[0], ci95_hi=ci[1],
                         best_baseline=r.get("best"), budget_scale=r["budget_scale"],
                         ratio_to_bound=v / b if b else None, wall_s=r["wall_s"],
@@ -144,11 +150,6 @@ def table3_csv(grid: Grid, cells: dict) -> str:
 
 
 # ------------------------------------------------------------------- the paper's claims
-
-
-def _ci(cells: dict, row, column: str) -> tuple[float, float]:
-    r = cells[(row, column)]  # a diverged cell's interval is stored as strings ("nan", "inf")
-    return tuple(map(float, (r["results"][r["best"]] if r["kind"] == "baselines" else r)["ci95"]))
 
 
 #: A learner whose cost is above this many times its row's lower bound has diverged: its 95%
