@@ -205,6 +205,10 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
     slack``, less ``tie ws``. A rise at or above that, with no earlier rise within ``tie ws``
     of the best so far, is the one the full scan would pick. Rows with a negative or
     non-finite weight, or a non-finite gain (where a NaN can win), always scan in full.
+
+    On the same rows, a candidate whose rise is bounded (:func:`_bound`, with the same slack)
+    below ``top - tie ws`` of the candidates scanned so far is not evaluated: the final
+    threshold is no lower, so the full scan would neither pick it nor take its rise as the top.
     """
     b, n, m = csi.shape
     n_levels = levels.shape[-1]
@@ -246,6 +250,10 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
                 for lvl in range(n_levels):
                     i = c * n_levels + lvl
                     rx[at] = csi[r, s, c] * levels[r, s, lvl]
+                    if early[r] and _bound(rx, at, count[r, c] + 1, noise, radio) * ws + 1e-12 * (
+                            heavier[c] + ws) < top - tie * ws:
+                        rise[i] = -np.inf  # below the final threshold: never picked
+                        continue
                     rise[i] = (_group_value(
                         rx, w, count[r, c] + 1, k, noise, radio, log_ok, terms, scratch)
                         - value[r, c])
@@ -282,6 +290,19 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
             power[r, s] = levels[r, s, lvl]
         largest = count.max()
     return channel, power
+
+
+@njit(cache=True, nogil=True)
+def _bound(rx, at, real, noise, radio):
+    """``1 - eps`` of the sensor in slot ``at`` of a candidate group (``rx`` (real,) watts):
+    its own SIC step's success, interfered by the members decoded after it. Its chain's
+    success is at most that, and the other members lose by its arrival, so the candidate's rise
+    is at most its weight times this (:func:`pack` skips candidates it rules out)."""
+    interference = 0.0
+    for j in range(real):
+        if rx[j] < rx[at] or (rx[j] == rx[at] and j > at):
+            interference += rx[j]
+    return 1.0 - bler(rx[at] / (interference + noise), *radio)
 
 
 @njit(cache=True, nogil=True)

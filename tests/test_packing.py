@@ -118,6 +118,34 @@ def test_pack_equals_the_numpy_version_bit_for_bit(family, n, m):
                 np.testing.assert_array_equal(got, exp)
 
 
+@pytest.mark.parametrize("family", ["paper", "transition"])
+def test_pack_candidate_bound_is_above_every_rise(family):
+    """The bound by which core.kernels.pack skips candidates, weight x its own SIC step's
+    success, is at least the candidate's rise of its group's value (the loop oracle's), for
+    random groups of 1-9 members with the new sensor at each of 4 power levels."""
+    from core.kernels import _bound, bler_args
+    spec = generate(10, 1, seed=3, gain_levels=family)
+    radio = spec.radio
+    rng = np.random.default_rng(7)
+    args = bler_args(radio.blocklength, radio.rate)
+    gains = spec.gain_levels_array
+    for _ in range(60):
+        real = int(rng.integers(1, 10))
+        ids = np.sort(rng.choice(10, real, replace=False))
+        weight = rng.lognormal(0, 2, 10)
+        csi = gains[rng.integers(0, gains.size, (10, 1))]
+        powers = radio.p_max_w * rng.uniform(0.05, 1.0, 10)
+        s, others = ids[int(rng.integers(real))], [i for i in ids]
+        others.remove(s)
+        base = _group_value([(i, powers[i]) for i in others], 0, weight, csi, radio)
+        for level in radio.p_max_w / 2.0 ** np.arange(4):
+            group = sorted([(i, powers[i]) for i in others] + [(s, level)])
+            rx = np.array([csi[i, 0] * p for i, p in group])
+            rise = _group_value(group, 0, weight, csi, radio) - base
+            bound = _bound(rx, int(np.searchsorted(ids, s)), real, radio.noise_w, args)
+            assert rise <= weight[s] * bound + 1e-12 * weight.sum()
+
+
 @pytest.mark.parametrize("eps, want", [((5e-10, 0.0), 0), ((2.5e-9, 0.0), 1),
                                        ((1.5e-9, 6e-10), 0), ((2.5e-9, 6e-10), 1)])
 def test_pack_early_stop_keeps_the_tie_rule(eps, want):
