@@ -16,10 +16,12 @@ from __future__ import annotations
 import hashlib
 
 from core.artifact import Card
-from core.features import CONSTANTS, feature_constants
+from core.features import constant_names, feature_constants
 from core.mapping import virtual_dim
 
-GENERALIST_INPUTS = ("aoi", "csi", *CONSTANTS)
+#: The inputs a generalist graph may have: with or without the next-slot constants.
+GENERALIST_INPUTS = tuple(("aoi", "csi", *constant_names(next_slot))
+                          for next_slot in (False, True))
 
 
 def bake(generalist: bytes, spec, scenario: int, mapping: str, costs=None) -> bytes:
@@ -27,7 +29,7 @@ def bake(generalist: bytes, spec, scenario: int, mapping: str, costs=None) -> by
 
     Parameters
     ----------
-    generalist : a serialised generalist graph (inputs :data:`GENERALIST_INPUTS`).
+    generalist : a serialised generalist graph (inputs: one of :data:`GENERALIST_INPUTS`).
     spec : core.spec.SystemSpec of the target system (N sensors, M channels).
     scenario, mapping : the generalist's, fixing the output width D.
     costs : optional core.plant.CostTable of ``spec``.
@@ -39,10 +41,7 @@ def bake(generalist: bytes, spec, scenario: int, mapping: str, costs=None) -> by
     from onnx import numpy_helper
     model = onnx.load_from_string(generalist)
     graph = model.graph
-    names = tuple(i.name for i in graph.input)
-    if sorted(names) != sorted(GENERALIST_INPUTS):
-        raise ValueError(f"generalist: graph inputs are {list(names)}, expected "
-                         f"{list(GENERALIST_INPUTS)}")
+    constants = generalist_constants([i.name for i in graph.input])
     n, m = spec.n_sensors, spec.n_channels
     values = feature_constants(spec, costs)
     keep = [i for i in graph.input if i.name in ("aoi", "csi")]
@@ -52,9 +51,19 @@ def bake(generalist: bytes, spec, scenario: int, mapping: str, costs=None) -> by
         _fix_dims(value, [n] if value.name == "aoi" else [n, m])
     for out in graph.output:
         _fix_dims(out, [virtual_dim(scenario, n, m, mapping)])
-    graph.initializer.extend(numpy_helper.from_array(values[name], name) for name in CONSTANTS)
+    graph.initializer.extend(numpy_helper.from_array(values[name], name) for name in constants)
     del graph.value_info[:]  # symbolic shapes of the generalist; onnxruntime infers them anew
     return model.SerializeToString()
+
+
+def generalist_constants(names) -> tuple[str, ...]:
+    """The constants (``core.features``) of a generalist graph whose inputs are ``names``;
+    ValueError if those are not one of :data:`GENERALIST_INPUTS`."""
+    for want in GENERALIST_INPUTS:
+        if sorted(names) == sorted(want):
+            return want[2:]
+    raise ValueError(f"generalist: graph inputs are {list(names)}, expected "
+                     + " or ".join(str(list(want)) for want in GENERALIST_INPUTS))
 
 
 def _fix_dims(value, dims: list[int]) -> None:

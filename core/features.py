@@ -10,6 +10,15 @@ one system's actor is three small arrays, computed here from the system spec:
 - ``radio`` (3,) float32: ``[p_max / noise (1/W-gain), blocklength, rate (bits/use)]``, from
   which the decoding success at full power follows (``core.bler``'s approximation).
 
+An actor with next-slot features (``training.actors.SystemFeatures(next_slot=True)``) reads two
+more (:data:`NEXT_SLOT_CONSTANTS`):
+
+- ``next_ok`` (N, M, H) float32: the success at full power one slot on, given the pair's gain
+  level now, ``sum_j P_nm[i, j] (1 - eps(g_j p_max / noise))`` (``core.bler``, exact), per
+  level i: what waiting a slot does to the pair;
+- ``log_levels`` (H,) float32: ``log10`` of the gain levels, by which the graph finds the level
+  of a gain (the nearest in log).
+
 A per-system export bakes them into the ONNX graph; a generalist graph takes them as inputs of
 these names, and ``core.bake`` turns those inputs into the graph's constants for one system.
 """
@@ -18,15 +27,24 @@ from __future__ import annotations
 
 import numpy as np
 
+from core.bler import block_error_rate
 from core.plant import CostTable
 
 TAU_CAP = 100  # AoI above this reads as TAU_CAP in the features
 LOG_URGENCY_CLIP = 700.0  # |log urgency| beyond this (0 or inf urgency) reads as this
 CONSTANTS = ("log_urgency", "gain_norm", "radio")
+NEXT_SLOT_CONSTANTS = ("next_ok", "log_levels")
+
+
+def constant_names(next_slot: bool) -> tuple[str, ...]:
+    """The constants an actor reads, in its graph's input order: :data:`CONSTANTS`, then
+    :data:`NEXT_SLOT_CONSTANTS` with next-slot features."""
+    return CONSTANTS + NEXT_SLOT_CONSTANTS if next_slot else CONSTANTS
 
 
 def feature_constants(spec, costs: CostTable | None = None) -> dict[str, np.ndarray]:
-    """The arrays of the module docstring, by name (:data:`CONSTANTS`), for ``spec``.
+    """The arrays of the module docstring, by name (:func:`constant_names` of both), for
+    ``spec``.
 
     Parameters
     ----------
@@ -45,6 +63,10 @@ def feature_constants(spec, costs: CostTable | None = None) -> dict[str, np.ndar
     centre = (logs.max() + logs.min()) / 2
     scale = max((logs.max() - logs.min()) / 2, 0.5)
     r = spec.radio
+    ok = 1.0 - block_error_rate(spec.gain_levels_array * (r.p_max_w / r.noise_w), r.blocklength,
+                                r.rate)
     return {"log_urgency": log_urgency.astype(np.float32),
             "gain_norm": np.array([centre, scale], dtype=np.float32),
-            "radio": np.array([r.p_max_w / r.noise_w, r.blocklength, r.rate], dtype=np.float32)}
+            "radio": np.array([r.p_max_w / r.noise_w, r.blocklength, r.rate], dtype=np.float32),
+            "next_ok": (spec.transitions_array @ ok).astype(np.float32),
+            "log_levels": logs.astype(np.float32)}

@@ -29,7 +29,7 @@ from pydantic import ValidationError
 
 from core.artifact import (ACTOR_FILE, CARD_FILE, KIND, Card, GeneralistCard, check_actor_io,
                            check_model_id, is_baked, open_session)
-from core.bake import GENERALIST_INPUTS
+from core.bake import generalist_constants
 from core.decision import Decider, Decision, NonFiniteAction, UnavailablePolicy
 from core.mapping import check_scenario, virtual_dim
 from core.spec import SystemSpec, error_summary
@@ -67,10 +67,10 @@ class Generalist:
             raise ModelLoadError(f"{CARD_FILE}: id {short(valid.id)} does not match the folder "
                                  f"name {folder.name!r}")
         session = _open_session(folder / ACTOR_FILE, settings)
-        names = sorted(i.name for i in session.get_inputs())
-        if names != sorted(GENERALIST_INPUTS):
-            raise ModelLoadError(f"{ACTOR_FILE}: a generalist takes inputs "
-                                 f"{list(GENERALIST_INPUTS)}, got {names}")
+        try:
+            generalist_constants([i.name for i in session.get_inputs()])
+        except ValueError as exc:
+            raise ModelLoadError(f"{ACTOR_FILE}: {exc}") from None
         return cls(folder.name, card, valid.scenario, valid.mapping,
                    (folder / ACTOR_FILE).read_bytes())
 

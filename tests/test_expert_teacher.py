@@ -96,6 +96,12 @@ def test_the_cloning_rate_decays_linearly_to_its_last_value():
         _cfg(3, 1, bc_lr_end=1.5)
 
 
+def test_next_slot_features_only_for_the_pair_networks():
+    assert _cfg(3, 1, next_slot_features=True).next_slot_features
+    with pytest.raises(ValueError, match="next_slot_features"):
+        _cfg(3, 1, actor="features", next_slot_features=True)
+
+
 def test_pooled_cloning_takes_the_systems_in_turn_each_with_its_own_constants():
     specs = [generate(3, 1, seed=0, gain_levels="transition"), generate(4, 2, seed=1)]
     cfg = _cfg(3, 1, pair_hidden=8, bc_rounds=2, bc_envs=2, bc_steps=4, bc_grad_steps=6)

@@ -44,12 +44,16 @@ def _shaken(actor: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
     return actor.eval()
 
 
-@pytest.mark.parametrize("scenario,mapping", [(1, "assign"), (3, "pack")])
-def test_bake_matches_torch_on_the_baked_system(scenario, mapping):
-    actor = _shaken(PairActor(generate(4, 2, seed=0), scenario, mapping, hidden=16))
+@pytest.mark.parametrize("scenario,mapping,next_slot", [(1, "assign", False), (3, "pack", False),
+                                                       (2, "pack", True)])
+def test_bake_matches_torch_on_the_baked_system(scenario, mapping, next_slot):
+    """Also with next-slot features, whose constants have a level axis (H symbolic: 8 on
+    both families here, 5 in the export's example, 3 for the three-level system)."""
+    actor = _shaken(PairActor(generate(4, 2, seed=0), scenario, mapping, hidden=16,
+                              next_slot=next_slot))
     graph = ex.generalist_onnx_bytes(actor)
     for spec in (generate(7, 3, seed=1001), generate(5, 2, seed=1002, gain_levels="transition"),
-                 generate(3, 1, seed=1003)):
+                 generate(3, 1, seed=1003, gain_levels=[1e-8, 1e-6, 1e-4])):
         baked = bake(graph, spec, scenario, mapping)
         actor.load_system(spec)
         assert ex.check_onnx(baked, actor, spec) <= ex.TOLERANCE

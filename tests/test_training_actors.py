@@ -37,6 +37,38 @@ def test_features_equal_core(spec):
                                atol=2e-4)
 
 
+def test_next_slot_features_are_the_pairs_law_one_slot_on():
+    """With ``next_slot``: a gain at level i of its pair reads next_ok[n, m, i] (a gain between
+    levels: the nearest in log10), and each sensor reads log u(tau + 1) - log u(tau); the
+    first features are those without."""
+    spec = generate(4, 2, seed=1, gain_levels="transition")
+    rng = np.random.default_rng(3)
+    levels = spec.gain_levels_array
+    index = rng.integers(0, levels.size, (8, 4, 2))
+    jitter = 10.0 ** rng.uniform(-0.02, 0.02, index.shape)  # well within half a level step
+    aoi = rng.integers(0, TAU_CAP + 3, (8, 4))
+    aoi[0], aoi[1] = [0, 1, TAU_CAP - 1, TAU_CAP], [2, 3, 5, 8]
+    aoi = torch.tensor(aoi, dtype=torch.float32)
+    csi = torch.tensor(levels[index] * jitter, dtype=torch.float32)
+    pair, sensor = SystemFeatures(spec, next_slot=True)(aoi, csi)
+    plain_pair, plain_sensor = SystemFeatures(spec)(aoi, csi)
+    assert pair.shape[-1] == 7 and sensor.shape[-1] == 3
+    torch.testing.assert_close(pair[..., :5], plain_pair)
+    torch.testing.assert_close(sensor[..., :2], plain_sensor)
+    r = spec.radio
+    ok = 1 - block_error_rate(levels * r.p_max_w / r.noise_w, r.blocklength, r.rate)
+    want = np.einsum("nmij,j->nmi", spec.transitions_array, ok)
+    n, m = np.meshgrid(np.arange(4), np.arange(2), indexing="ij")
+    np.testing.assert_allclose(pair[..., 5].numpy(), want[n, m, index], rtol=1e-6)
+    costs = CostTable(spec.plant_matrices())
+
+    def log_u(a):  # AoI 0 reads as 1, above TAU_CAP as TAU_CAP
+        return np.log(costs(np.clip(a, 1, TAU_CAP) + 1) - costs.table[:, 1])
+
+    a = aoi.numpy().astype(int)
+    np.testing.assert_allclose(sensor[..., 2].numpy() * 10, log_u(a + 1) - log_u(a), atol=2e-4)
+
+
 @pytest.mark.parametrize("scenario,mapping", [(s, mp) for mp in MAPPINGS
                                               for s in MAPPING_SCENARIOS[mp]])
 def test_pair_actor_layout_and_critic(spec, scenario, mapping):

@@ -11,7 +11,11 @@ what a per-pair rule needs and a flat MLP cannot easily compute, from the system
 - the decoding success ``1 - eps(g p_max / noise)`` at full power and its log (per pair),
   computed with the same normal approximation as ``core.bler`` (Erf in the graph);
 - their sum, the log expected cost reduction of scheduling the pair alone (the OMA greedy's
-  score).
+  score);
+- with ``next_slot``: the pair's success at full power one slot on, given its level now, and
+  its log (per pair), and how fast the sensor's urgency grows, ``log`` urgency one AoI on
+  minus now (per sensor): what waiting a slot costs, which the current state alone does not
+  say on systems of different plants and channel laws (``core.features``).
 
 ``PairNet`` costs O(N M H) per state, not an MLP per pair: a cheap per-pair embedding is
 pooled over sensors (per channel: mean and max) and over channels (per sensor: mean and max),
@@ -30,7 +34,7 @@ import math
 import torch
 from torch import nn
 
-from core.features import CONSTANTS, TAU_CAP, feature_constants
+from core.features import TAU_CAP, constant_names, feature_constants
 from core.mapping import PRIORITY_SCALE, channel_bits
 from core.plant import CostTable
 from training.common import mlp
@@ -57,24 +61,31 @@ def layout(scenario: int, mapping: str, n_channels: int) -> tuple[int, int, bool
 
 
 class SystemFeatures(nn.Module):
-    """(aoi (B, N), csi (B, N, M)) -> pair features (B, N, M, 5), sensor features (B, N, 2).
+    """(aoi (B, N), csi (B, N, M)) -> pair features (B, N, M, P), sensor features (B, N, S):
+    P, S = ``pair_features``, ``sensor_features`` (5, 2; 7, 3 with ``next_slot``).
 
-    The system's constants (``core.features``) are non-persistent buffers: a state dict holds
-    weights only, so one set of weights can be given any system (``load_system``), and
-    ``forward`` can take them as arguments instead (the generalist graph's inputs).
+    The system's constants (``core.features``, those of ``names``) are non-persistent buffers:
+    a state dict holds weights only, so one set of weights can be given any system
+    (``load_system``), and ``forward`` can take them as arguments instead (the generalist
+    graph's inputs).
     """
 
-    def __init__(self, spec, costs: CostTable | None = None):
+    def __init__(self, spec, costs: CostTable | None = None, next_slot: bool = False):
         super().__init__()
+        self.next_slot = next_slot
+        self.names = constant_names(next_slot)
+        self.pair_features = PAIR_FEATURES + 2 * next_slot
+        self.sensor_features = SENSOR_FEATURES + next_slot
         self.load_system(spec, costs)
 
     def load_system(self, spec, costs: CostTable | None = None) -> None:
         """Make these the features of ``spec`` (any N, M)."""
-        for name, value in feature_constants(spec, costs).items():
-            self.register_buffer(name, torch.from_numpy(value), persistent=False)
+        values = feature_constants(spec, costs)
+        for name in self.names:
+            self.register_buffer(name, torch.from_numpy(values[name]), persistent=False)
 
-    def constants(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        return tuple(getattr(self, name) for name in CONSTANTS)
+    def constants(self) -> tuple[torch.Tensor, ...]:
+        return tuple(getattr(self, name) for name in self.names)
 
     @staticmethod
     def log_success(csi: torch.Tensor, radio: torch.Tensor) -> torch.Tensor:
@@ -96,23 +107,37 @@ class SystemFeatures(nn.Module):
         return torch.clamp(torch.where(x < -3.0, tail, near), min=math.log(LOG_OK_FLOOR))
 
     @staticmethod
-    def rel_log_urgency(aoi: torch.Tensor, log_urgency: torch.Tensor) -> torch.Tensor:
-        """(B, N) log(J_n(tau_n + 1) - J_n(1)) minus its mean over the state's sensors."""
+    def log_urgency_at(aoi: torch.Tensor, log_urgency: torch.Tensor) -> torch.Tensor:
+        """(B, N) log(J_n(tau_n + 1) - J_n(1)) (core.features' table; tau clipped to TAU_CAP)."""
         tau = torch.clamp(aoi, 0, TAU_CAP).long()[..., None]  # (B, N, 1)
         table = log_urgency.expand(aoi.shape[0], -1, -1)  # (B, N, TAU_CAP + 1)
-        log_u = torch.gather(table, 2, tau)[..., 0]
-        return log_u - log_u.mean(-1, keepdim=True)
+        return torch.gather(table, 2, tau)[..., 0]
+
+    @staticmethod
+    def next_success(csi: torch.Tensor, next_ok: torch.Tensor,
+                     log_levels: torch.Tensor) -> torch.Tensor:
+        """(B, N, M) the pairs' success at full power one slot on, from the level of each gain
+        (the nearest in log10) and core.features' ``next_ok`` table (N, M, H)."""
+        log_g = torch.log10(torch.clamp(csi, min=1e-30))[..., None]
+        level = torch.argmin((log_g - log_levels).abs(), -1, keepdim=True)  # (B, N, M, 1)
+        return torch.gather(next_ok.expand(csi.shape[0], -1, -1, -1), 3, level)[..., 0]
 
     def forward(self, aoi: torch.Tensor, csi: torch.Tensor, system=None):
-        log_urgency, gain_norm, radio = self.constants() if system is None else system
-        rel_u = self.rel_log_urgency(aoi, log_urgency)
+        consts = self.constants() if system is None else system
+        log_urgency, gain_norm, radio = consts[:3]
+        log_u = self.log_urgency_at(aoi, log_urgency)
+        rel_u = log_u - log_u.mean(-1, keepdim=True)  # relative to the state's sensors
         log_ok = self.log_success(csi, radio)
         ok = torch.exp(log_ok)
         log_g = (torch.log10(torch.clamp(csi, min=1e-30)) - gain_norm[0]) / gain_norm[1]
         rel = rel_u[..., None].expand_as(csi)
-        pair = torch.stack([rel / 10, log_g, ok, log_ok / 10, (rel + log_ok) / 10], -1)
-        sensor = torch.stack([rel_u / 10, torch.clamp(aoi, max=TAU_CAP) / 10], -1)
-        return pair, sensor
+        pair = [rel / 10, log_g, ok, log_ok / 10, (rel + log_ok) / 10]
+        sensor = [rel_u / 10, torch.clamp(aoi, max=TAU_CAP) / 10]
+        if self.next_slot:
+            next_ok = self.next_success(csi, *consts[3:])
+            pair += [next_ok, torch.log(torch.clamp(next_ok, min=LOG_OK_FLOOR)) / 10]
+            sensor.append((self.log_urgency_at(aoi + 1, log_urgency) - log_u) / 10)
+        return torch.stack(pair, -1), torch.stack(sensor, -1)
 
 
 class FlatFeatures(nn.Module):
@@ -131,15 +156,17 @@ class FlatFeatures(nn.Module):
 class PairNet(nn.Module):
     """Sensor and channel embeddings combined per pair; see the module docstring.
 
-    ``forward`` takes pair features (B, N, M, 5) and sensor features (B, N, 2) and returns
-    per-pair hidden states (B, N, M, H) and per-sensor ones (B, N, H).
+    ``forward`` takes pair features (B, N, M, P) and sensor features (B, N, S) (P, S: those
+    of ``SystemFeatures``) and returns per-pair hidden states (B, N, M, H) and per-sensor ones
+    (B, N, H).
     """
 
-    def __init__(self, hidden: int = 64):
+    def __init__(self, hidden: int = 64, pair_features: int = PAIR_FEATURES,
+                 sensor_features: int = SENSOR_FEATURES):
         super().__init__()
-        self.pair_embed = nn.Linear(PAIR_FEATURES, hidden)
-        self.pair_in = nn.Linear(PAIR_FEATURES, hidden)
-        self.sensor_in = mlp(SENSOR_FEATURES + 2 * hidden, [hidden], hidden)
+        self.pair_embed = nn.Linear(pair_features, hidden)
+        self.pair_in = nn.Linear(pair_features, hidden)
+        self.sensor_in = mlp(sensor_features + 2 * hidden, [hidden], hidden)
         self.channel_in = mlp(2 * hidden, [hidden], hidden)
         self.sensor_to_pair = nn.Linear(hidden, hidden, bias=False)
         self.channel_to_pair = nn.Linear(hidden, hidden, bias=False)
@@ -159,10 +186,10 @@ class PairActor(nn.Module):
     """(AoI, CSI) -> mean (tanh) and std (softplus) of the virtual action of ``mapping``."""
 
     def __init__(self, spec, scenario: int, mapping: str, hidden: int = 64, init_std: float = 0.05,
-                 costs: CostTable | None = None):
+                 costs: CostTable | None = None, next_slot: bool = False):
         super().__init__()
-        self.features = SystemFeatures(spec, costs)
-        self.net = PairNet(hidden)
+        self.features = SystemFeatures(spec, costs, next_slot)
+        self.net = PairNet(hidden, self.features.pair_features, self.features.sensor_features)
         self.per_sensor, self.per_pair, self.pair_first = layout(scenario, mapping, spec.n_channels)
         self.pair_head = nn.Linear(hidden, 2 * self.per_pair) if self.per_pair else None
         self.sensor_head = nn.Linear(hidden, 2 * self.per_sensor) if self.per_sensor else None
@@ -231,10 +258,11 @@ class PairActor(nn.Module):
 class PairCritic(nn.Module):
     """(AoI, CSI) -> V(s) (B,): a sum over sensors of a shared per-sensor value."""
 
-    def __init__(self, spec, hidden: int = 64, costs: CostTable | None = None):
+    def __init__(self, spec, hidden: int = 64, costs: CostTable | None = None,
+                 next_slot: bool = False):
         super().__init__()
-        self.features = SystemFeatures(spec, costs)
-        self.net = PairNet(hidden)
+        self.features = SystemFeatures(spec, costs, next_slot)
+        self.net = PairNet(hidden, self.features.pair_features, self.features.sensor_features)
         self.head = nn.Linear(hidden, 1)
 
     def load_system(self, spec, costs: CostTable | None = None) -> None:

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from core.env import RemoteEstimationVectorEnv, split_observation
-from core.features import CONSTANTS, feature_constants
+from core.features import feature_constants
 from core.mapping import to_virtual
 from core.policies import BASELINES, make_policy
 
@@ -201,7 +201,7 @@ class _ClonedSystem:
         self.absolute = absolute_error_dims(cfg, n, m)
         if pooled:  # its own constants, whatever system the actor has loaded
             consts = feature_constants(spec)
-            system = tuple(torch.from_numpy(consts[name]) for name in CONSTANTS)
+            system = tuple(torch.from_numpy(consts[name]) for name in actor.features.names)
             self.mean = lambda aoi, csi: actor.mean(aoi, csi, system)
         else:
             self.mean = actor.mean

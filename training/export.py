@@ -69,15 +69,20 @@ class DeployedActor(nn.Module):
 
 
 class GeneralistGraph(nn.Module):
-    """(aoi, csi, log_urgency [N, TAU_CAP + 1], gain_norm [2], radio [3]) -> action [B, D]:
-    a "pairs" actor's mean on the system whose constants (``core.features``) are given."""
+    """(aoi, csi, log_urgency [N, TAU_CAP + 1], gain_norm [2], radio [3][, next_ok [N, M, H],
+    log_levels [H]]) -> action [B, D]: a "pairs" actor's mean on the system whose constants
+    (``core.features``, those the actor reads) are given."""
 
     def __init__(self, actor: nn.Module):
         super().__init__()
         self.actor = actor
 
-    def forward(self, aoi, csi, log_urgency, gain_norm, radio) -> torch.Tensor:
-        return self.actor.mean(aoi, csi, (log_urgency, gain_norm, radio))
+    def forward(self, aoi, csi, log_urgency, gain_norm, radio, next_ok=None,
+                log_levels=None) -> torch.Tensor:
+        constants = (log_urgency, gain_norm, radio)
+        if next_ok is not None:
+            constants += (next_ok, log_levels)
+        return self.actor.mean(aoi, csi, constants)
 
 
 def random_states(spec: SystemSpec, batch: int, rng: np.random.Generator, aoi_max: int = 60):
@@ -105,12 +110,18 @@ def generalist_onnx_bytes(actor: nn.Module) -> bytes:
     """The ONNX model of ``GeneralistGraph(actor)``: batch, N and M symbolic."""
     batch = torch.export.Dim("batch", min=1, max=1_000_000)
     n, m = torch.export.Dim("n", min=1, max=100_000), torch.export.Dim("m", min=1, max=10_000)
-    _, gain_norm, radio = actor.features.constants()
-    example = (torch.ones(3, 7), torch.full((3, 7, 4), 1e-4), torch.zeros(7, TAU_CAP + 1),
-               gain_norm, radio)
-    return _onnx_bytes(GeneralistGraph(actor).eval(), example, {
-        "aoi": {0: batch, 1: n}, "csi": {0: batch, 1: n, 2: m}, "log_urgency": {0: n},
-        "gain_norm": None, "radio": None})
+    levels = torch.export.Dim("levels", min=1, max=10_000)
+    consts = dict(zip(actor.features.names, actor.features.constants()))
+    example = {"aoi": torch.ones(3, 7), "csi": torch.full((3, 7, 4), 1e-4),
+               "log_urgency": torch.zeros(7, TAU_CAP + 1), "gain_norm": consts["gain_norm"],
+               "radio": consts["radio"], "next_ok": torch.full((7, 4, 5), 0.5),
+               "log_levels": torch.linspace(-8.0, -1.0, 5)}
+    shapes = {"aoi": {0: batch, 1: n}, "csi": {0: batch, 1: n, 2: m}, "log_urgency": {0: n},
+              "gain_norm": None, "radio": None, "next_ok": {0: n, 1: m, 2: levels},
+              "log_levels": {0: levels}}
+    names = ("aoi", "csi", *actor.features.names)
+    return _onnx_bytes(GeneralistGraph(actor).eval(), tuple(example[k] for k in names),
+                       {k: shapes[k] for k in names})
 
 
 #: What torch's exporter says of every export of these graphs, none of it actionable: the

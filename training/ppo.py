@@ -112,6 +112,10 @@ class PPOConfig(BaseConfig):
     (training.actors: shared per-pair weights, pooled contexts, the same features)."""
     pair_hidden: int = 64
     """Width of the "pairs" networks."""
+    next_slot_features: bool = False
+    """"pairs" networks: also read the next slot's features (training.actors: each pair's
+    success one slot on, given its level now; how fast each sensor's urgency grows), which
+    a generalist needs to tell systems of different channel laws and plants apart."""
     init_from: str = ""
     """Warm start (recipe "ours"): a PPO checkpoint of a "pairs" actor, e.g. trained on a
     smaller system, whose weights (not its system's baked constants) initialise this actor
@@ -164,6 +168,8 @@ class PPOConfig(BaseConfig):
         if not 0.0 <= self.cloning.bc_lr_end <= 1.0:
             raise ValueError(f"bc_lr_end: must be in [0, 1], got {self.cloning.bc_lr_end!r}")
         check_scenario(self.scenario, self.mapping)
+        if self.next_slot_features and self.actor != "pairs":
+            raise ValueError("next_slot_features: only the 'pairs' networks read them")
         if self.generalist and (self.actor != "pairs" or self.mapping not in ("assign", "pack")):
             raise ValueError("generalist: needs actor 'pairs' and mapping 'assign' or 'pack' (no "
                              "weight of theirs depends on N or M)")
@@ -209,7 +215,8 @@ class Actor(nn.Module):
 def make_actor(cfg: PPOConfig, spec: SystemSpec) -> nn.Module:
     """The actor of ``cfg.actor`` for ``spec``."""
     if cfg.actor == "pairs":
-        return PairActor(spec, cfg.scenario, cfg.mapping, cfg.pair_hidden, cfg.init_std)
+        return PairActor(spec, cfg.scenario, cfg.mapping, cfg.pair_hidden, cfg.init_std,
+                         next_slot=cfg.next_slot_features)
     norm = FlatFeatures(spec) if cfg.actor == "features" else None
     return Actor(cfg, spec.gain_levels_array, norm)
 
@@ -217,7 +224,7 @@ def make_actor(cfg: PPOConfig, spec: SystemSpec) -> nn.Module:
 def make_critic(cfg: PPOConfig, spec: SystemSpec) -> nn.Module:
     """The critic of ``cfg.actor`` for ``spec``."""
     if cfg.actor == "pairs":
-        return PairCritic(spec, cfg.pair_hidden)
+        return PairCritic(spec, cfg.pair_hidden, next_slot=cfg.next_slot_features)
     norm = FlatFeatures(spec) if cfg.actor == "features" else None
     return Critic(cfg, spec.gain_levels_array, norm)
 
