@@ -3,6 +3,7 @@
     python benchmarks/learner_small.py [--seeds 0 1 2 3 4] [--rounds 6] [--grad-steps 600]
         [--set FIELD=VALUE ...]
     python benchmarks/learner_small.py --generalist models/generalist-s2 [--sensors 3]
+    python benchmarks/learner_small.py --pool 64 --no-teacher [--set next_slot_features=true]
 
 Per ``generate(2, 1, seed, gain_levels="transition")``, Scenario 2, AoI cap 30: the optimum
 and the greedy (``core.optimal``), the rollout teacher (``core.teacher.Teacher``, one slot of
@@ -15,7 +16,10 @@ learner. One JSON line per seed, then a markdown table.
 
 ``--generalist FOLDER``: the shipped generalist baked for each system (``core.bake``, no
 training) instead of a learner distilled on it; the "learner" columns are then the baked
-generalist's.
+generalist's. ``--pool K``: one pair actor distilled from the teacher over K drawn systems of
+the same size, pooled (``training.generalist.draw_system``'s start draws, transition
+channels; ``training.expert.clone``), none of them the systems it is then evaluated on (a
+generalist of small systems, without the export).
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ from core.spec import generate
 from training.common import set_torch_threads
 from training.evaluate import onnx_mean_fn
 from training.expert import clone, make_expert
+from training.generalist import BC_DRAWS, draw_system
 from training.ppo import PPOConfig, make_actor
 from training.recipes import parse_sets
 
@@ -67,15 +72,47 @@ def baked(spec, folder: str):
         return virtual_action_policy(onnx_mean_fn(path), spec, 2, "pack")
 
 
-def row(seed: int, args) -> dict:
+def pooled(args):
+    """The pair actor distilled from the teacher over ``args.pool`` drawn (N, 1) transition
+    systems, pooled; a function of a spec giving it as that system's policy."""
+    cfg = learner_config(args, 0, generalist=True, sensors_range=(args.sensors,) * 2,
+                         channels_range=(1, 1), families=("transition",),
+                         bc_systems=args.pool)
+    specs = [draw_system(cfg, BC_DRAWS + k) for k in range(args.pool)]
+    torch.manual_seed(0)
+    actor = make_actor(cfg, specs[0])
+    clone(actor, specs, cfg, seed=0)
+
+    def policy(spec):
+        actor.load_system(spec)
+
+        def mean(aoi, csi):
+            with torch.no_grad():
+                return actor.mean(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
+
+        return virtual_action_policy(mean, spec, 2, "pack")
+
+    return policy
+
+
+def learner_config(args, seed: int, **fields) -> PPOConfig:
+    base = dict(scenario=2, n_sensors=args.sensors, n_channels=1, mapping="pack",
+                actor="pairs", expert="teacher", teacher_rollout_slots=1,
+                bc_rounds=args.rounds, bc_grad_steps=args.grad_steps,
+                bc_priority_weight=100.0, seed=seed)
+    return PPOConfig.build(**(base | fields | parse_sets(PPOConfig, args.set))).finalize()
+
+
+def row(seed: int, args, pool=None) -> dict:
     t0 = time.perf_counter()
     spec = generate(args.sensors, 1, seed=seed, gain_levels="transition")
-    fields = dict(scenario=2, n_sensors=args.sensors, n_channels=1, mapping="pack",
-                  actor="pairs", expert="teacher", teacher_rollout_slots=1,
-                  bc_rounds=args.rounds, bc_grad_steps=args.grad_steps,
-                  bc_priority_weight=100.0, seed=seed)
-    cfg = PPOConfig.build(**(fields | parse_sets(PPOConfig, args.set))).finalize()
-    learner = baked(spec, args.generalist) if args.generalist else distilled(spec, cfg, seed)
+    cfg = learner_config(args, seed)
+    if pool is not None:
+        learner = pool(spec)
+    elif args.generalist:
+        learner = baked(spec, args.generalist)
+    else:
+        learner = distilled(spec, cfg, seed)
     mdp = CappedMDP(spec, 2, args.aoi_cap)
     opt = mdp.solve()
     policies = {"greedy": make_policy("greedy", spec, 2, mdp.costs), "learner": learner}
@@ -113,13 +150,19 @@ def main() -> None:
                    help="the teacher's columns (its exact evaluation is the slow one at (3,1))")
     p.add_argument("--generalist", metavar="FOLDER",
                    help="evaluate this generalist baked for each system instead of a learner")
+    p.add_argument("--pool", type=int, metavar="K",
+                   help="evaluate one learner distilled over K other drawn systems pooled")
     args = p.parse_args()
+    if args.pool is not None and (args.pool < 1 or args.generalist):
+        p.error("--pool: K >= 1, and not with --generalist")
     set_torch_threads(1)
+    pool = pooled(args) if args.pool else None
     rows = []
     for seed in args.seeds:
-        rows.append(row(seed, args))
+        rows.append(row(seed, args, pool))
         print(json.dumps(rows[-1]), flush=True)
-    who = "baked generalist" if args.generalist else "learner"
+    who = ("baked generalist" if args.generalist
+           else f"learner pooled over {args.pool}" if args.pool else "learner")
     print(f"| system | optimum | greedy | teacher | {who} | agree with the optimum: greedy "
           f"/ teacher / {who} | s |")
     print("|---|---|---|---|---|---|---|")
