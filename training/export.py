@@ -107,7 +107,9 @@ def to_onnx_bytes(actor: nn.Module, n_sensors: int, n_channels: int) -> bytes:
 
 
 def generalist_onnx_bytes(actor: nn.Module) -> bytes:
-    """The ONNX model of ``GeneralistGraph(actor)``: batch, N and M symbolic."""
+    """The ONNX model of ``GeneralistGraph(actor)``: batch, N and M symbolic (and H, the gain
+    levels, with next-slot features); its inputs are ``aoi``, ``csi`` and the constants the
+    actor reads (``actor.features.names``)."""
     batch = torch.export.Dim("batch", min=1, max=1_000_000)
     n, m = torch.export.Dim("n", min=1, max=100_000), torch.export.Dim("m", min=1, max=10_000)
     levels = torch.export.Dim("levels", min=1, max=10_000)
