@@ -39,7 +39,7 @@ from core.optimal import CappedMDP
 from core.policies import make_policy, virtual_action_policy
 from core.spec import generate
 from training.common import set_torch_threads
-from training.evaluate import onnx_mean_fn
+from training.evaluate import onnx_mean_fn, torch_mean_fn
 from training.expert import clone, make_expert
 from training.generalist import BC_DRAWS, draw_system
 from training.ppo import PPOConfig, make_actor
@@ -55,12 +55,7 @@ def distilled(spec, cfg, seed: int):
     torch.manual_seed(seed)
     actor = make_actor(cfg, spec)
     clone(actor, [spec], cfg, seed=seed)
-
-    def mean(aoi, csi):
-        with torch.no_grad():
-            return actor.mean(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
-
-    return virtual_action_policy(mean, spec, 2, "pack")
+    return virtual_action_policy(torch_mean_fn(actor), spec, 2, "pack")
 
 
 def baked(spec, folder: str):
@@ -85,12 +80,7 @@ def pooled(args):
 
     def policy(spec):
         actor.load_system(spec)
-
-        def mean(aoi, csi):
-            with torch.no_grad():
-                return actor.mean(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
-
-        return virtual_action_policy(mean, spec, 2, "pack")
+        return virtual_action_policy(torch_mean_fn(actor), spec, 2, "pack")
 
     return policy
 

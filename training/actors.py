@@ -114,13 +114,13 @@ class SystemFeatures(nn.Module):
         return torch.gather(table, 2, tau)[..., 0]
 
     @staticmethod
-    def next_success(csi: torch.Tensor, next_ok: torch.Tensor,
+    def next_success(log10_g: torch.Tensor, next_ok: torch.Tensor,
                      log_levels: torch.Tensor) -> torch.Tensor:
         """(B, N, M) the pairs' success at full power one slot on, from the level of each gain
-        (the nearest in log10) and core.features' ``next_ok`` table (N, M, H)."""
-        log_g = torch.log10(torch.clamp(csi, min=1e-30))[..., None]
-        level = torch.argmin((log_g - log_levels).abs(), -1, keepdim=True)  # (B, N, M, 1)
-        return torch.gather(next_ok.expand(csi.shape[0], -1, -1, -1), 3, level)[..., 0]
+        (``log10_g`` (B, N, M): the nearest level in log10) and core.features' ``next_ok``
+        table (N, M, H)."""
+        level = torch.argmin((log10_g[..., None] - log_levels).abs(), -1, keepdim=True)
+        return torch.gather(next_ok.expand(log10_g.shape[0], -1, -1, -1), 3, level)[..., 0]
 
     def forward(self, aoi: torch.Tensor, csi: torch.Tensor, system=None):
         consts = self.constants() if system is None else system
@@ -129,12 +129,13 @@ class SystemFeatures(nn.Module):
         rel_u = log_u - log_u.mean(-1, keepdim=True)  # relative to the state's sensors
         log_ok = self.log_success(csi, radio)
         ok = torch.exp(log_ok)
-        log_g = (torch.log10(torch.clamp(csi, min=1e-30)) - gain_norm[0]) / gain_norm[1]
+        log10_g = torch.log10(torch.clamp(csi, min=1e-30))
+        log_g = (log10_g - gain_norm[0]) / gain_norm[1]
         rel = rel_u[..., None].expand_as(csi)
         pair = [rel / 10, log_g, ok, log_ok / 10, (rel + log_ok) / 10]
         sensor = [rel_u / 10, torch.clamp(aoi, max=TAU_CAP) / 10]
         if self.next_slot:
-            next_ok = self.next_success(csi, *consts[3:])
+            next_ok = self.next_success(log10_g, *consts[3:])
             pair += [next_ok, torch.log(torch.clamp(next_ok, min=LOG_OK_FLOOR)) / 10]
             sensor.append((self.log_urgency_at(aoi + 1, log_urgency) - log_u) / 10)
         return torch.stack(pair, -1), torch.stack(sensor, -1)

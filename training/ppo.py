@@ -39,6 +39,7 @@ from training.actors import FlatFeatures, PairActor, PairCritic
 from training.common import (BaseConfig, ObsNorm, load_run, mlp, rollout_seed, set_torch_threads,
                              split_obs, transform_reward)
 from training.expert import EXPERTS, CloningConfig, clone, expert_targets, make_expert
+from training.evaluate import torch_mean_fn
 from training.runner import EVAL_SEED, Run
 from training.runner import train as runner_train
 
@@ -368,11 +369,7 @@ class PPO:
     def _mse(self, actor: nn.Module, spec: SystemSpec, slots: int, seed: int) -> float:
         """Average sum MSE of ``actor``'s mean on ``spec`` (``core.evaluate``, eval_envs runs)."""
         cfg = self.cfg
-
-        def mean_fn(aoi, csi):
-            with torch.no_grad():
-                return actor.mean(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
-        policy = virtual_action_policy(mean_fn, spec, cfg.scenario, cfg.mapping)
+        policy = virtual_action_policy(torch_mean_fn(actor), spec, cfg.scenario, cfg.mapping)
         return float(evaluate_policy(spec, cfg.scenario, policy, slots=slots, seed=seed,
                                      num_envs=cfg.selection.eval_envs).mean)
 
