@@ -7,6 +7,7 @@ place. The actor is any object with onnxruntime's ``run`` (``core.artifact.open_
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +20,11 @@ from core.policies import ACTOR, BASELINES, make_policy
 #: A decision runs in chunks of at most this many states x N x N x M (the size of the SIC
 #: packing's candidate tensors), so that its memory is bounded whatever the batch.
 CHUNK_WORK = 2**18
+
+#: A batch is split across threads (``Decider.decide``'s ``parts``) only where each part is
+#: expected to take at least this many seconds (by the policy's time per state so far):
+#: shorter parts lose more to the threads' hand-offs and the GIL than they gain.
+MIN_PART_SECONDS = 2e-3
 
 
 class NonFiniteAction(ValueError):
@@ -52,6 +58,7 @@ class Decider:
         self.radio = spec.radio
         self.p_max_w = self.radio.p_max_w
         self.costs = CostTable(spec.plant_matrices()) if costs is None else costs
+        self._seconds_per_state: dict[str, float] = {}  # policy -> its last chunk's
         self.baselines, self.baseline_errors = {}, {}
         for name in BASELINES:
             try:
@@ -71,27 +78,41 @@ class Decider:
         feed = {"aoi": aoi.astype(np.float32), "csi": csi.astype(np.float32)}
         return self.session.run(["action"], feed)[0]
 
-    def decide(self, aoi: np.ndarray, csi: np.ndarray, slot, policy: str) -> Decision:
+    def decide(self, aoi: np.ndarray, csi: np.ndarray, slot, policy: str,
+               parts: int = 1, map_fn=map) -> Decision:
         """Allocate B slots: aoi (B, N) int64, csi (B, N, M) float64, slot int or (B,) ints;
         ``policy``: ``"actor"`` or a baseline name.
 
         Computed in chunks of :data:`CHUNK_WORK` (rows are independent: the same numbers as
-        one call), so the memory of a batch is bounded by its chunk, not by B.
+        one call), so the memory of a batch is bounded by its chunk, not by B. ``parts`` > 1
+        splits a batch into at least that many chunks where each would take at least
+        :data:`MIN_PART_SECONDS`, and ``map_fn`` computes the chunks: an executor's ``map``
+        runs them on its threads (the actor's session and the compiled kernels release the
+        GIL).
         """
         n, m = self.n_sensors, self.n_channels
         rows = max(1, CHUNK_WORK // (n * n * m))
+        per_state = self._seconds_per_state.get(policy, 0.0)
+        if parts > 1 and per_state * len(aoi) >= parts * MIN_PART_SECONDS:
+            rows = min(rows, -(-len(aoi) // parts))
         if len(aoi) <= rows:
             return self._decide(aoi, csi, slot, policy)
         slot = np.broadcast_to(np.asarray(slot), aoi.shape[:1])
-        parts = [self._decide(aoi[i:i + rows], csi[i:i + rows], slot[i:i + rows], policy)
-                 for i in range(0, len(aoi), rows)]
-        channel = [p.allocation.channel for p in parts]
+        chunks = [slice(i, i + rows) for i in range(0, len(aoi), rows)]
+        done = list(map_fn(lambda s: self._decide(aoi[s], csi[s], slot[s], policy), chunks))
+        channel = [d.allocation.channel for d in done]
         allocation = Allocation(None if channel[0] is None else np.concatenate(channel),
-                                np.concatenate([p.allocation.power for p in parts]))
-        return Decision(allocation, np.concatenate([p.failure for p in parts]),
-                        np.concatenate([p.expected_cost for p in parts]))
+                                np.concatenate([d.allocation.power for d in done]))
+        return Decision(allocation, np.concatenate([d.failure for d in done]),
+                        np.concatenate([d.expected_cost for d in done]))
 
     def _decide(self, aoi: np.ndarray, csi: np.ndarray, slot, policy: str) -> Decision:
+        start = time.perf_counter()
+        decision = self._compute(aoi, csi, slot, policy)
+        self._seconds_per_state[policy] = (time.perf_counter() - start) / len(aoi)
+        return decision
+
+    def _compute(self, aoi: np.ndarray, csi: np.ndarray, slot, policy: str) -> Decision:
         if policy == ACTOR:
             action = self.actor_action(aoi, csi)
             if not np.isfinite(action).all():

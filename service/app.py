@@ -10,7 +10,8 @@ Routes: ``GET /healthz`` (and ``HEAD``), ``GET /metrics``, ``GET /v1/models``, `
 Performance choices (measured, see benchmarks/service_latency.py): routes are ``async def`` and
 compute inline (a small decision takes well under a millisecond, less than a threadpool hop),
 except requests above a work threshold (states x N x M, setting ``offload_work``), computed in
-a bounded pool of worker threads so the event loop keeps serving;
+a bounded pool of worker threads so the event loop keeps serving (a batch among them split
+into parts decided at once on as many threads);
 bodies are parsed by pydantic's JSON parser and responses written by orjson from numpy;
 onnxruntime runs one thread per session (scale with ``--workers``); uvicorn's access log is off
 unless ``ALLOCATOR_ACCESS_LOG=true``; the two allocate routes are FastAPI routes (documented as
@@ -28,6 +29,7 @@ import logging
 import secrets
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from enum import Enum
 from pathlib import Path as FilePath
 from typing import Annotated
@@ -497,7 +499,11 @@ def _parse_many(app: FastAPI, model: LoadedModel, body: bytes):
 
 def _respond_many(app: FastAPI, model: LoadedModel, policy: str, state) -> Response:
     slot, aoi, csi = state
-    d = model.decide(aoi, csi, slot, policy)
+    if aoi.size * model.n_channels > app.state.settings.offload_work:  # in a worker (_serve)
+        d = model.decide(aoi, csi, slot, policy, parts=app.state.settings.compute_threads,
+                         map_fn=app.state.decide_pool.map)
+    else:
+        d = model.decide(aoi, csi, slot, policy)
     app.state.metrics.decisions.labels(model.id, policy).inc(len(aoi))
     return JSONBytes({
         "model": model.id, "scenario": model.scenario, "policy": policy,
@@ -608,6 +614,8 @@ async def lifespan(app: FastAPI):
         app.state.registry = load_registry(settings)
         app.state.reload_lock = asyncio.Lock()
         app.state.compute_limiter = CapacityLimiter(settings.compute_threads)
+        app.state.decide_pool = stack.enter_context(ThreadPoolExecutor(
+            settings.compute_threads, thread_name_prefix="decide"))
         app.state.bakery = Bakery(settings.bake_workers, settings.bake_timeout_s)
         log.info("serving %d models from %s (%d unavailable)", len(app.state.registry.models),
                  settings.models_dir, len(app.state.registry.unavailable))

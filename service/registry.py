@@ -192,11 +192,13 @@ class LoadedModel(Decider):
                 raise ApiError(422, f"csi{at}[{i}]", f"expected M = {m} gains (one per channel "
                                                      f"of model {self.id!r}), got {len(row)}")
 
-    def decide(self, aoi: np.ndarray, csi: np.ndarray, slot, policy: str) -> Decision:
-        """:meth:`core.decision.Decider.decide`; an unavailable baseline is a 422 naming the
-        ``policy`` field, a non-finite action a 500 (the model's fault, not the client's)."""
+    def decide(self, aoi: np.ndarray, csi: np.ndarray, slot, policy: str,
+               **split) -> Decision:
+        """:meth:`core.decision.Decider.decide` (``split``: its ``parts`` and ``map_fn``); an
+        unavailable baseline is a 422 naming the ``policy`` field, a non-finite action a 500
+        (the model's fault, not the client's)."""
         try:
-            return super().decide(aoi, csi, slot, policy)
+            return super().decide(aoi, csi, slot, policy, **split)
         except UnavailablePolicy as exc:
             raise ApiError(422, "policy", f"{policy!r} is not available for model "
                                           f"{self.id!r}: {exc}") from None

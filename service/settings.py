@@ -41,7 +41,9 @@ class Settings(BaseSettings):
                               "the event loop keeps serving; smaller ones run inline (a thread "
                               "hop costs more than their whole computation).")
     compute_threads: int = Field(2, ge=1, description="Worker threads for the requests above "
-                                 "offload_work (more wait for one; one per core is enough).")
+                                 "offload_work (more wait for one; one per core is enough), "
+                                 "and the parts such a batch is split into, decided at once "
+                                 "on as many threads.")
     bake_timeout_s: float = Field(120.0, gt=0, description="A bake (POST /v1/models) runs in "
                                   "a worker process, killed with a 422 if it has not finished "
                                   "this many seconds after it was asked.")

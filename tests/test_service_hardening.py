@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -192,6 +193,38 @@ def test_chunked_decisions_equal_one_call(models_dir):
         np.testing.assert_array_equal(whole.allocation.power, chunked.allocation.power)
         np.testing.assert_array_equal(whole.failure, chunked.failure)
         np.testing.assert_array_equal(whole.expected_cost, chunked.expected_cost)
+
+
+@pytest.mark.parametrize("policy", ["actor", "greedy"])
+def test_batch_split_across_threads_equals_one_call(models_dir, policy, monkeypatch):
+    """A batch decided in parts on threads (as the service does above offload_work) answers
+    as one call, in process and over the batch route."""
+    body = state("s3pack-n5-m3", np.random.default_rng(4), batch=40)
+    aoi, csi = np.array(body["aoi"]), np.array(body["csi"])
+    seen = []
+
+    def map_fn(fn, chunks):
+        seen.append(len(chunks))
+        with ThreadPoolExecutor(2) as pool:
+            return list(pool.map(fn, chunks))
+    with TestClient(create_app(Settings(models_dir=models_dir))) as c:
+        model = c.app.state.registry.get("s3pack-n5-m3")
+        whole = model.decide(aoi, csi, 0, policy)
+        model.decide(aoi, csi, 0, policy, parts=2, map_fn=map_fn)
+        assert seen == []  # a millisecond's batch is not worth two threads
+        monkeypatch.setattr("core.decision.MIN_PART_SECONDS", 0.0)  # split however fast
+        split = model.decide(aoi, csi, 0, policy, parts=2, map_fn=map_fn)
+        assert seen == [2]
+        for a, b in ((whole.allocation.channel, split.allocation.channel),
+                     (whole.allocation.power, split.allocation.power),
+                     (whole.failure, split.failure), (whole.expected_cost, split.expected_cost)):
+            np.testing.assert_array_equal(a, b)
+        inline = c.post(f"/v1/models/s3pack-n5-m3/allocate/batch?policy={policy}", json=body)
+    with TestClient(create_app(Settings(models_dir=models_dir, offload_work=0,
+                                        compute_threads=2))) as c:
+        offloaded = c.post(f"/v1/models/s3pack-n5-m3/allocate/batch?policy={policy}", json=body)
+    assert inline.status_code == offloaded.status_code == 200
+    assert inline.json() == offloaded.json()
 
 
 # -- item 3: every accepted AoI is answered by every policy --------------------------------
