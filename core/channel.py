@@ -29,6 +29,24 @@ def alias_tables(probabilities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return keep, alias
 
 
+def step_tables(probabilities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The alias tables of ``probabilities`` (R, H) as :func:`core.kernels.markov_step` reads
+    them: per entry (row, column), flat, the fraction ``fraction`` (R H,) in [0, 1) below
+    which a draw keeps the column, and the two outcomes ``outcomes`` (R H, 2) int64: [alias,
+    column].
+
+    The fraction and alias are those of one float per entry, ``alias + keep`` (keep < 1; the
+    column itself where keep is 1), as the step read them before: the same draws give the
+    same levels. The step then picks an outcome by index, not by a branch, which a random
+    draw mispredicts half the time.
+    """
+    keep, alias = alias_tables(probabilities)
+    columns = np.broadcast_to(np.arange(probabilities.shape[1]), keep.shape)
+    entry = np.where(keep >= 1.0, columns, alias) + np.where(keep >= 1.0, 0.0, keep)
+    alias = entry.astype(np.int64)  # floor: entries are >= 0
+    return (entry - alias).ravel(), np.stack([alias.ravel(), columns.ravel()], axis=1)
+
+
 class MarkovChannels:
     """Independent H-state Markov chains, one per (sensor, channel) pair.
 
@@ -47,12 +65,7 @@ class MarkovChannels:
         n, m, h, _ = self.transitions.shape
         self.shape = (n, m)
         self.n_levels = h
-        keep, alias = alias_tables(self.transitions.reshape(n * m * h, h))
-        # One table, one gather per draw: alias + keep probability, keep in [0, 1). Where
-        # keep is 1 the alias is the column itself, so any fraction gives the column.
-        columns = np.arange(h)
-        alias = np.where(keep >= 1.0, columns, alias)
-        self._table = (alias + np.where(keep >= 1.0, 0.0, keep)).ravel()
+        self._fraction, self._outcomes = step_tables(self.transitions.reshape(n * m * h, h))
         # flat index of row (n, m, level = 0), in units of table entries
         self._base = (np.arange(n * m) * h * h).reshape(n, m)
         self._flat_base = self._base.ravel()
@@ -87,8 +100,8 @@ class MarkovChannels:
                       gains.reshape(b, -1))
 
     def _advance(self, levels, uniforms, out, gains) -> None:
-        kernels.markov_step(levels, uniforms, self._table, self._flat_base, self.n_levels,
-                            self.gain_levels, out, gains)
+        kernels.markov_step(levels, uniforms, self._fraction, self._outcomes.ravel(),
+                            self._flat_base, self.n_levels, self.gain_levels, out, gains)
 
     def gains(self, levels: np.ndarray) -> np.ndarray:
         """Power gains (..., N, M) of the levels."""

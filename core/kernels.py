@@ -626,23 +626,24 @@ def chain_delivery(step_eps, chain, order, uniforms, unscheduled):
 
 
 @njit(cache=True, nogil=True)
-def markov_step(levels, uniforms, table, base, n_levels, gain_levels, out, gains):
+def markov_step(levels, uniforms, fraction, outcomes, base, n_levels, gain_levels, out, gains):
     """core.channel.MarkovChannels.step: ``levels`` (B, K) int64 and ``uniforms`` (B, K) in
-    [0, 1) (any strides) of K chains per row, chain k's alias rows from ``table[base[k]]`` on;
-    writes the next levels into ``out`` (B, K) int64 (may be ``levels`` itself) and their
-    power gains ``gain_levels[level]`` into ``gains`` (B, K) float64.
+    [0, 1) (any strides) of K chains per row, chain k's alias rows from entry ``base[k]`` on of
+    ``fraction`` and ``outcomes`` (flat, 2 per entry; core.channel.step_tables); writes the
+    next levels into ``out`` (B, K) int64 (may be ``levels`` itself) and their power gains
+    ``gain_levels[level]`` into ``gains`` (B, K) float64.
 
     One pass, the gains looked up on the way (the next step's observation, mapping and
     decoder all read them); row views and unsigned table indices (no wraparound test per
-    lookup)."""
+    lookup); the outcome picked by an index computed from the comparison, without a branch."""
     for r in range(levels.shape[0]):
         level_row, u_row, out_row, gain_row = levels[r], uniforms[r], out[r], gains[r]
         for k in range(levels.shape[1]):
             scaled = u_row[k] * n_levels
             column = min(int(scaled), n_levels - 1)
-            entry = table[np.uint64(base[k] + level_row[k] * n_levels + column)]
-            alias = int(entry)  # floor: entries are >= 0
-            level = column if scaled - column < entry - alias else alias
+            entry = np.uint64(base[k] + level_row[k] * n_levels + column)
+            kept = np.uint64(scaled - column < fraction[entry])
+            level = outcomes[np.uint64(2) * entry + kept]
             out_row[k] = level
             gain_row[k] = gain_levels[np.uint64(level)]
 
@@ -995,10 +996,11 @@ def warm() -> None:
                     channel,
                     1.0, radio, sure, 1e3, 1e10, 1e-9, 1e-9, unscheduled)
     levels = np.zeros((1, 2), dtype=np.int64)
-    markov_step(levels, np.zeros((1, 2)), np.zeros(2), levels[0], 1, np.ones(1), levels,
-                np.zeros((1, 2)))
-    markov_step(levels, np.zeros((1, 3, 2))[:, 1], np.zeros(2), levels[0], 1, np.ones(1), levels,
-                np.zeros((1, 2)))  # the draws as a view of a block
+    outcomes = np.zeros(4, dtype=np.int64)
+    markov_step(levels, np.zeros((1, 2)), np.zeros(2), outcomes, levels[0], 1, np.ones(1),
+                levels, np.zeros((1, 2)))
+    markov_step(levels, np.zeros((1, 3, 2))[:, 1], np.zeros(2), outcomes, levels[0], 1,
+                np.ones(1), levels, np.zeros((1, 2)))  # the draws as a view of a block
 
 
 def c_array(x, dtype=np.float64) -> np.ndarray:

@@ -322,10 +322,18 @@ def sample_delivery_v1(decoding, uniforms):
 
 
 def markov_step_v1(channels, levels, uniforms):
-    """core.channel.MarkovChannels.step as numpy gathers (before core.kernels.markov_step)."""
-    scaled = uniforms * channels.n_levels
-    column = np.minimum(scaled.astype(np.int64), channels.n_levels - 1)
-    entry = channels._table[channels._base + levels * channels.n_levels + column]
+    """core.channel.MarkovChannels.step as numpy gathers (before core.kernels.markov_step),
+    on its own table: one float per entry, alias + keep probability."""
+    from core.channel import alias_tables
+
+    n, m, h, _ = channels.transitions.shape
+    keep, alias = alias_tables(channels.transitions.reshape(n * m * h, h))
+    alias = np.where(keep >= 1.0, np.arange(h), alias)
+    table = (alias + np.where(keep >= 1.0, 0.0, keep)).ravel()
+    base = (np.arange(n * m) * h * h).reshape(n, m)
+    scaled = uniforms * h
+    column = np.minimum(scaled.astype(np.int64), h - 1)
+    entry = table[base + levels * h + column]
     alias = entry.astype(np.int64)  # floor: entries are >= 0
     return np.where(scaled - column < entry - alias, column, alias)
 
