@@ -252,9 +252,12 @@ def test_final_check_keeps_the_start_over_a_noisy_selection(system, tmp_path):
     worse = {k: v.clone() for k, v in selection.start.items()}
     worse["sensor_head.bias"][0] = -50.0  # every priority clamps to -1: a different plan
     worse["pair_head.bias"][0] = -50.0  # and no channel is allowed: nothing is sent
+    start_mse = selection.start_mse
+    assert start_mse == selection.best["mse"] > 0  # mark_start's evaluation of the start
     selection.best = {"mse": 0.0, "update": 7, "actor": worse}
     record = selection.finish(algo)
     assert record["kept"] == "start" and selection.best["update"] == 0
+    assert selection.best["mse"] == start_mse  # the kept actor's evaluation, not the dropped one's
     assert record["confirm_best_mse"] > record["confirm_start_mse"]
     assert selection.finish(algo) is None  # nothing left to check
 

@@ -67,9 +67,10 @@ class Selection:
         self.every, self.confirm_slots = cfg.selection.eval_every, cfg.selection.confirm_slots
         self.best = (ckpt or {}).get("best") or {"mse": math.inf, "update": 0, "actor": None}
         self.start = (ckpt or {}).get("start")  # the start phase's weights, for the final check
+        self.start_mse = (ckpt or {}).get("start_mse", math.nan)  # their evaluation
 
     def state_dict(self) -> dict:
-        return {"best": self.best, "start": self.start}
+        return {"best": self.best, "start": self.start, "start_mse": self.start_mse}
 
     def postfix(self) -> dict:
         return {"det": f"{self.best['mse']:.2f}"} if self.every else {}
@@ -78,7 +79,7 @@ class Selection:
         """The start phase's policy is the best so far: selection never ships worse."""
         mse = algo.deterministic_eval()
         self.best = {"mse": mse, "update": 0, "actor": algo.policy_weights()}
-        self.start = algo.policy_weights()
+        self.start, self.start_mse = algo.policy_weights(), mse
         return mse
 
     def on_update(self, algo, record: dict) -> None:
@@ -101,8 +102,8 @@ class Selection:
                          for w in (self.start, self.best["actor"]))
         record = {"confirm_start_mse": start, "confirm_best_mse": chosen,
                   "confirm_best_update": self.best["update"], "kept": "best"}
-        if not chosen < start:
-            self.best = {"mse": self.best["mse"], "update": 0, "actor": self.start}
+        if not chosen < start:  # the start, with its own evaluation (the card shows it)
+            self.best = {"mse": self.start_mse, "update": 0, "actor": self.start}
             record["kept"] = "start"
         return record
 
