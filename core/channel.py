@@ -65,7 +65,8 @@ class MarkovChannels:
         n, m, h, _ = self.transitions.shape
         self.shape = (n, m)
         self.n_levels = h
-        self._fraction, self._outcomes = step_tables(self.transitions.reshape(n * m * h, h))
+        self._fraction, outcomes = step_tables(self.transitions.reshape(n * m * h, h))
+        self._outcomes = outcomes.ravel()  # 2 per entry, as the kernel reads them
         # flat index of row (n, m, level = 0), in units of table entries
         self._base = (np.arange(n * m) * h * h).reshape(n, m)
         self._flat_base = self._base.ravel()
@@ -100,8 +101,8 @@ class MarkovChannels:
                       gains.reshape(b, -1))
 
     def _advance(self, levels, uniforms, out, gains) -> None:
-        kernels.markov_step(levels, uniforms, self._fraction, self._outcomes.ravel(),
-                            self._flat_base, self.n_levels, self.gain_levels, out, gains)
+        kernels.markov_step(levels, uniforms, self._fraction, self._outcomes, self._flat_base,
+                            self.n_levels, self.gain_levels, out, gains)
 
     def gains(self, levels: np.ndarray) -> np.ndarray:
         """Power gains (..., N, M) of the levels."""

@@ -456,7 +456,7 @@ async def _serve(request: Request, model: LoadedModel, policy: str, parse, respo
     """
     app = request.app
     body = await request.body()
-    if states * model.n_sensors * model.n_channels > app.state.settings.offload_work:
+    if _offloaded(app, model, states):
         return await to_thread.run_sync(lambda: respond(app, model, policy,
                                                         parse(app, model, body)),
                                         limiter=app.state.compute_limiter)
@@ -465,6 +465,11 @@ async def _serve(request: Request, model: LoadedModel, policy: str, parse, respo
     if not model.costs.covers(tau_max):
         await run_in_threadpool(model.costs.reserve, tau_max)
     return respond(app, model, policy, state)
+
+
+def _offloaded(app: FastAPI, model: LoadedModel, states: int) -> bool:
+    """Whether a request of ``states`` states is parsed and decided in a worker thread."""
+    return states * model.n_sensors * model.n_channels > app.state.settings.offload_work
 
 
 def _parse_one(app: FastAPI, model: LoadedModel, body: bytes):
@@ -499,7 +504,7 @@ def _parse_many(app: FastAPI, model: LoadedModel, body: bytes):
 
 def _respond_many(app: FastAPI, model: LoadedModel, policy: str, state) -> Response:
     slot, aoi, csi = state
-    if aoi.size * model.n_channels > app.state.settings.offload_work:  # in a worker (_serve)
+    if _offloaded(app, model, len(aoi)):  # in a worker thread (_serve): split it
         d = model.decide(aoi, csi, slot, policy, parts=app.state.settings.compute_threads,
                          map_fn=app.state.decide_pool.map)
     else:
