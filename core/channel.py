@@ -67,9 +67,8 @@ class MarkovChannels:
         self.n_levels = h
         self._fraction, outcomes = step_tables(self.transitions.reshape(n * m * h, h))
         self._outcomes = outcomes.ravel()  # 2 per entry, as the kernel reads them
-        # flat index of row (n, m, level = 0), in units of table entries
-        self._base = (np.arange(n * m) * h * h).reshape(n, m)
-        self._flat_base = self._base.ravel()
+        # flat index of row (n, m, level = 0) per chain n M + m, in units of table entries
+        self._flat_base = np.arange(n * m) * h * h
 
     def initial(self, uniforms) -> np.ndarray:
         """Levels (..., N, M) drawn uniformly at random from ``uniforms`` in [0, 1)."""
@@ -82,7 +81,7 @@ class MarkovChannels:
         independent of it, decides between the column and its alias.
         """
         shape = np.broadcast_shapes(np.shape(levels), np.shape(uniforms))
-        chains = self._base.size
+        chains = self._flat_base.size
         levels = kernels.c_array(np.broadcast_to(levels, shape).reshape(-1, chains), np.int64)
         uniforms = kernels.c_array(np.broadcast_to(uniforms, shape).reshape(-1, chains))
         out = np.empty_like(levels)
