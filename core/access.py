@@ -19,7 +19,6 @@ from typing import NamedTuple
 import numpy as np
 
 from core import kernels
-from core.bler import block_error_rate
 
 UNSCHEDULED = np.iinfo(np.int64).max  # order key of a sensor that is never decoded
 
@@ -114,13 +113,10 @@ def oma_decoding(gains, channel, p_max, noise, blocklength=200, rate=2.0) -> Dec
     ``p_max``, ``noise`` in watts.
     """
     gains, channel, _ = _check_shapes(gains, channel)
-    snr = _scheduled_gain(gains, channel) * (p_max / noise)
-    scheduled = channel >= 0
-    n = channel.shape[-1]
     return Decoding(
-        step_eps=np.where(scheduled, block_error_rate(snr, blocklength, rate), 1.0),
-        chain=np.broadcast_to(np.arange(n), channel.shape),
-        order=np.where(scheduled, 0, UNSCHEDULED),
+        step_eps=_oma_eps(gains, channel, p_max / noise, blocklength, rate),
+        chain=np.broadcast_to(np.arange(channel.shape[-1]), channel.shape),
+        order=np.where(channel >= 0, 0, UNSCHEDULED),
         solo=True,
     )
 
@@ -222,6 +218,24 @@ def sic_failure(gains, channel, power, noise, blocklength=200, rate=2.0) -> np.n
 def irc_sic_failure(gains, power, noise, blocklength=200, rate=2.0) -> np.ndarray:
     """Scenario 3 failure probability (..., N); see :func:`irc_sic_decoding`."""
     return irc_sic_decoding(gains, power, noise, blocklength, rate).failure()
+
+
+def failure_of(scenario: int, gains, allocation, radio) -> np.ndarray:
+    """``decode(scenario, gains, allocation, radio).failure()`` (..., N), for an allocation
+    valid by construction (a mapping's or a policy's): Scenario 1 in one compiled call, without
+    the checks and the :class:`Decoding` (OMA's failure is its step error)."""
+    if scenario != 1:
+        return decode(scenario, gains, allocation, radio).failure()
+    return _oma_eps(gains, allocation.channel, radio.p_max_w / radio.noise_w, radio.blocklength,
+                    radio.rate)
+
+
+def _oma_eps(gains, channel, snr_scale, blocklength, rate) -> np.ndarray:
+    """OMA's step errors (..., N): each scheduled sensor alone at SNR ``gains * snr_scale``."""
+    n, m = gains.shape[-2:]
+    return kernels.oma_eps(kernels.c_array(gains.reshape(-1, n, m)),
+                           kernels.c_array(channel.reshape(-1, n), np.int64), float(snr_scale),
+                           kernels.bler_args(blocklength, rate)).reshape(channel.shape)
 
 
 def decode(scenario: int, gains, allocation, radio) -> Decoding:

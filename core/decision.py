@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.access import decode
+from core.access import failure_of
 from core.mapping import Allocation, to_allocation
 from core.plant import CostTable
 from core.policies import ACTOR, BASELINES, make_policy
@@ -123,5 +123,5 @@ class Decider:
             allocation = self.policy(policy)(aoi, csi, slot)
         failure = allocation.failure  # where the mapping or policy computed it already
         if failure is None:
-            failure = decode(self.scenario, csi, allocation, self.radio).failure()
+            failure = failure_of(self.scenario, csi, allocation, self.radio)
         return Decision(allocation, failure, self.costs.expected_next(aoi, failure))

@@ -187,6 +187,47 @@ def _group_value(rx, w, real, k, noise, radio, log_ok, terms, scratch):
 
 
 @njit(cache=True, nogil=True)
+def _group_value_known(rx, w, real, at, eps_at, known, noise, radio, log_ok, terms, scratch):
+    """:func:`_group_value` of a candidate group of fewer than 8 slots (whose sums are
+    sequential, so a zero anywhere changes none), with the step errors it can tell without a
+    decoding: ``eps_at``, the new sensor's in slot ``at`` (:func:`_own_eps`), and ``known``
+    (real,), the members' own in the group without it (:func:`_group_eps`), which stay for the
+    members decoded after it (it is not among their interferers)."""
+    sure = True
+    for i in range(real):
+        if rx[i] > 0:
+            if i == at:
+                eps = eps_at
+            elif rx[at] > rx[i] or (rx[at] == rx[i] and at < i):
+                eps = known[i]
+            else:
+                eps = _own_eps(rx, i, real, noise, radio)
+            log_ok[i] = -0.0 if eps == 0.0 else math.log1p(-eps)
+            sure &= eps == 0.0
+        else:
+            log_ok[i] = 0.0
+    for i in range(real):
+        if rx[i] > 0 and sure:
+            terms[i] = w[i]
+        elif rx[i] > 0:
+            total = 0.0
+            for j in range(real):  # j decoded no later than i
+                if rx[j] > rx[i] or (rx[j] == rx[i] and j <= i):
+                    total += log_ok[j]
+            terms[i] = w[i] if total == 0.0 else (1.0 - (0.0 - math.expm1(total))) * w[i]
+        else:
+            terms[i] = (1.0 - 1.0) * w[i]
+    return _np_sum(terms, real, real)
+
+
+@njit(cache=True, nogil=True)
+def _group_eps(rx, real, noise, radio, out):
+    """Each member's own step error in a group of ``real`` slots, sequential sums."""
+    for i in range(real):
+        out[i] = _own_eps(rx, i, real, noise, radio)
+
+
+@njit(cache=True, nogil=True)
 def pack(weight, csi, levels, allowed, order, noise, radio, tie):
     """core.packing.pack on arrays: ``weight`` (B, N), ``csi`` (B, N, M), ``levels`` (B, N, L)
     watts, ``allowed`` (B, N, M) bool, ``order`` (B, N) the visiting order (decreasing weight,
@@ -225,6 +266,8 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
     log_ok = np.empty(n + 1)
     terms = np.empty(n + 1)
     scratch = np.empty(n + 1)
+    known = np.zeros((b, m, n + 1))  # each member's own step error in its group, by slot
+    cand_eps = np.empty(n + 1)
     group_weight = np.zeros((b, m))  # the members' weights, the scale of the rounding
     heavier = np.empty(m)
     early = _can_stop_early(weight, csi, levels)
@@ -247,16 +290,25 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
                     continue
                 _candidate(members[r, c], received[r, c], s, k, n, weight[r], ids, rx, w)
                 at = _slot_of(members[r, c], s, k)
+                real = count[r, c] + 1
+                for i in range(real):  # the members' own step errors, in candidate slots
+                    cand_eps[i] = known[r, c, i if i < at else i - 1]
+                eps_at = 1.0
                 for lvl in range(n_levels):
                     i = c * n_levels + lvl
                     rx[at] = csi[r, s, c] * levels[r, s, lvl]
-                    if early[r] and _bound(rx, at, count[r, c] + 1, noise, radio) * ws + 1e-12 * (
-                            heavier[c] + ws) < top - tie * ws:
-                        rise[i] = -np.inf  # below the final threshold: never picked
-                        continue
-                    rise[i] = (_group_value(
-                        rx, w, count[r, c] + 1, k, noise, radio, log_ok, terms, scratch)
-                        - value[r, c])
+                    if early[r]:
+                        eps_at = _own_eps(rx, at, real, noise, radio)
+                        if (1.0 - eps_at) * ws + 1e-12 * (heavier[c] + ws) < top - tie * ws:
+                            rise[i] = -np.inf  # below the final threshold: never picked
+                            continue
+                    if early[r] and k < 8:
+                        rise[i] = (_group_value_known(rx, w, real, at, eps_at, cand_eps, noise,
+                                                      radio, log_ok, terms, scratch)
+                                   - value[r, c])
+                    else:
+                        rise[i] = (_group_value(rx, w, real, k, noise, radio, log_ok, terms,
+                                                scratch) - value[r, c])
                     top = max(top, rise[i])
                     threshold = top - tie * ws
                     if early[r] and rise[i] >= max(decided, threshold) and _first_within(
@@ -284,6 +336,7 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
             members[r, c, :k] = ids[:k]
             received[r, c, :k] = rx[:k]
             count[r, c] += 1
+            _group_eps(rx, count[r, c], noise, radio, known[r, c])
             value[r, c] += rise[best]
             group_weight[r, c] += ws
             channel[r, s] = c
@@ -293,16 +346,23 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
 
 
 @njit(cache=True, nogil=True)
-def _bound(rx, at, real, noise, radio):
-    """``1 - eps`` of the sensor in slot ``at`` of a candidate group (``rx`` (real,) watts):
-    its own SIC step's success, interfered by the members decoded after it. Its chain's
-    success is at most that, and the other members lose by its arrival, so the candidate's rise
-    is at most its weight times this (:func:`pack` skips candidates it rules out)."""
+def _own_eps(rx, at, real, noise, radio):
+    """The error of the own SIC step of the sensor in slot ``at`` of a group (``rx`` (real,)
+    watts), interfered by the members decoded after it (their sum in slot order)."""
     interference = 0.0
     for j in range(real):
         if rx[j] < rx[at] or (rx[j] == rx[at] and j > at):
             interference += rx[j]
-    return 1.0 - bler(rx[at] / (interference + noise), *radio)
+    return bler(rx[at] / (interference + noise), *radio)
+
+
+@njit(cache=True, nogil=True)
+def _bound(rx, at, real, noise, radio):
+    """``1 - eps`` of the sensor in slot ``at`` of a candidate group (``rx`` (real,) watts):
+    its own SIC step's success. Its chain's success is at most that, and the other members
+    lose by its arrival, so the candidate's rise is at most its weight times this
+    (:func:`pack` skips candidates it rules out)."""
+    return 1.0 - _own_eps(rx, at, real, noise, radio)
 
 
 @njit(cache=True, nogil=True)
@@ -703,6 +763,44 @@ def irc_signatures(action, gains, n, m, p_max, noise):
 
 
 @njit(cache=True, nogil=True)
+def _ranked(action, key):
+    """Indices of the row ``action`` (N,) by decreasing value, ties to the lower index (numpy's
+    stable argsort of ``-action``); ``key`` (N,) scratch."""
+    for i in range(action.size):
+        key[i] = -np.float64(action[i])
+    return np.argsort(key, kind="mergesort")
+
+
+@njit(cache=True, nogil=True)
+def map_oma(action, n_channels):
+    """core.mapping.map_oma's channels on rows: ``action`` (B, N); the top min(M, N) entries
+    (ties: lower index) get channels 0.. in that order. Returns channel (B, N) int64, -1 =
+    none."""
+    b, n = action.shape
+    channel = np.full((b, n), -1, dtype=np.int64)
+    key = np.empty(n)
+    for r in range(b):
+        ranked = _ranked(action[r], key)
+        for c in range(min(n_channels, n)):
+            channel[r, ranked[c]] = c
+    return channel
+
+
+@njit(cache=True, nogil=True)
+def oma_eps(gains, channel, snr_scale, radio):
+    """core.access.oma_decoding's step errors on rows: ``gains`` (B, N, M), ``channel`` (B, N)
+    (-1 = none), each scheduled sensor decoded alone at SNR ``gains * snr_scale`` (``p_max /
+    noise``); 1 where not scheduled. Returns (B, N)."""
+    b, n = channel.shape
+    eps = np.ones((b, n))
+    for r in range(b):
+        for i in range(n):
+            if channel[r, i] >= 0:
+                eps[r, i] = bler(gains[r, i, channel[r, i]] * snr_scale, *radio)
+    return eps
+
+
+@njit(cache=True, nogil=True)
 def oma_delivery(action, gains, n_channels, snr_scale, radio, uniforms):
     """The env's Scenario-1 slot (the paper's sort mapping, OMA decoding, the draws) in one
     call: ``action`` (B, N); the top min(M, N) entries (ties: lower index) get channels
@@ -710,14 +808,11 @@ def oma_delivery(action, gains, n_channels, snr_scale, radio, uniforms):
     delivered (B, N) bool iff ``uniforms >= eps``, the numbers of core.mapping.map_oma,
     core.access.oma_decoding and sample_delivery."""
     b, n = action.shape
-    k = min(n_channels, n)
     delivered = np.zeros((b, n), dtype=np.bool_)
     key = np.empty(n)
     for r in range(b):
-        for i in range(n):
-            key[i] = -np.float64(action[r, i])
-        ranked = np.argsort(key, kind="mergesort")  # stable: the lower index wins ties
-        for c in range(k):
+        ranked = _ranked(action[r], key)
+        for c in range(min(n_channels, n)):
             i = ranked[c]
             eps = bler(gains[r, i, c] * snr_scale, *radio)
             delivered[r, i] = uniforms[r, i] >= eps
@@ -987,6 +1082,8 @@ def warm() -> None:
         sic_delivery(one, channel, power, 1.0, radio, np.zeros((1, 2)), unscheduled)
         irc_signatures(action, one, 2, 1, 1.0, 1.0)
         oma_delivery(np.ascontiguousarray(action[:, :2]), one, 1, 1.0, radio, np.zeros((1, 2)))
+    map_oma(np.zeros((1, 2)), 1)
+    oma_eps(one, np.zeros((1, 2), dtype=np.int64), 1.0, radio)
     expected_cost(np.ones((2, 3)), np.ones((1, 2), dtype=np.int64), np.zeros((1, 2)))
     allowed = np.ones((1, 2, 1), dtype=np.bool_)
     for scenario in (2, 3):

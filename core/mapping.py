@@ -118,11 +118,8 @@ def _per_sensor(action, n_sensors: int, width: int) -> np.ndarray:
 def map_oma(action, n_channels: int, p_max: float) -> Allocation:
     """Scenario 1: sort descending (ties: lower index); the top min(M, N) get channels 0..M-1."""
     action = np.asarray(action, dtype=np.float64)
-    n_sensors = action.shape[-1]
-    ranked = np.argsort(-action, axis=-1, kind="stable")  # stable: lower index wins ties
-    k = min(n_channels, n_sensors)
-    channel = np.full(action.shape, -1, dtype=np.int64)
-    np.put_along_axis(channel, ranked[..., :k], np.arange(k), axis=-1)
+    channel = kernels.map_oma(kernels.c_array(action.reshape(-1, action.shape[-1])),
+                              n_channels).reshape(action.shape)
     return Allocation(channel, np.where(channel >= 0, p_max, 0.0))
 
 

@@ -61,17 +61,22 @@ class Teacher:
         Power levels ``p_max / 2^k``, k < levels, of the moved and repacked sensors.
     seed : seed of the rollouts' generator.
     costs : CostTable, optional (shared with the greedy).
+    enumerate_up_to : int >= 0
+        Where the greedy's action set (off, or one channel and level per sensor: (1 + M L)^N
+        plans) has at most this many plans, the candidates are all of them, not the
+        neighbourhood (0: never).
     """
 
     def __init__(self, spec, scenario: int, rollout_slots: int = 1, rollouts: int = 8,
                  keep: int = 8, levels: int = POWER_LEVELS, seed=0,
-                 costs: CostTable | None = None):
+                 costs: CostTable | None = None, enumerate_up_to: int = 0):
         check_scenario(scenario)
         if scenario == 1:
             raise ValueError("scenario: the teacher searches SIC plans, scenarios 2 and 3 only")
-        if rollout_slots < 0 or rollouts < 1 or keep < 1 or levels < 1:
-            raise ValueError(f"rollout_slots >= 0, rollouts, keep, levels >= 1: got "
-                             f"{rollout_slots}, {rollouts}, {keep}, {levels}")
+        if rollout_slots < 0 or rollouts < 1 or keep < 1 or levels < 1 or enumerate_up_to < 0:
+            raise ValueError(f"rollout_slots, enumerate_up_to >= 0, rollouts, keep, levels >= 1:"
+                             f" got {rollout_slots}, {enumerate_up_to}, {rollouts}, {keep}, "
+                             f"{levels}")
         self.scenario, self.radio = scenario, spec.radio
         self.n_sensors, self.n_channels = spec.n_sensors, spec.n_channels
         self.rollout_slots, self.rollouts, self.keep = rollout_slots, rollouts, keep
@@ -81,6 +86,12 @@ class Teacher:
         self.log_levels = np.log(spec.gain_levels_array)
         self.powers = spec.radio.p_max_w / 2.0 ** np.arange(levels)  # (L,) watts
         self.rng = np.random.default_rng(seed)
+        self.every_plan = None  # (C, N) channel and power of every plan, where enumerated
+        choices = 1 + self.n_channels * levels
+        if choices ** self.n_sensors <= enumerate_up_to:
+            pick = np.indices((choices,) * self.n_sensors).reshape(self.n_sensors, -1).T
+            self.every_plan = (np.where(pick > 0, (pick - 1) // levels, -1),
+                               np.where(pick > 0, self.powers[(pick - 1) % levels], 0.0))
 
     def urgency(self, aoi: np.ndarray) -> np.ndarray:
         """(B, N) the greedy's packing weights (what ``core.mapping.to_virtual`` orders by)."""
@@ -91,7 +102,8 @@ class Teacher:
 
         ``aoi`` (B, N) ints, ``csi`` (B, N, M) gains; ``base`` the greedy's allocation of them.
         Returns channel (B, C, N) ints (-1 = off) and power (B, C, N) watts, candidate 0 the
-        greedy's plan; C = 1 + N + N M L + 1 + 2 N.
+        greedy's plan; C = 1 + N + N M L + 1 + 2 N, or 1 + (1 + M L)^N where every plan is a
+        candidate (``enumerate_up_to``).
         """
         b, n, m = csi.shape
         n_levels = len(self.powers)
@@ -100,6 +112,10 @@ class Teacher:
         else:  # the greedy sends on one channel per sensor: read it back from the matrix
             channel = np.where(base.power.max(-1) > 0, base.power.argmax(-1), -1)
             power = base.power.max(-1)
+        if self.every_plan is not None:
+            every_c, every_p = (np.broadcast_to(x, (b, *x.shape)) for x in self.every_plan)
+            return (np.concatenate([channel[:, None], every_c], axis=1),
+                    np.concatenate([power[:, None], every_p], axis=1))
         eye = np.eye(n, dtype=bool)
         # Drop sensor j: row j of the (N, N) block has entry j switched off.
         drop_c = np.where(eye, -1, channel[:, None, :])

@@ -394,3 +394,20 @@ def expected_next_v1(costs, aoi, failure):
     with np.errstate(over="ignore", invalid="ignore"):
         return ((1.0 - failure) * costs.table[:, 1]
                 + np.where(failure > 0, failure * j_fail, 0.0)).sum(-1)
+
+
+def map_oma_v1(action, n_channels):
+    """core.mapping.map_oma's channels by numpy: the stable argsort of -action, ranks put back."""
+    action = np.asarray(action, dtype=np.float64)
+    ranked = np.argsort(-action, axis=-1, kind="stable")
+    k = min(n_channels, action.shape[-1])
+    channel = np.full(action.shape, -1, dtype=np.int64)
+    np.put_along_axis(channel, ranked[..., :k], np.arange(k), axis=-1)
+    return channel
+
+
+def oma_eps_v1(gains, channel, p_max, noise, blocklength=200, rate=2.0):
+    """core.access.oma_decoding's step errors by numpy: the own channel's SNR, then the BLER."""
+    picked = np.take_along_axis(gains, np.maximum(channel, 0)[..., None], -1)[..., 0]
+    snr = np.where(channel >= 0, picked, 0.0) * (p_max / noise)
+    return np.where(channel >= 0, block_error_rate(snr, blocklength, rate), 1.0)

@@ -243,6 +243,36 @@ def test_irc_sic_equals_the_numpy_version(n, m, density):
         np.testing.assert_allclose(one.failure(), got.failure()[i], rtol=0, atol=1e-12)
 
 
+def test_oma_kernels_equal_the_numpy_versions_bit_for_bit():
+    """core.kernels.map_oma (the S1 sort mapping) and oma_eps (OMA's step errors) give the bits
+    of the numpy versions they replaced (tests/oracles), with ties, infinities, NaN and -0.0
+    among the actions, float32 actions, and M above and below N."""
+    from types import SimpleNamespace
+
+    from oracles import map_oma_v1, oma_eps_v1
+
+    from core.access import failure_of
+    from core.mapping import map_oma
+
+    rng = np.random.default_rng(7)
+    for n, m in ((1, 1), (7, 3), (3, 7), (50, 25)):
+        action = np.round(rng.normal(size=(40, n)), 1)
+        special = rng.random(action.shape)
+        action[special < 0.04] = np.nan
+        action[(special > 0.04) & (special < 0.08)] = np.inf
+        action[(special > 0.08) & (special < 0.1)] = -np.inf
+        action[(special > 0.1) & (special < 0.12)] = -0.0
+        for a in (action, action.astype(np.float32), action.reshape(4, 10, n)):
+            np.testing.assert_array_equal(map_oma(a, m, P_MAX).channel, map_oma_v1(a, m))
+        gains, channel = random_case(rng, n, m, (40,))
+        gains[:5] = 0.0
+        want = oma_eps_v1(gains, channel, P_MAX, NOISE)
+        np.testing.assert_array_equal(oma_failure(gains, channel, P_MAX, NOISE), want)
+        radio = SimpleNamespace(p_max_w=P_MAX, noise_w=NOISE, blocklength=200, rate=2.0)
+        np.testing.assert_array_equal(failure_of(1, gains, Allocation(channel, None), radio),
+                                      want)
+
+
 def test_kernel_error_rate_is_core_bler_bit_for_bit():
     """core.kernels.bler (scipy's ndtr through its C entry, the saturated ends skipped) gives
     the bits of core.bler.block_error_rate, near the saturation edges too."""
@@ -319,8 +349,8 @@ def test_the_env_s2_slot_kernel_equals_decode_then_sample(n, m, b):
 
 
 def test_warm_compiles_every_signature_the_hot_paths_use():
-    """After core.kernels.warm, the env's slots (S1-S3), the pack mapping, the greedy and a
-    decision's expected cost compile nothing more (a fresh process: the service warms at
+    """After core.kernels.warm, the env's slots (S1-S3), the S1 mappings and decoding, the pack
+    mapping, the greedy and a decision's expected cost compile nothing more (a fresh process: the service warms at
     start, so none of its decisions pays for a compilation)."""
     import subprocess
     import sys
@@ -343,12 +373,15 @@ for scenario in (1, 2, 3):
     env.reset()
     env.step(env.action_space.sample())
 class Replay:
+    def __init__(self, width):
+        self.width = width
     def run(self, names, feed):
-        return [np.zeros((1, 6 * 5), dtype=np.float32)]
+        return [np.zeros((1, self.width), dtype=np.float32)]
 rng = np.random.default_rng(0)
 aoi, csi = rng.integers(1, 9, (1, 6)), spec.gain_levels_array[rng.integers(0, 8, (1, 6, 3))]
-for scenario in (2, 3):
-    decider = Decider(Replay(), spec, scenario, "pack")
+for scenario, mapping, width in ((1, "proposed", 6), (1, "assign", 18), (2, "pack", 30),
+                                 (3, "pack", 30)):
+    decider = Decider(Replay(width), spec, scenario, mapping)
     decider.decide(aoi, csi, 0, "actor")
     decider.decide(aoi, csi, 0, "greedy")
 after = signatures()

@@ -37,6 +37,9 @@ class CloningConfig:
     """expert "teacher": rollouts per shortlisted candidate (common random numbers)."""
     teacher_keep: int = 8
     """expert "teacher": candidates passed from the one-slot cost to the rollouts."""
+    teacher_enumerate: int = 0
+    """expert "teacher": every plan of the greedy's action set is a candidate where it has at
+    most this many ((1 + M L)^N; 0: never), the neighbourhood otherwise."""
     bc_rounds: int = 4
     """Behaviour-cloning rounds: round 0 on the expert's states, then DAgger rounds."""
     bc_envs: int = 32
@@ -82,7 +85,8 @@ def make_expert(cfg, spec, costs=None):
         from core.teacher import Teacher
         return Teacher(spec, cfg.scenario, rollout_slots=cfg.cloning.teacher_rollout_slots,
                        rollouts=cfg.cloning.teacher_rollouts, keep=cfg.cloning.teacher_keep,
-                       seed=cfg.seed, costs=costs)
+                       seed=cfg.seed, costs=costs,
+                       enumerate_up_to=cfg.cloning.teacher_enumerate)
     return make_policy(cfg.cloning.expert, spec, cfg.scenario, costs)
 
 
