@@ -1,6 +1,8 @@
 """core.teacher: its candidates, and its exact cost on tiny systems against the greedy and the
 optimum (core.optimal)."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -91,3 +93,26 @@ def test_at_three_sensors_on_one_channel_the_teacher_costs_less_than_the_greedy(
     greedy = mdp.evaluate(make_policy("greedy", spec, 2, mdp.costs)).cost
     teacher = mdp.evaluate(Teacher(spec, 2, rollout_slots=0, costs=mdp.costs)).cost
     assert teacher < greedy * 0.99
+
+
+def test_enumerated_candidates_are_every_plan_and_do_better_at_three_sensors():
+    """Where (1 + M L)^N is at most ``enumerate_up_to``, the candidates are the greedy's plan
+    and every plan of its action set, once each; at (3,1) seed 0 (AoI cap 4) the one-slot
+    best over them costs less than over the neighbourhood, exactly."""
+    spec = generate(3, 1, 0, gain_levels="transition")
+    assert Teacher(spec, 2, enumerate_up_to=124).every_plan is None
+    teacher = Teacher(spec, 2, rollout_slots=0, enumerate_up_to=125)
+    aoi, csi = _states(spec)
+    base = teacher.greedy(aoi, csi)
+    channel, power = teacher.candidates(aoi, csi, base)
+    assert channel.shape == power.shape == (16, 1 + 5 ** 3, 3)
+    np.testing.assert_array_equal(channel[:, 0], base.channel)
+    plans = [tuple(zip(c.tolist(), p.tolist())) for c, p in zip(channel[3, 1:], power[3, 1:])]
+    levels = spec.radio.p_max_w / 2.0 ** np.arange(POWER_LEVELS)
+    per_sensor = [(-1, 0.0)] + [(0, float(p)) for p in levels]
+    assert sorted(plans) == sorted(itertools.product(per_sensor, repeat=3))
+    mdp = CappedMDP(spec, 2, 4)
+    every = mdp.evaluate(Teacher(spec, 2, rollout_slots=0, costs=mdp.costs,
+                                 enumerate_up_to=125)).cost
+    around = mdp.evaluate(Teacher(spec, 2, rollout_slots=0, costs=mdp.costs)).cost
+    assert every < around
