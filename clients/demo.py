@@ -59,6 +59,7 @@ class Service:
         self.url = f"http://127.0.0.1:{self.port}"
         self.grace = grace
         self._log_path = log_path
+        self._own_log = log_path is None  # a temporary file, removed if it ran until stopped
         self._env = {**os.environ, "ALLOCATOR_MODELS_DIR": str(self.models_dir),
                      **(extra_env or {})}
         self.process: subprocess.Popen | None = None
@@ -102,7 +103,8 @@ class Service:
 
     def stop(self) -> None:
         p = self.process
-        if p is not None and p.poll() is None:
+        ran = p is not None and p.poll() is None  # still up: nothing in its log to keep
+        if ran:
             p.send_signal(signal.SIGTERM)
             try:
                 p.wait(self.grace)
@@ -112,6 +114,9 @@ class Service:
         if getattr(self, "_log", None) is not None:
             self._log.close()
             self._log = None
+            if self._own_log and ran:
+                self._log_path.unlink(missing_ok=True)
+                self._log_path = None
 
     def __exit__(self, *exc) -> None:
         self.stop()

@@ -38,10 +38,13 @@ def client_models(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def service(client_models):
-    """The real service, ``uvicorn service.app:app`` on a free 127.0.0.1 port, with an API key."""
+    """The real service, ``uvicorn service.app:app`` on a free 127.0.0.1 port, with an API key;
+    its temporary log is removed once it is stopped."""
     with demo.Service(client_models, extra_env={"ALLOCATOR_API_KEY": KEY}) as svc:
         svc.wait_healthy()
+        log = svc._log_path
         yield svc.url
+    assert log.is_file() is False
 
 
 def cli(capsys, *argv):

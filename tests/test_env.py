@@ -153,10 +153,14 @@ def test_registered_env_works_bare_and_with_the_system_as_keywords(spec, tmp_pat
         gym.make(ENV_ID, spec=spec, sensors=6)
 
 
-def test_the_docs_stable_baselines3_example_runs():
-    """The first python block of the docs' Gymnasium section, as a user would run it."""
+def test_the_docs_stable_baselines3_example_runs(tmp_path, monkeypatch):
+    """The first python block of the docs' Gymnasium section, as a user would run it (its
+    logger's empty folder, which SB3 makes in the temp directory, in the test's own)."""
     import re
+    import tempfile
     from pathlib import Path
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
 
     page = (Path(__file__).parents[1] / "docs" / "training.md").read_text()
     section = page[page.index("## As a Gymnasium environment"):]
