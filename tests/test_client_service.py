@@ -44,7 +44,7 @@ def service(client_models):
         svc.wait_healthy()
         log = svc._log_path
         yield svc.url
-    assert log.is_file() is False
+    assert not log.exists()
 
 
 def cli(capsys, *argv):
