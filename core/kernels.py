@@ -171,23 +171,11 @@ def _group_value(rx, w, real, k, noise, radio, log_ok, terms, scratch):
             sure &= eps == 0.0
         else:
             log_ok[i] = 0.0
-    for i in range(real):
-        if rx[i] > 0 and sure:
-            terms[i] = w[i]
-        elif rx[i] > 0:
-            for j in range(real):  # j decoded no later than i
-                first = rx[j] > rx[i] or (rx[j] == rx[i] and j <= i)
-                scratch[j] = log_ok[j] if first else 0.0
-            total = _np_sum(scratch, real, k)
-            # expm1 keeps the sign of a zero, and 0.0 - (+-0.0) is 0.0: a sure chain gives w.
-            terms[i] = w[i] if total == 0.0 else (1.0 - (0.0 - math.expm1(total))) * w[i]
-        else:
-            terms[i] = (1.0 - 1.0) * w[i]
-    return _np_sum(terms, real, k)
+    return _chain_value(rx, w, real, k, log_ok, sure, terms, scratch)
 
 
 @njit(cache=True, nogil=True)
-def _group_value_known(rx, w, real, at, eps_at, known, noise, radio, log_ok, terms, scratch):
+def _group_value_known(rx, w, real, k, at, eps_at, known, noise, radio, log_ok, terms, scratch):
     """:func:`_group_value` of a candidate group of fewer than 8 slots (whose sums are
     sequential, so a zero anywhere changes none), with the step errors it can tell without a
     decoding: ``eps_at``, the new sensor's in slot ``at`` (:func:`_own_eps`), and ``known``
@@ -206,18 +194,26 @@ def _group_value_known(rx, w, real, at, eps_at, known, noise, radio, log_ok, ter
             sure &= eps == 0.0
         else:
             log_ok[i] = 0.0
+    return _chain_value(rx, w, real, k, log_ok, sure, terms, scratch)
+
+
+@njit(cache=True, nogil=True)
+def _chain_value(rx, w, real, k, log_ok, sure, terms, scratch):
+    """:func:`_group_value` given each member's ``log(1 - eps)`` (``log_ok``, 0 for a member
+    not sending) and whether every step is sure: the members' chains, the weighted sum."""
     for i in range(real):
         if rx[i] > 0 and sure:
             terms[i] = w[i]
         elif rx[i] > 0:
-            total = 0.0
             for j in range(real):  # j decoded no later than i
-                if rx[j] > rx[i] or (rx[j] == rx[i] and j <= i):
-                    total += log_ok[j]
+                first = rx[j] > rx[i] or (rx[j] == rx[i] and j <= i)
+                scratch[j] = log_ok[j] if first else 0.0
+            total = _np_sum(scratch, real, k)
+            # expm1 keeps the sign of a zero, and 0.0 - (+-0.0) is 0.0: a sure chain gives w.
             terms[i] = w[i] if total == 0.0 else (1.0 - (0.0 - math.expm1(total))) * w[i]
         else:
             terms[i] = (1.0 - 1.0) * w[i]
-    return _np_sum(terms, real, real)
+    return _np_sum(terms, real, k)
 
 
 @njit(cache=True, nogil=True)
@@ -303,8 +299,8 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
                             rise[i] = -np.inf  # below the final threshold: never picked
                             continue
                     if early[r] and k < 8:
-                        rise[i] = (_group_value_known(rx, w, real, at, eps_at, cand_eps, noise,
-                                                      radio, log_ok, terms, scratch)
+                        rise[i] = (_group_value_known(rx, w, real, k, at, eps_at, cand_eps,
+                                                      noise, radio, log_ok, terms, scratch)
                                    - value[r, c])
                     else:
                         rise[i] = (_group_value(rx, w, real, k, noise, radio, log_ok, terms,
