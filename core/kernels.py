@@ -246,6 +246,9 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
     On the same rows, a candidate whose rise is bounded (:func:`_bound`, with the same slack)
     below ``top - tie ws`` of the candidates scanned so far is not evaluated: the final
     threshold is no lower, so the full scan would neither pick it nor take its rise as the top.
+    There too, a candidate group of fewer than 8 slots decodes only the newcomer and the
+    members it interferes with (:func:`_group_value_known`): the others keep the step errors
+    of their group (``known``, kept up to date at every insertion).
     """
     b, n, m = csi.shape
     n_levels = levels.shape[-1]
