@@ -350,8 +350,8 @@ def test_the_env_s2_slot_kernel_equals_decode_then_sample(n, m, b):
 
 def test_warm_compiles_every_signature_the_hot_paths_use():
     """After core.kernels.warm, the env's slots (S1-S3), the S1 mappings and decoding, the pack
-    mapping, the greedy and a decision's expected cost compile nothing more (a fresh process: the service warms at
-    start, so none of its decisions pays for a compilation)."""
+    mapping, the greedy and a decision's expected cost compile nothing more (a fresh process:
+    the service warms at start, so none of its decisions pays for a compilation)."""
     import subprocess
     import sys
 
