@@ -154,53 +154,32 @@ def bler(snr, blocklength, rate, low, high):
 
 
 @njit(cache=True, nogil=True)
-def _group_value(rx, w, real, k, noise, radio, log_ok, terms, scratch):
+def _group_value(rx, w, real, k, noise, radio, memo_sinr, memo_log, log_ok, terms, scratch):
     """``sum_i (1 - f_i) w_i`` of one channel's SIC group: ``rx``, ``w`` (real,) received
     powers (watts) and weights in sensor order, as a group padded to k slots with empty ones.
     The arithmetic of the numpy packing (tests/oracles.py ``pack_v2``): masked length-k sums
     in slot order. ``radio`` is ``(blocklength, rate, low, high)`` (:func:`bler`'s
-    arguments)."""
+    arguments).
+
+    ``memo_sinr``, ``memo_log`` (real,) hold an SINR and its step's ``log(1 - eps)`` per slot,
+    seen before (NaN: none): a step whose SINR has those bits takes that value without
+    computing it (it is a function of the SINR alone), and every step computed leaves its own
+    there. A
+    member that the group's newcomer does not interfere with keeps its SINR, so it is decoded
+    once per group rather than once per candidate."""
     sure = True  # every step succeeds surely: then every chain's log sum is a zero
     for i in range(real):
         if rx[i] > 0:
             for j in range(real):  # j decoded after i (weaker; ties: higher index) interferes
                 later = rx[j] < rx[i] or (rx[j] == rx[i] and j > i)
                 scratch[j] = rx[j] if later else 0.0
-            eps = bler(rx[i] / (_np_sum(scratch, real, k) + noise), *radio)
-            log_ok[i] = -0.0 if eps == 0.0 else math.log1p(-eps)  # log1p(-0.0) is -0.0
-            sure &= eps == 0.0
+            sinr = rx[i] / (_np_sum(scratch, real, k) + noise)
+            if sinr != memo_sinr[i]:
+                memo_sinr[i], memo_log[i] = sinr, _log_ok(bler(sinr, *radio))
+            log_ok[i] = memo_log[i]
+            sure &= log_ok[i] == 0.0
         else:
             log_ok[i] = 0.0
-    return _chain_value(rx, w, real, k, log_ok, sure, terms, scratch)
-
-
-@njit(cache=True, nogil=True)
-def _group_value_known(rx, w, real, k, at, eps_at, known, noise, radio, log_ok, terms, scratch):
-    """:func:`_group_value` of a candidate group of fewer than 8 slots (whose sums are
-    sequential, so a zero anywhere changes none), with the step errors it can tell without a
-    decoding: ``eps_at``, the new sensor's in slot ``at`` (:func:`_own_eps`), and ``known``
-    (real,), the members' own in the group without it (:func:`_group_eps`), which stay for the
-    members decoded after it (it is not among their interferers)."""
-    sure = True
-    for i in range(real):
-        if rx[i] > 0:
-            if i == at:
-                eps = eps_at
-            elif rx[at] > rx[i] or (rx[at] == rx[i] and at < i):
-                eps = known[i]
-            else:
-                eps = _own_eps(rx, i, real, noise, radio)
-            log_ok[i] = -0.0 if eps == 0.0 else math.log1p(-eps)
-            sure &= eps == 0.0
-        else:
-            log_ok[i] = 0.0
-    return _chain_value(rx, w, real, k, log_ok, sure, terms, scratch)
-
-
-@njit(cache=True, nogil=True)
-def _chain_value(rx, w, real, k, log_ok, sure, terms, scratch):
-    """:func:`_group_value` given each member's ``log(1 - eps)`` (``log_ok``, 0 for a member
-    not sending) and whether every step is sure: the members' chains, the weighted sum."""
     for i in range(real):
         if rx[i] > 0 and sure:
             terms[i] = w[i]
@@ -214,13 +193,6 @@ def _chain_value(rx, w, real, k, log_ok, sure, terms, scratch):
         else:
             terms[i] = (1.0 - 1.0) * w[i]
     return _np_sum(terms, real, k)
-
-
-@njit(cache=True, nogil=True)
-def _group_eps(rx, real, noise, radio, out):
-    """Each member's own step error in a group of ``real`` slots, sequential sums."""
-    for i in range(real):
-        out[i] = _own_eps(rx, i, real, noise, radio)
 
 
 @njit(cache=True, nogil=True)
@@ -246,9 +218,9 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
     On the same rows, a candidate whose rise is bounded (:func:`_bound`, with the same slack)
     below ``top - tie ws`` of the candidates scanned so far is not evaluated: the final
     threshold is no lower, so the full scan would neither pick it nor take its rise as the top.
-    There too, a candidate group of fewer than 8 slots decodes only the newcomer and the
-    members it interferes with (:func:`_group_value_known`): the others keep the step errors
-    of their group (``known``, kept up to date at every insertion).
+    Every row keeps, per group slot, an SINR and its step error (:func:`_group_value`'s memo):
+    a candidate decodes only the steps whose SINR it changes, mostly the newcomer's and those
+    of the members it interferes with.
     """
     b, n, m = csi.shape
     n_levels = levels.shape[-1]
@@ -265,8 +237,11 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
     log_ok = np.empty(n + 1)
     terms = np.empty(n + 1)
     scratch = np.empty(n + 1)
-    known = np.zeros((b, m, n + 1))  # each member's own step error in its group, by slot
-    cand_eps = np.empty(n + 1)
+    memo_sinr = np.full((b, m, n + 1), np.nan)  # an SINR and its log(1 - eps) per group slot
+    memo_log = np.zeros((b, m, n + 1))
+    cand_sinr = np.full(n + 1, np.nan)  # the same, in the slots of the candidate in hand
+    cand_log = np.zeros(n + 1)
+    filled = last = -1  # the channel cand_* were filled for; the last candidate evaluated
     group_weight = np.zeros((b, m))  # the members' weights, the scale of the rounding
     heavier = np.empty(m)
     early = _can_stop_early(weight, csi, levels)
@@ -290,24 +265,26 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
                 _candidate(members[r, c], received[r, c], s, k, n, weight[r], ids, rx, w)
                 at = _slot_of(members[r, c], s, k)
                 real = count[r, c] + 1
-                for i in range(real):  # the members' own step errors, in candidate slots
-                    cand_eps[i] = known[r, c, i if i < at else i - 1]
-                eps_at = 1.0
+                for i in range(real):  # the group's memo, in candidate slots
+                    if i != at:
+                        cand_sinr[i] = memo_sinr[r, c, i if i < at else i - 1]
+                        cand_log[i] = memo_log[r, c, i if i < at else i - 1]
+                filled = c
                 for lvl in range(n_levels):
                     i = c * n_levels + lvl
                     rx[at] = csi[r, s, c] * levels[r, s, lvl]
                     if early[r]:
-                        eps_at = _own_eps(rx, at, real, noise, radio)
-                        if (1.0 - eps_at) * ws + 1e-12 * (heavier[c] + ws) < top - tie * ws:
+                        cand_sinr[at] = _own_sinr(rx, at, real, noise)
+                        eps = bler(cand_sinr[at], *radio)
+                        cand_log[at] = _log_ok(eps)
+                        if (1.0 - eps) * ws + 1e-12 * (heavier[c] + ws) < top - tie * ws:
                             rise[i] = -np.inf  # below the final threshold: never picked
                             continue
-                    if early[r] and k < 8:
-                        rise[i] = (_group_value_known(rx, w, real, k, at, eps_at, cand_eps,
-                                                      noise, radio, log_ok, terms, scratch)
-                                   - value[r, c])
                     else:
-                        rise[i] = (_group_value(rx, w, real, k, noise, radio, log_ok, terms,
-                                                scratch) - value[r, c])
+                        cand_sinr[at] = np.nan
+                    rise[i] = (_group_value(rx, w, real, k, noise, radio, cand_sinr, cand_log,
+                                            log_ok, terms, scratch) - value[r, c])
+                    last = i
                     top = max(top, rise[i])
                     threshold = top - tie * ws
                     if early[r] and rise[i] >= max(decided, threshold) and _first_within(
@@ -331,11 +308,20 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
                 continue
             c, lvl = best // n_levels, best % n_levels
             _candidate(members[r, c], received[r, c], s, k, n, weight[r], ids, rx, w)
-            rx[_slot_of(members[r, c], s, k)] = csi[r, s, c] * levels[r, s, lvl]
+            at = _slot_of(members[r, c], s, k)
+            rx[at] = csi[r, s, c] * levels[r, s, lvl]
+            real = count[r, c] + 1
+            if filled == c and last == best:  # the candidate arrays hold the chosen group's
+                memo_sinr[r, c, :real] = cand_sinr[:real]
+                memo_log[r, c, :real] = cand_log[:real]
+            else:  # the members keep theirs, one slot up from the newcomer's
+                for i in range(real - 1, at, -1):
+                    memo_sinr[r, c, i] = memo_sinr[r, c, i - 1]
+                    memo_log[r, c, i] = memo_log[r, c, i - 1]
+                memo_sinr[r, c, at] = np.nan
             members[r, c, :k] = ids[:k]
             received[r, c, :k] = rx[:k]
             count[r, c] += 1
-            _group_eps(rx, count[r, c], noise, radio, known[r, c])
             value[r, c] += rise[best]
             group_weight[r, c] += ws
             channel[r, s] = c
@@ -345,14 +331,20 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
 
 
 @njit(cache=True, nogil=True)
-def _own_eps(rx, at, real, noise, radio):
-    """The error of the own SIC step of the sensor in slot ``at`` of a group (``rx`` (real,)
+def _log_ok(eps):
+    """``log(1 - eps)`` of a step, -0.0 for a sure one (as log1p(-0.0) is)."""
+    return -0.0 if eps == 0.0 else math.log1p(-eps)
+
+
+@njit(cache=True, nogil=True)
+def _own_sinr(rx, at, real, noise):
+    """The SINR of the own SIC step of the sensor in slot ``at`` of a group (``rx`` (real,)
     watts), interfered by the members decoded after it (their sum in slot order)."""
     interference = 0.0
     for j in range(real):
         if rx[j] < rx[at] or (rx[j] == rx[at] and j > at):
             interference += rx[j]
-    return bler(rx[at] / (interference + noise), *radio)
+    return rx[at] / (interference + noise)
 
 
 @njit(cache=True, nogil=True)
@@ -360,8 +352,8 @@ def _bound(rx, at, real, noise, radio):
     """``1 - eps`` of the sensor in slot ``at`` of a candidate group (``rx`` (real,) watts):
     its own SIC step's success. Its chain's success is at most that, and the other members
     lose by its arrival, so the candidate's rise is at most its weight times this
-    (:func:`pack` skips candidates it rules out)."""
-    return 1.0 - _own_eps(rx, at, real, noise, radio)
+    (:func:`pack` skips candidates it rules out; it computes the same from its memo)."""
+    return 1.0 - bler(_own_sinr(rx, at, real, noise), *radio)
 
 
 @njit(cache=True, nogil=True)
