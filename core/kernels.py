@@ -164,9 +164,8 @@ def _group_value(rx, w, real, k, noise, radio, memo_sinr, memo_log, log_ok, term
     ``memo_sinr``, ``memo_log`` (real,) hold an SINR and its step's ``log(1 - eps)`` per slot,
     seen before (NaN: none): a step whose SINR has those bits takes that value without
     computing it (it is a function of the SINR alone), and every step computed leaves its own
-    there. A
-    member that the group's newcomer does not interfere with keeps its SINR, so it is decoded
-    once per group rather than once per candidate."""
+    there. A member that the group's newcomer does not interfere with keeps its SINR, so it is
+    decoded once per group rather than once per candidate."""
     sure = True  # every step succeeds surely: then every chain's log sum is a zero
     for i in range(real):
         if rx[i] > 0:
@@ -215,9 +214,11 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
     of the best so far, is the one the full scan would pick. Rows with a negative or
     non-finite weight, or a non-finite gain (where a NaN can win), always scan in full.
 
-    On the same rows, a candidate whose rise is bounded (:func:`_bound`, with the same slack)
-    below ``top - tie ws`` of the candidates scanned so far is not evaluated: the final
-    threshold is no lower, so the full scan would neither pick it nor take its rise as the top.
+    On the same rows, a candidate whose rise is bounded (by ``ws`` times its own step's success,
+    ``1 - eps`` at :func:`_own_sinr`: its chain's success is at most that, and the other
+    members lose by its arrival; with the same slack) below ``top - tie ws`` of the candidates
+    scanned so far is not evaluated: the final threshold is no lower, so the full scan would
+    neither pick it nor take its rise as the top.
     Every row keeps, per group slot, an SINR and its step error (:func:`_group_value`'s memo):
     a candidate decodes only the steps whose SINR it changes, mostly the newcomer's and those
     of the members it interferes with.
@@ -241,7 +242,7 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
     memo_log = np.zeros((b, m, n + 1))
     cand_sinr = np.full(n + 1, np.nan)  # the same, in the slots of the candidate in hand
     cand_log = np.zeros(n + 1)
-    filled = last = -1  # the channel cand_* were filled for; the last candidate evaluated
+    filled = -1  # the channel whose candidate slots cand_* hold
     group_weight = np.zeros((b, m))  # the members' weights, the scale of the rounding
     heavier = np.empty(m)
     early = _can_stop_early(weight, csi, levels)
@@ -284,7 +285,6 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
                         cand_sinr[at] = np.nan
                     rise[i] = (_group_value(rx, w, real, k, noise, radio, cand_sinr, cand_log,
                                             log_ok, terms, scratch) - value[r, c])
-                    last = i
                     top = max(top, rise[i])
                     threshold = top - tie * ws
                     if early[r] and rise[i] >= max(decided, threshold) and _first_within(
@@ -311,7 +311,7 @@ def pack(weight, csi, levels, allowed, order, noise, radio, tie):
             at = _slot_of(members[r, c], s, k)
             rx[at] = csi[r, s, c] * levels[r, s, lvl]
             real = count[r, c] + 1
-            if filled == c and last == best:  # the candidate arrays hold the chosen group's
+            if filled == c:  # cand_* are in this group's candidate slots (any pair is valid)
                 memo_sinr[r, c, :real] = cand_sinr[:real]
                 memo_log[r, c, :real] = cand_log[:real]
             else:  # the members keep theirs, one slot up from the newcomer's
@@ -345,15 +345,6 @@ def _own_sinr(rx, at, real, noise):
         if rx[j] < rx[at] or (rx[j] == rx[at] and j > at):
             interference += rx[j]
     return rx[at] / (interference + noise)
-
-
-@njit(cache=True, nogil=True)
-def _bound(rx, at, real, noise, radio):
-    """``1 - eps`` of the sensor in slot ``at`` of a candidate group (``rx`` (real,) watts):
-    its own SIC step's success. Its chain's success is at most that, and the other members
-    lose by its arrival, so the candidate's rise is at most its weight times this
-    (:func:`pack` skips candidates it rules out; it computes the same from its memo)."""
-    return 1.0 - bler(_own_sinr(rx, at, real, noise), *radio)
 
 
 @njit(cache=True, nogil=True)

@@ -123,7 +123,7 @@ def test_pack_candidate_bound_is_above_every_rise(family):
     """The bound by which core.kernels.pack skips candidates, weight x its own SIC step's
     success, is at least the candidate's rise of its group's value (the loop oracle's), for
     random groups of 1-9 members with the new sensor at each of 4 power levels."""
-    from core.kernels import _bound, bler_args
+    from core.kernels import _own_sinr, bler, bler_args
     spec = generate(10, 1, seed=3, gain_levels=family)
     radio = spec.radio
     rng = np.random.default_rng(7)
@@ -142,7 +142,8 @@ def test_pack_candidate_bound_is_above_every_rise(family):
             group = sorted([(i, powers[i]) for i in others] + [(s, level)])
             rx = np.array([csi[i, 0] * p for i, p in group])
             rise = _group_value(group, 0, weight, csi, radio) - base
-            bound = _bound(rx, int(np.searchsorted(ids, s)), real, radio.noise_w, args)
+            at = int(np.searchsorted(ids, s))
+            bound = 1.0 - bler(_own_sinr(rx, at, real, radio.noise_w), *args)
             assert rise <= weight[s] * bound + 1e-12 * weight.sum()
 
 
