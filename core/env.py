@@ -161,7 +161,8 @@ class Simulator:
         self.aoi = np.where(delivered, 1, self.aoi + 1)
         # new arrays, as before: a caller may hold the old ones
         levels, self._gains = np.empty_like(self.levels), np.empty(self.levels.shape)
-        self.channels.advance(self.levels, self._channel_draws.next(), self._gains, levels)
+        self.channels.advance(self.levels, self._channel_draws.next(copy=False), self._gains,
+                              levels)
         self.levels = levels
         return self.costs(self.aoi).sum(-1), delivered
 

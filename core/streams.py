@@ -44,8 +44,10 @@ class BlockDraws:
         self._block = np.empty((len(self._rngs), block, *shape))
         self._next = block
 
-    def next(self) -> np.ndarray:
-        """(rows, *shape) draws for one step."""
+    def next(self, copy: bool = True) -> np.ndarray:
+        """(rows, *shape) draws for one step: a C-contiguous copy, or with ``copy=False`` a
+        strided view into the block, for a caller that reads it at once (the block is
+        refilled in place ``block`` calls later)."""
         if self._next == self._block.shape[1]:
             for rng, out in zip(self._rngs, self._block):  # in place, contiguous per row
                 if self._normal:
@@ -54,4 +56,5 @@ class BlockDraws:
                     rng.random(out=out)
             self._next = 0
         self._next += 1
-        return np.ascontiguousarray(self._block[:, self._next - 1])
+        draws = self._block[:, self._next - 1]
+        return np.ascontiguousarray(draws) if copy else draws

@@ -116,6 +116,9 @@ def test_streams_are_named_children_of_the_seed_and_blocking_changes_no_number()
     for normal in (False, True):
         draws = BlockDraws([seeds["channel"], seeds["decoding"]], (3, 2), normal, block=4)
         got = np.stack([draws.next() for _ in range(10)], 1)  # (rows, steps, 3, 2)
+        views = BlockDraws([seeds["channel"], seeds["decoding"]], (3, 2), normal, block=4)
+        np.testing.assert_array_equal(  # a view read at once: the same numbers
+            got, np.stack([views.next(copy=False).copy() for _ in range(10)], 1))
         for row, name in enumerate(("channel", "decoding")):
             rng = np.random.default_rng(seeds[name])
             one = rng.standard_normal if normal else rng.random
