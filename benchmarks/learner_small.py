@@ -4,6 +4,7 @@
         [--set FIELD=VALUE ...]
     python benchmarks/learner_small.py --generalist models/generalist-s2 [--sensors 3]
     python benchmarks/learner_small.py --pool 64 --no-teacher [--set next_slot_features=true]
+    python benchmarks/learner_small.py --expert optimum --no-teacher --sensors 3 --aoi-cap 20
 
 Per ``generate(2, 1, seed, gain_levels="transition")``, Scenario 2, AoI cap 30: the optimum
 and the greedy (``core.optimal``), the rollout teacher (``core.teacher.Teacher``, one slot of
@@ -13,6 +14,11 @@ rounds on the actor's own), each evaluated exactly (the actor through its ``pack
 "agree" columns: on 16 x 400 slots of the learner's own simulated states, the share where the
 policy's allocation is the optimum's (its action table), for the greedy, the teacher and the
 learner. One JSON line per seed, then a markdown table.
+
+``--expert optimum``: the learner distilled from the optimum's own action table instead of
+the teacher (the greedy's urgencies explain its plans to the ``pack`` inverse): a perfect
+teacher, so what is left is what the actor, its mapping and the cloning cannot reproduce.
+With ``--pool``, each pooled training system's own optimum (never the evaluated systems').
 
 ``--generalist FOLDER``: the shipped generalist baked for each system (``core.bake``, no
 training) instead of a learner distilled on it; the "learner" columns are then the baked
@@ -40,7 +46,7 @@ from core.policies import make_policy, virtual_action_policy
 from core.spec import generate
 from training.common import set_torch_threads
 from training.evaluate import onnx_mean_fn, torch_mean_fn
-from training.expert import clone, make_expert
+from training.expert import Optimum, clone, make_expert
 from training.generalist import BC_DRAWS, draw_system
 from training.ppo import PPOConfig, make_actor
 from training.recipes import parse_sets
@@ -50,11 +56,12 @@ def same(a, b) -> np.ndarray:
     return (a.channel == b.channel).all(-1) & np.isclose(a.power, b.power).all(-1)
 
 
-def distilled(spec, cfg, seed: int):
-    """The pair actor cloned from the teacher on ``spec`` (DAgger), as a policy."""
+def distilled(spec, cfg, seed: int, expert=None):
+    """The pair actor cloned on ``spec`` (DAgger) from the teacher, or from ``expert``, as a
+    policy."""
     torch.manual_seed(seed)
     actor = make_actor(cfg, spec)
-    clone(actor, [spec], cfg, seed=seed)
+    clone(actor, [spec], cfg, seed=seed, experts=None if expert is None else [expert])
     return virtual_action_policy(torch_mean_fn(actor), spec, 2, "pack")
 
 
@@ -74,9 +81,15 @@ def pooled(args):
                          channels_range=(1, 1), families=("transition",),
                          bc_systems=args.pool)
     specs = [draw_system(cfg, BC_DRAWS + k) for k in range(args.pool)]
+    experts = None
+    if args.expert == "optimum":  # each training system's own optimum
+        experts = []
+        for spec in specs:
+            mdp = CappedMDP(spec, 2, args.aoi_cap)
+            experts.append(Optimum(mdp, mdp.solve()))
     torch.manual_seed(0)
     actor = make_actor(cfg, specs[0])
-    clone(actor, specs, cfg, seed=0)
+    clone(actor, specs, cfg, seed=0, experts=experts)
 
     def policy(spec):
         actor.load_system(spec)
@@ -97,14 +110,15 @@ def row(seed: int, args, pool=None) -> dict:
     t0 = time.perf_counter()
     spec = generate(args.sensors, 1, seed=seed, gain_levels="transition")
     cfg = learner_config(args, seed)
+    mdp = CappedMDP(spec, 2, args.aoi_cap)
+    opt = mdp.solve()
     if pool is not None:
         learner = pool(spec)
     elif args.generalist:
         learner = baked(spec, args.generalist)
     else:
-        learner = distilled(spec, cfg, seed)
-    mdp = CappedMDP(spec, 2, args.aoi_cap)
-    opt = mdp.solve()
+        learner = distilled(spec, cfg, seed, Optimum(mdp, opt) if args.expert == "optimum"
+                            else None)
     policies = {"greedy": make_policy("greedy", spec, 2, mdp.costs), "learner": learner}
     if args.teacher:
         policies["teacher"] = make_expert(cfg, spec, mdp.costs)
@@ -136,6 +150,9 @@ def main() -> None:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a field of the learner's PPOConfig (repeatable), e.g. "
                         "bc_lr_end=0.05")
+    p.add_argument("--expert", choices=("teacher", "optimum"), default="teacher",
+                   help="what the learner is distilled from: the teacher, or (a diagnostic of "
+                        "what the actor and its mapping can reproduce) the exact optimum")
     p.add_argument("--teacher", action=argparse.BooleanOptionalAction, default=True,
                    help="the teacher's columns (its exact evaluation is the slow one at (3,1))")
     p.add_argument("--generalist", metavar="FOLDER",
@@ -145,6 +162,9 @@ def main() -> None:
     args = p.parse_args()
     if args.pool is not None and (args.pool < 1 or args.generalist):
         p.error("--pool: K >= 1, and not with --generalist")
+    if args.expert == "optimum" and args.generalist:
+        p.error("--expert optimum: a learner distilled on each system or on a pool, not "
+                "--generalist")
     set_torch_threads(1)
     pool = pooled(args) if args.pool else None
     rows = []

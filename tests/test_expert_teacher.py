@@ -40,6 +40,36 @@ def test_the_teacher_is_an_expert_by_name():
         PPOConfig.build(scenario=2, n_sensors=3, n_channels=1, expert="oracle").finalize()
 
 
+def test_the_optimum_is_the_expert_where_it_can_be_solved_and_the_teacher_elsewhere():
+    """expert "optimum": core.optimal's action table on a (2,1) system (its plans are the
+    optimum's, its solve the one core.optimal gives), the teacher past ``optimum_states``; a
+    DAgger round clones it; one expert per system may be given to clone instead."""
+    small = generate(2, 1, seed=0, gain_levels="transition")
+    cfg = _cfg(2, 1, expert="optimum", optimum_aoi_cap=8, pair_hidden=8, bc_rounds=2,
+               bc_envs=2, bc_steps=8, bc_grad_steps=5)
+    expert = make_expert(cfg, small)
+    assert "optimum" in EXPERTS and not isinstance(expert, Teacher)
+    mdp = CappedMDP(small, 2, 8)
+    solution = mdp.solve()
+    assert expert.cost == pytest.approx(solution.cost, rel=1e-9)
+    rng = np.random.default_rng(0)
+    aoi = rng.integers(1, 12, (64, 2))  # above the cap too: read as the cap
+    csi = small.gain_levels_array[rng.integers(0, small.n_levels, (64, 2, 1))]
+    want = mdp.table_policy(solution.policy)(aoi, csi)
+    got = expert(aoi, csi)
+    np.testing.assert_array_equal(got.channel, want.channel)
+    np.testing.assert_array_equal(got.power, want.power)
+    np.testing.assert_array_equal(expert.urgency(aoi), make_policy("greedy", small, 2).urgency(aoi))
+    assert isinstance(make_expert(_cfg(3, 1, expert="optimum", optimum_states=10), small), Teacher)
+    set_torch_threads(1)
+    stats = clone(make_actor(cfg, small), [small], cfg, seed=0)
+    assert stats["states"] == 2 * 2 * 8 and np.isfinite(stats["loss"])
+    with pytest.raises(ValueError, match="one per system"):
+        clone(make_actor(cfg, small), [small], cfg, seed=0, experts=[expert, expert])
+    with pytest.raises(ValueError, match="scenarios 2 and 3"):
+        PPOConfig.build(scenario=1, n_sensors=3, n_channels=1, expert="optimum").finalize()
+
+
 @pytest.mark.parametrize("n,m", [(3, 1), (6, 3)])
 def test_the_teachers_targets_map_back_to_its_allocations(n, m):
     """The pack mapping's inverse explains the teacher's plans (most of them reorderings or

@@ -1,7 +1,8 @@
 """Expert start: behaviour cloning and DAgger from a model-based policy.
 
-The expert (:func:`make_expert`: a ``core.policies`` baseline, or the lookahead teacher of
-``core.teacher``, which makes this expert iteration) labels states with its real allocation,
+The expert (:func:`make_expert`: a ``core.policies`` baseline, the lookahead teacher of
+``core.teacher``, which makes this expert iteration, or the exact optimum of ``core.optimal``
+where the system is small enough) labels states with its real allocation,
 which is turned into the virtual action of the actor's mapping by the mapping's exact inverse
 (``core.mapping.to_virtual``), and the actor's mean is regressed on it (:func:`loss_weights`).
 Round 0 visits the states of the expert's own rollouts; every later round (DAgger) visits the
@@ -29,8 +30,11 @@ class CloningConfig:
 
     expert: str = "none"
     """"none" (the paper: PPO from scratch) or a core.policies baseline ("greedy") or
-    "teacher" (core.teacher, Scenarios 2 and 3: expert iteration) cloned with DAgger before
-    PPO."""
+    "teacher" (core.teacher, Scenarios 2 and 3: expert iteration) or "optimum" (core.optimal's
+    exact optimum where the system is small enough, ``optimum_states``; the teacher
+    elsewhere) cloned with DAgger before PPO. An actor cloned from the optimum of the system
+    it is evaluated on is its teacher, not a learning result: "optimum" is for generalists,
+    whose training systems are never those they are evaluated on."""
     teacher_rollout_slots: int = 0
     """expert "teacher": slots of greedy rollouts after each candidate (0: the one-slot best)."""
     teacher_rollouts: int = 8
@@ -40,6 +44,10 @@ class CloningConfig:
     teacher_enumerate: int = 0
     """expert "teacher": every plan of the greedy's action set is a candidate where it has at
     most this many ((1 + M L)^N; 0: never), the neighbourhood otherwise."""
+    optimum_states: int = 100_000
+    """expert "optimum": the largest capped MDP (K^N x H^(NM) states) solved exactly."""
+    optimum_aoi_cap: int = 30
+    """expert "optimum": K, the AoI cap of the exact solve (AoI above it read as K)."""
     bc_rounds: int = 4
     """Behaviour-cloning rounds: round 0 on the expert's states, then DAgger rounds."""
     bc_envs: int = 32
@@ -72,22 +80,44 @@ class CloningConfig:
     levels."""
 
 
-#: What ``cfg.cloning.expert`` may name: a baseline of ``core.policies`` or the lookahead teacher.
-EXPERTS = (*BASELINES, "teacher")
+#: What ``cfg.cloning.expert`` may name: a baseline of ``core.policies``, the lookahead teacher
+#: or the exact optimum.
+EXPERTS = (*BASELINES, "teacher", "optimum")
+
+
+class Optimum:
+    """The exact optimum of a ``core.optimal.CappedMDP`` (its action table over the capped
+    states: an AoI above the cap reads as the cap) as an expert: ``(aoi, csi) -> Allocation``,
+    with the greedy's ``urgency(aoi)`` to explain its plans to the ``pack`` inverse."""
+
+    def __init__(self, mdp, solution=None):
+        solution = mdp.solve() if solution is None else solution
+        self.cost = solution.cost
+        self._policy = mdp.table_policy(solution.policy)
+        self.urgency = make_policy("greedy", mdp.spec, mdp.scenario, mdp.costs).urgency
+
+    def __call__(self, aoi, csi, slot=0):
+        return self._policy(aoi, csi)
 
 
 def make_expert(cfg, spec, costs=None):
-    """The expert ``cfg.cloning.expert`` for ``spec``: a ``core.policies`` baseline, or
+    """The expert ``cfg.cloning.expert`` for ``spec``: a ``core.policies`` baseline,
     ``core.teacher.Teacher`` with ``cfg.teacher_*`` options (imported here, not in
-    ``core.policies``: the teacher is built on the greedy). Either has ``urgency(aoi)``, the
-    weights :func:`expert_targets` inverts the ``pack`` mapping with."""
-    if cfg.cloning.expert == "teacher":
+    ``core.policies``: the teacher is built on the greedy), or :class:`Optimum` where the
+    capped MDP has at most ``optimum_states`` states (the teacher elsewhere). Each has
+    ``urgency(aoi)``, the weights :func:`expert_targets` inverts the ``pack`` mapping with."""
+    c = cfg.cloning
+    if c.expert == "optimum":
+        from core.optimal import CappedMDP
+        cap, n, m = c.optimum_aoi_cap, spec.n_sensors, spec.n_channels
+        if cap ** n * spec.n_levels ** (n * m) <= c.optimum_states:
+            return Optimum(CappedMDP(spec, cfg.scenario, cap, costs=costs))
+    if c.expert in ("teacher", "optimum"):
         from core.teacher import Teacher
-        return Teacher(spec, cfg.scenario, rollout_slots=cfg.cloning.teacher_rollout_slots,
-                       rollouts=cfg.cloning.teacher_rollouts, keep=cfg.cloning.teacher_keep,
-                       seed=cfg.seed, costs=costs,
-                       enumerate_up_to=cfg.cloning.teacher_enumerate)
-    return make_policy(cfg.cloning.expert, spec, cfg.scenario, costs)
+        return Teacher(spec, cfg.scenario, rollout_slots=c.teacher_rollout_slots,
+                       rollouts=c.teacher_rollouts, keep=c.teacher_keep, seed=cfg.seed,
+                       costs=costs, enumerate_up_to=c.teacher_enumerate)
+    return make_policy(c.expert, spec, cfg.scenario, costs)
 
 
 def expert_targets(expert, scenario: int, mapping: str, spec, aoi, csi,
@@ -125,7 +155,7 @@ def absolute_error_dims(cfg, n_sensors: int, n_channels: int) -> torch.Tensor:
 
 
 def clone(actor, specs, cfg, seed: int, deadline: float = float("inf"), log=None,
-          progress: bool = False) -> dict:
+          progress: bool = False, experts=None) -> dict:
     """Behaviour-clone ``cfg.cloning.expert`` into ``actor`` (in place) with
     ``cfg.cloning.bc_rounds`` rounds, on one system or on several pooled.
 
@@ -144,6 +174,9 @@ def clone(actor, specs, cfg, seed: int, deadline: float = float("inf"), log=None
     deadline : ``time.perf_counter()`` value after which no new round starts.
     log : optional callable(record dict), one record per round.
     progress : show a tqdm bar over the rounds (with the time they will take).
+    experts : optional, one expert per system instead of :func:`make_expert`'s (a policy
+        ``(aoi, csi) -> Allocation`` with ``urgency(aoi)``, e.g. ``core.optimal``'s optimum
+        to see what the actor and its mapping can reproduce of a perfect teacher).
 
     Returns
     -------
@@ -152,7 +185,11 @@ def clone(actor, specs, cfg, seed: int, deadline: float = float("inf"), log=None
     """
     t0 = time.perf_counter()
     c = cfg.cloning
-    systems = [_ClonedSystem(actor, spec, cfg, pooled=len(specs) > 1) for spec in specs]
+    experts = [make_expert(cfg, spec) for spec in specs] if experts is None else experts
+    if len(experts) != len(specs):
+        raise ValueError(f"experts: one per system, got {len(experts)} for {len(specs)}")
+    systems = [_ClonedSystem(actor, spec, cfg, len(specs) > 1, expert)
+               for spec, expert in zip(specs, experts)]
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(actor.parameters(), lr=c.bc_lr)
     decay = torch.optim.lr_scheduler.LinearLR(opt, 1.0, c.bc_lr_end,
@@ -194,10 +231,10 @@ def clone(actor, specs, cfg, seed: int, deadline: float = float("inf"), log=None
 class _ClonedSystem:
     """One system of :func:`clone`: its env, expert, loss weights and labelled states."""
 
-    def __init__(self, actor, spec, cfg, pooled: bool):
+    def __init__(self, actor, spec, cfg, pooled: bool, expert):
         n, m = spec.n_sensors, spec.n_channels
         self.spec, self.cfg, self.n, self.m = spec, cfg, n, m
-        self.expert = make_expert(cfg, spec)
+        self.expert = expert
         self.env = RemoteEstimationVectorEnv(spec, cfg.scenario, num_envs=cfg.cloning.bc_envs,
                                              mapping=cfg.mapping,
                                              episode_length=cfg.episode_length)

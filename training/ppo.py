@@ -161,8 +161,9 @@ class PPOConfig(BaseConfig):
             raise ValueError(f"actor: must be one of {ACTORS}, got {self.actor!r}")
         if expert not in ("none", *EXPERTS):
             raise ValueError(f"expert: must be 'none' or one of {EXPERTS}, got {expert!r}")
-        if expert == "teacher" and self.scenario == 1:
-            raise ValueError("expert: the teacher searches SIC plans, scenarios 2 and 3 only")
+        if expert in ("teacher", "optimum") and self.scenario == 1:
+            raise ValueError(f"expert: {expert!r} (the teacher where the optimum is too large) "
+                             "searches SIC plans, scenarios 2 and 3 only")
         if self.cloning.bc_priority_loss not in ("l1", "l2"):
             raise ValueError("bc_priority_loss: must be 'l1' or 'l2', got "
                              f"{self.cloning.bc_priority_loss!r}")
