@@ -1078,8 +1078,9 @@ def warm() -> None:
     outcomes = np.zeros(4, dtype=np.int64)
     markov_step(levels, np.zeros((1, 2)), np.zeros(2), outcomes, levels[0], 1, np.ones(1),
                 levels, np.zeros((1, 2)))
-    markov_step(levels, np.zeros((1, 3, 2))[:, 1], np.zeros(2), outcomes, levels[0], 1,
-                np.ones(1), levels, np.zeros((1, 2)))  # the draws as a view of a block
+    rows = np.zeros((2, 2), dtype=np.int64)
+    markov_step(rows, np.zeros((2, 3, 2))[:, 1], np.zeros(2), outcomes, rows[0], 1,
+                np.ones(1), rows, np.zeros((2, 2)))  # the draws as a (strided) view of a block
 
 
 def c_array(x, dtype=np.float64) -> np.ndarray:
