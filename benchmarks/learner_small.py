@@ -83,10 +83,7 @@ def pooled(args):
     specs = [draw_system(cfg, BC_DRAWS + k) for k in range(args.pool)]
     experts = None
     if args.expert == "optimum":  # each training system's own optimum
-        experts = []
-        for spec in specs:
-            mdp = CappedMDP(spec, 2, args.aoi_cap)
-            experts.append(Optimum(mdp, mdp.solve()))
+        experts = [Optimum(CappedMDP(spec, 2, args.aoi_cap)) for spec in specs]
     torch.manual_seed(0)
     actor = make_actor(cfg, specs[0])
     clone(actor, specs, cfg, seed=0, experts=experts)

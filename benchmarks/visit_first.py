@@ -70,8 +70,9 @@ class Choices:
             for j in range(self.n)], 1)
         return cost <= cost.min(1, keepdims=True) * (1 + 1e-9) + 1e-12
 
-    def allocation(self, aoi, csi, choice) -> Allocation:
-        channel, power = self.plans(aoi, csi)
+    def allocation(self, aoi, csi, choice, plans=None) -> Allocation:
+        """The plan of choice (B,) ints of each state (``plans``: :meth:`plans`, if known)."""
+        channel, power = self.plans(aoi, csi) if plans is None else plans
         rows = np.arange(len(aoi))
         return Allocation(channel[rows, choice], power[rows, choice])
 
@@ -108,7 +109,8 @@ def main() -> None:
             return choices.allocation(aoi, csi, logits(aoi, csi).argmax(-1).numpy())
 
     def teacher(aoi, csi, slot=0) -> Allocation:
-        return choices.allocation(aoi, csi, choices.best(aoi, csi).argmax(1))
+        plans = choices.plans(aoi, csi)
+        return choices.allocation(aoi, csi, choices.best(aoi, csi, plans).argmax(1), plans)
 
     data = {"aoi": [], "csi": [], "best": []}
     start = time.perf_counter()
@@ -122,13 +124,8 @@ def main() -> None:
             best = choices.best(aoi, csi, plans)
             for key, value in (("aoi", aoi), ("csi", csi), ("best", best)):
                 data[key].append(value)
-            if r == 0:
-                rows = np.arange(len(aoi))
-                pick = best.argmax(1)
-                action = Allocation(plans[0][rows, pick], plans[1][rows, pick])
-            else:
-                action = learner(aoi, csi)
-            obs, *_ = env.step_allocation(action)
+            obs, *_ = env.step_allocation(choices.allocation(aoi, csi, best.argmax(1), plans)
+                                          if r == 0 else learner(aoi, csi))
         x_aoi = torch.as_tensor(np.concatenate(data["aoi"]), dtype=torch.float32)
         x_csi = torch.as_tensor(np.concatenate(data["csi"]), dtype=torch.float32)
         y = torch.from_numpy(np.concatenate(data["best"]))

@@ -113,6 +113,12 @@ def delivery_law(failure: np.ndarray, chain: np.ndarray) -> np.ndarray:
     return law
 
 
+def capped_states(spec, aoi_cap: int) -> int:
+    """K^N x H^(NM): the states of ``spec``'s MDP with AoI capped at ``aoi_cap``."""
+    n, m = spec.n_sensors, spec.n_channels
+    return aoi_cap**n * spec.n_levels ** (n * m)
+
+
 def round_robin_period(n_sensors: int, n_channels: int) -> int:
     """Period in slots of ``core.policies`` round robin (min(M, N) sensors a slot, cyclic)."""
     return n_sensors // math.gcd(n_sensors, min(n_sensors, n_channels))
@@ -197,7 +203,7 @@ class CappedMDP:
         self.n_outcomes = 2**n
         self.n_actions = (math.comb(n, min(n, m)) * math.perm(m, min(n, m)) if scenario == 1
                           else (1 + m * levels) ** n)
-        states = self.n_channel_states * self.n_aoi_states
+        states = capped_states(spec, aoi_cap)
         if states > MAX_STATES:
             raise ValueError(
                 f"system: too large to enumerate: K^N x H^(NM) = {aoi_cap}^{n} x {h}^{n * m} = "

@@ -108,10 +108,9 @@ def make_expert(cfg, spec, costs=None):
     ``urgency(aoi)``, the weights :func:`expert_targets` inverts the ``pack`` mapping with."""
     c = cfg.cloning
     if c.expert == "optimum":
-        from core.optimal import CappedMDP
-        cap, n, m = c.optimum_aoi_cap, spec.n_sensors, spec.n_channels
-        if cap ** n * spec.n_levels ** (n * m) <= c.optimum_states:
-            return Optimum(CappedMDP(spec, cfg.scenario, cap, costs=costs))
+        from core.optimal import CappedMDP, capped_states
+        if capped_states(spec, c.optimum_aoi_cap) <= c.optimum_states:
+            return Optimum(CappedMDP(spec, cfg.scenario, c.optimum_aoi_cap, costs=costs))
     if c.expert in ("teacher", "optimum"):
         from core.teacher import Teacher
         return Teacher(spec, cfg.scenario, rollout_slots=c.teacher_rollout_slots,
