@@ -3,7 +3,7 @@ against the expert's one-slot gain over the greedy.
 
     python benchmarks/target_noise.py                                  # (10,5), the teacher
     python benchmarks/target_noise.py --sensors 3 --channels 1 --seed 2 --expert optimum
-    python benchmarks/target_noise.py --model hard-s2-n10-m5       # and a shipped learner's
+    python benchmarks/target_noise.py --model m/models/hard-s2-n10-m5   # and a pack learner's
 
 On ``generate(N, M, seed, gain_levels="transition")``, Scenario 2: the expert (the one-slot
 teacher, ``core.teacher``, or the exact optimum, ``core.optimal`` with the AoI capped at
@@ -15,7 +15,9 @@ share of states whose plan is still the expert's and the mean exact expected cos
 slot (``core.plant.CostTable.expected_next``), as a ratio to the greedy's and as the share of
 the expert's one-slot gain over the greedy that is kept. A learner regressed on the targets
 with errors of that size keeps about that much of what the expert finds in one slot.
-``--model ID`` (a shipped ``pack`` actor of that system, in ``models/``) adds its own row: the
+``--model DIR`` (a ``pack`` actor's model folder for that system; the learner shipped as
+``hard-s2-n10-m5`` before the ``choice`` mapping: ``mkdir m && git archive f9482fd
+models/hard-s2-n10-m5 | tar -x -C m``) adds its own row: the
 root-mean-square error of its priorities against the targets (less each state's mean error:
 a common shift scales the weights alike), and its plans' agreement and
 one-slot cost on the same states.
@@ -55,7 +57,8 @@ def main() -> None:
     p.add_argument("--aoi-cap", type=int, default=12, help="the optimum's AoI cap")
     p.add_argument("--slots", type=int, default=64, help="slots of the expert's rollouts")
     p.add_argument("--noise", type=float, nargs="+", default=[0.001, 0.003, 0.01, 0.03])
-    p.add_argument("--model", help="a shipped pack actor of this system, in models/")
+    p.add_argument("--model", help="a pack actor's model folder (actor.onnx, card.json) of "
+                                    "this system")
     args = p.parse_args()
     n, m = args.sensors, args.channels
     spec = generate(n, m, seed=args.seed, gain_levels="transition")
@@ -104,9 +107,13 @@ def main() -> None:
             if sd == 0.0:
                 break
     if args.model:
+        import json
+
         from core.artifact import open_session
-        session = open_session(Path(__file__).resolve().parents[1] / "models" / args.model /
-                               "actor.onnx")
+        folder = Path(args.model)
+        if json.loads((folder / "card.json").read_text())["mapping"] != "pack":
+            raise SystemExit(f"--model: {folder} is not a 'pack' actor")
+        session = open_session(folder / "actor.onnx")
         action = session.run(["action"], {"aoi": aoi.astype(np.float32),
                                           "csi": csi.astype(np.float32)})[0]
         error = action.reshape(target.shape)[..., 0] - target[..., 0]
@@ -115,7 +122,8 @@ def main() -> None:
         back = to_allocation(2, action, n, m, spec.radio.p_max_w, "pack", csi=csi,
                              radio=spec.radio)
         c = cost(back)
-        print(f"| `{args.model}` (priorities' RMS error {rms:.4f}, shift removed) | its own actions | "
+        print(f"| `{folder.name}` (priorities' RMS error {rms:.4f}, shift removed) | "
+              "its own actions | "
               f"{same_plan(back, want).mean():.3f} | {c / greedy:.4f} | "
               f"{(greedy - c) / (greedy - best):.2f} |")
 

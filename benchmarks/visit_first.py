@@ -1,20 +1,17 @@
-"""Which sensor the packing visits first, as a choice: its teacher, and a learner that
-classifies it.
+"""The ``choice`` mapping's search with and without a learner: which sensors' visit-first plans
+to check.
 
-    python benchmarks/visit_first.py                       # (10,5), 8 rounds of 600 steps
-    python benchmarks/visit_first.py --no-prior --hidden 128 --steps 1000 --scale 10
+    python benchmarks/visit_first.py                                   # (10,5), S2, clones one
+    python benchmarks/visit_first.py --scenario 3 --model hard-s3-n10-m5 --top 1 3
 
-On ``generate(N, M, seed, gain_levels="transition")``, Scenario 2. Choice j is the greedy's
-plan (``core.packing.plan``, full power, every channel) with sensor j's weight raised to
-``2 max(w) + 1`` (visited first, the greedy's urgencies for the others), the move behind most
-of the lookahead teacher's plans. The choice teacher takes, per state, the choice of least
-exact expected next-slot cost. The learner is a pair network (``training.actors.PairActor``,
-next-slot features) whose per-sensor priority outputs are the choice's logits (``--scale``
-times them; with the prior, the greedy's log urgencies / 100 included, so that it starts at
-the most urgent sensor), trained by DAgger (round 0 on the teacher's rollouts, then on its
-own; 16 envs x 64 slots a round) on ``-log P(a best choice)`` (choices whose cost ties the
-least are all right). Greedy, choice teacher and learner are then evaluated on the same
-random numbers (``core.evaluate``, ``--slots`` x 4 runs, seed 12345).
+On ``generate(N, M, seed, gain_levels="transition")``. Rows: the greedy; the choice teacher
+(``core.teacher.ChoiceTeacher``: the greedy's plan and every sensor's visit-first plan, by
+exact one-slot cost); then for each K of ``--top``, the ``choice`` mapping with the K sensors
+of highest urgency (no learner: the greedy's own order names them) and with the K sensors a
+learner scores highest. The learner is a shipped ``choice`` model (``--model``) or one cloned
+here from the teacher (``training.expert.clone`` with the recipe's ``CHOICE_CLONING``,
+next-slot features). All are evaluated on the same random numbers (``core.evaluate``,
+``--slots`` x 4 runs, seed 12345).
 """
 
 from __future__ import annotations
@@ -25,56 +22,48 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from core.access import failure_of  # noqa: E402
-from core.env import RemoteEstimationVectorEnv, split_observation  # noqa: E402
 from core.evaluate import evaluate_policy  # noqa: E402
-from core.mapping import Allocation  # noqa: E402
-from core.packing import plan  # noqa: E402
+from core.mapping import map_choice  # noqa: E402
 from core.plant import CostTable  # noqa: E402
 from core.policies import make_policy  # noqa: E402
 from core.spec import generate  # noqa: E402
-from training.actors import PairActor  # noqa: E402
-from training.common import set_torch_threads  # noqa: E402
+from core.teacher import ChoiceTeacher  # noqa: E402
 
 
-class Choices:
-    """The N choices of a system: their plans, costs and the teacher's best set."""
+def cloned_scores(spec, scenario: int):
+    """A ``choice`` learner cloned here: (aoi, csi) -> scores (B, N)."""
+    from training.common import set_torch_threads
+    from training.evaluate import torch_mean_fn
+    from training.expert import clone
+    from training.ppo import make_actor
+    from training.recipes import config
 
-    def __init__(self, spec):
-        self.spec, self.n = spec, spec.n_sensors
-        self.costs = CostTable(spec.plant_matrices())
-        self.greedy = make_policy("greedy", spec, 2, self.costs)
+    set_torch_threads(1)
+    cfg = config("ours", scenario, spec.n_sensors, spec.n_channels, mapping="choice",
+                 next_slot_features=True).finalize()
+    actor = make_actor(cfg, spec)
+    out = clone(actor, [spec], cfg, seed=0, progress=True)
+    print(f"cloned: {out['rounds']} rounds, {out['states']} states, loss {out['loss']:.3f}, "
+          f"{out['wall_s']:.0f} s", flush=True)
+    return torch_mean_fn(actor)
 
-    def plans(self, aoi, csi) -> tuple[np.ndarray, np.ndarray]:
-        """channel, power (B, N choices, N sensors) of every choice."""
-        w = self.greedy.urgency(aoi)
-        cap = np.full(w.shape, self.spec.radio.p_max_w)
-        channels, powers = [], []
-        for j in range(self.n):
-            raised = w.copy()
-            raised[:, j] = 2 * w.max(-1) + 1
-            c, p = plan(2, raised, csi, cap, self.spec.radio)
-            channels.append(c)
-            powers.append(np.where(c >= 0, p, 0.0))
-        return np.stack(channels, 1), np.stack(powers, 1)
 
-    def best(self, aoi, csi, plans=None) -> np.ndarray:
-        """(B, N) bool: the choices of least one-slot cost (within rounding)."""
-        channel, power = self.plans(aoi, csi) if plans is None else plans
-        cost = np.stack([self.costs.expected_next(aoi, failure_of(
-            2, csi, Allocation(channel[:, j], power[:, j]), self.spec.radio))
-            for j in range(self.n)], 1)
-        return cost <= cost.min(1, keepdims=True) * (1 + 1e-9) + 1e-12
+def model_scores(model: str, spec, scenario: int):
+    """A shipped ``choice`` model's scores, checked against the system asked for."""
+    import json
 
-    def allocation(self, aoi, csi, choice, plans=None) -> Allocation:
-        """The plan of choice (B,) ints of each state (``plans``: :meth:`plans`, if known)."""
-        channel, power = self.plans(aoi, csi) if plans is None else plans
-        rows = np.arange(len(aoi))
-        return Allocation(channel[rows, choice], power[rows, choice])
+    from core.artifact import open_session
+    folder = Path(__file__).resolve().parents[1] / "models" / model
+    card = json.loads((folder / "card.json").read_text())
+    if (card["mapping"], card["scenario"]) != ("choice", scenario) or \
+            card["system"] != json.loads(spec.to_json()):
+        raise SystemExit(f"--model: {model} is not a scenario-{scenario} 'choice' actor of "
+                         "this system")
+    session = open_session(folder / "actor.onnx")
+    return lambda aoi, csi: session.run(["action"], {"aoi": aoi, "csi": csi})[0]
 
 
 def main() -> None:
@@ -82,78 +71,43 @@ def main() -> None:
     p.add_argument("--sensors", type=int, default=10)
     p.add_argument("--channels", type=int, default=5)
     p.add_argument("--seed", type=int, default=0, help="the system's generate() seed")
-    p.add_argument("--rounds", type=int, default=8)
-    p.add_argument("--steps", type=int, default=600, help="Adam steps a round (batch 128)")
-    p.add_argument("--hidden", type=int, default=64)
-    p.add_argument("--prior", action=argparse.BooleanOptionalAction, default=True,
-                   help="logits include the greedy's order (the pack actor's prior)")
-    p.add_argument("--scale", type=float, default=100.0, help="logits = scale x outputs")
+    p.add_argument("--scenario", type=int, default=2, choices=(2, 3))
+    p.add_argument("--model", help="a shipped 'choice' model of this system (default: clone)")
+    p.add_argument("--top", type=int, nargs="+", default=[1, 2, 3, 5],
+                   help="K: the sensors whose visit-first plans the mapping checks")
     p.add_argument("--slots", type=int, default=2000)
     args = p.parse_args()
-    set_torch_threads(1)
-    n, m = args.sensors, args.channels
+    n, m, s = args.sensors, args.channels, args.scenario
     spec = generate(n, m, seed=args.seed, gain_levels="transition")
-    choices = Choices(spec)
-    torch.manual_seed(0)
-    net = PairActor(spec, 2, "pack", hidden=args.hidden, next_slot=True)
-    net.priority_prior = args.prior
-    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    costs = CostTable(spec.plant_matrices())
+    learnt = model_scores(args.model, spec, s) if args.model else cloned_scores(spec, s)
 
-    def logits(aoi, csi) -> torch.Tensor:
-        mean, _ = net._raw(torch.as_tensor(aoi, dtype=torch.float32),
-                           torch.as_tensor(csi, dtype=torch.float32))
-        return args.scale * mean.reshape(len(aoi), n, m + 2)[..., 0]
+    def searched(k, score):
+        def policy(aoi, csi, slot=0):
+            return map_choice(score(aoi, csi), s, n, m, csi, spec.radio, aoi, costs, choices=k)
+        return policy
 
-    def learner(aoi, csi, slot=0) -> Allocation:
-        with torch.no_grad():
-            return choices.allocation(aoi, csi, logits(aoi, csi).argmax(-1).numpy())
+    def learner(aoi, csi):
+        return learnt(aoi.astype(np.float32), csi.astype(np.float32))
 
-    def teacher(aoi, csi, slot=0) -> Allocation:
-        plans = choices.plans(aoi, csi)
-        return choices.allocation(aoi, csi, choices.best(aoi, csi, plans).argmax(1), plans)
+    policies = [("greedy", make_policy("greedy", spec, s, costs)),
+                ("choice teacher (every sensor)", ChoiceTeacher(spec, s, costs))]
+    def urgency(aoi, csi):
+        return costs.weights(aoi)
 
-    data = {"aoi": [], "csi": [], "best": []}
-    start = time.perf_counter()
-    for r in range(args.rounds):
-        env = RemoteEstimationVectorEnv(spec, 2, num_envs=16, mapping="pack",
-                                        episode_length=None, seed=1000 * r + 1)
-        obs, _ = env.reset()
-        for _ in range(64):
-            aoi, csi = split_observation(obs, n, m)
-            plans = choices.plans(aoi, csi)
-            best = choices.best(aoi, csi, plans)
-            for key, value in (("aoi", aoi), ("csi", csi), ("best", best)):
-                data[key].append(value)
-            obs, *_ = env.step_allocation(choices.allocation(aoi, csi, best.argmax(1), plans)
-                                          if r == 0 else learner(aoi, csi))
-        x_aoi = torch.as_tensor(np.concatenate(data["aoi"]), dtype=torch.float32)
-        x_csi = torch.as_tensor(np.concatenate(data["csi"]), dtype=torch.float32)
-        y = torch.from_numpy(np.concatenate(data["best"]))
-        losses, right = [], []
-        for _ in range(args.steps):
-            idx = torch.randint(0, len(y), (128,))
-            lg, best = logits(x_aoi[idx], x_csi[idx]), y[idx]
-            loss = -(torch.logsumexp(lg.masked_fill(~best, -torch.inf), -1)
-                     - torch.logsumexp(lg, -1)).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            losses.append(loss.item())
-            right.append(best[torch.arange(len(idx)), lg.argmax(-1)].float().mean().item())
-        print(f"round {r}: {len(y)} states, loss {np.mean(losses[-50:]):.3f}, a best choice "
-              f"on {np.mean(right[-50:]):.3f} of the minibatches' states, "
-              f"{time.perf_counter() - start:.0f} s", flush=True)
-
-    print(f"\n| `generate({n}, {m}, {args.seed}, transition)`, S2 | avg sum MSE [95% CI] | "
-          "/ greedy |\n|---|---|---|")
+    for k in args.top:
+        policies += [(f"K = {k}, the most urgent", searched(k, urgency)),
+                     (f"K = {k}, the learner's", searched(k, learner))]
+    print(f"\n| `generate({n}, {m}, {args.seed}, transition)`, S{s} | avg sum MSE [95% CI] | "
+          "/ greedy | ms a slot of the 4 runs |\n|---|---|---|---|")
     greedy_mean = None
-    for name, policy in (("greedy", choices.greedy), ("choice teacher", teacher),
-                         ("choice learner", learner)):
-        r = evaluate_policy(spec, 2, policy, slots=args.slots, seed=12345, num_envs=4,
-                            mapping="pack")
+    for name, policy in policies:
+        start = time.perf_counter()
+        r = evaluate_policy(spec, s, policy, slots=args.slots, seed=12345, num_envs=4)
+        ms = (time.perf_counter() - start) / args.slots * 1e3
         greedy_mean = r.mean if greedy_mean is None else greedy_mean
         print(f"| {name} | {r.mean:.3f} [{r.ci95[0]:.3f}, {r.ci95[1]:.3f}] | "
-              f"{r.mean / greedy_mean:.4f} |", flush=True)
+              f"{r.mean / greedy_mean:.4f} | {ms:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

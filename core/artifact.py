@@ -90,7 +90,7 @@ class GeneralistCard(_CardFile):
     id: str
     kind: Literal["generalist"]
     scenario: Literal[1, 2, 3]
-    mapping: Literal["assign", "pack"]
+    mapping: Literal["assign", "pack", "choice"]
     policy: str | None = None
     training: dict[str, Any] | None = None
     version: Any = None

@@ -118,7 +118,8 @@ class Decider:
             if not np.isfinite(action).all():
                 raise NonFiniteAction("the actor returned non-finite actions for this state")
             allocation = to_allocation(self.scenario, action, self.n_sensors, self.n_channels,
-                                       self.p_max_w, self.mapping, csi=csi, radio=self.radio)
+                                       self.p_max_w, self.mapping, csi=csi, radio=self.radio,
+                                       aoi=aoi, costs=self.costs)
         else:
             allocation = self.policy(policy)(aoi, csi, slot)
         failure = allocation.failure  # where the mapping or policy computed it already

@@ -117,7 +117,7 @@ class Simulator:
     def to_allocation(self, actions) -> Allocation:
         return to_allocation(
             self.scenario, actions, self.n_sensors, self.n_channels, self.radio.p_max_w,
-            self.mapping, csi=self.gains, radio=self.radio,
+            self.mapping, csi=self.gains, radio=self.radio, aoi=self.aoi, costs=self.costs,
         )
 
     def step(self, allocation: Allocation):

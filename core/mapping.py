@@ -11,8 +11,9 @@ takes a leading batch shape ``...`` and returns an :class:`Allocation`.
 | 3                 | N (M+1)            | total power split over channels by weights      |
 | 1, ``assign``     | N M                | score matrix -> best assignment (min(M, N) pairs) |
 | 2, 3, ``pack``    | N (M+2)            | priority, power, channel scores -> SIC packing  |
+| 2, 3, ``choice``  | N                  | which sensor the greedy's packing visits first  |
 
-The last two are the project's mappings beyond the paper. ``assign`` schedules the
+The last three are the project's mappings beyond the paper. ``assign`` schedules the
 assignment that maximises the sum of the clamped scores (``linear_sum_assignment``).
 ``pack`` reads per sensor ``[priority, power, s_1..s_M]``: weight
 ``exp(PRIORITY_SCALE clamp(priority))``, power cap ``p_max (clamp(power / POWER_REACH)+1)/2``
@@ -21,9 +22,16 @@ assignment that maximises the sum of the clamped scores (``linear_sum_assignment
 group's weighted delivery the most, at one of the power levels cap/2^k, or the OMA assignment
 if that delivers more); it needs the CSI and the radio. With priority = log urgency, full power
 and every channel allowed it is exactly the Scenario-2/3 greedy.
+``choice`` reads one score per sensor: the greedy's plan and the greedy's packing with each of
+the ``CHOICES`` top-scored sensors visited first (:func:`choice_plans`) are decoded exactly, and
+the one of least expected next-slot cost is kept (the greedy's plan on ties), so it is never
+worse than the greedy in the slot. It needs the AoI and the system's cost table besides the
+CSI and the radio; a learner only has to rank, not to set weights to a precision the packing
+resolves (``docs/results.md``).
 
-Every mapping has an inverse, :func:`to_virtual`: a real allocation -> a virtual action that
-maps back to that same allocation (for ``pack``, given the weights that ordered it).
+Every mapping but ``choice`` has an inverse, :func:`to_virtual`: a real allocation -> a
+virtual action that maps back to that same allocation (for ``pack``, given the weights that
+ordered it).
 """
 
 from __future__ import annotations
@@ -38,13 +46,15 @@ from core import kernels
 from core.packing import plan_rows, power_matrix
 
 SCENARIOS = (1, 2, 3)
-MAPPINGS = ("proposed", "naive", "assign", "pack")
-MAPPING_SCENARIOS = {"proposed": (1, 2, 3), "naive": (2,), "assign": (1,), "pack": (2, 3)}
+MAPPINGS = ("proposed", "naive", "assign", "pack", "choice")
+MAPPING_SCENARIOS = {"proposed": (1, 2, 3), "naive": (2,), "assign": (1,), "pack": (2, 3),
+                     "choice": (2, 3)}
 PRIORITY_SCALE = 100.0  # pack: weight = exp(PRIORITY_SCALE * clamp(priority)), e^-100 .. e^100
 POWER_REACH = 0.95  # pack: power = p_max unit(a / POWER_REACH), so a tanh mean reaches p_max
 #: pack's inverse: margins (priority units, PRIORITY_SCALE x nats) tried first when it explains
 #: a plan by one sensor visited first (:func:`_pack_virtual`)
 RAISE_MARGINS = (0.05, 0.02)
+CHOICES = 3  # choice: the top-scored sensors whose visit-first plans are decoded
 
 
 @dataclass(frozen=True)
@@ -85,7 +95,7 @@ def virtual_dim(scenario: int, n_sensors: int, n_channels: int, mapping: str = "
         return n_sensors * n_channels
     if mapping == "pack":
         return n_sensors * (n_channels + 2)
-    if scenario == 1:
+    if mapping == "choice" or scenario == 1:
         return n_sensors
     if scenario == 2:
         per_sensor = channel_bits(n_channels) + 1 if mapping == "proposed" else 2
@@ -197,17 +207,88 @@ def map_pack(action, scenario: int, n_sensors: int, n_channels: int, csi, radio)
     return Allocation(None, matrix.reshape(*shape, n_channels), failure.reshape(shape))
 
 
+def raised_first(weight, sensors) -> np.ndarray:
+    """(..., C, N) ``weight`` (..., N) with sensor ``sensors[..., c]`` raised to ``2 max(w) + 1``
+    in row c: the packing visits it first, the others in their order (``core.teacher``'s
+    repack with one sensor first)."""
+    weight = np.asarray(weight, dtype=np.float64)
+    raised = np.repeat(weight[..., None, :], np.shape(sensors)[-1], axis=-2)
+    np.put_along_axis(raised, np.asarray(sensors)[..., None],
+                      (2.0 * weight.max(-1) + 1.0)[..., None, None], -1)
+    return raised
+
+
+def choice_plans(scenario: int, weight, csi, radio, sensors) -> Allocation:
+    """The greedy's plans (``core.packing.plan``, full power, every channel) with sensor
+    ``sensors[b, c]`` visited first (:func:`raised_first`; -1: the greedy's own plan, the
+    weights unchanged): ``weight`` (B, N) the urgencies, ``csi`` (B, N, M), ``sensors`` (B, C)
+    ints. Returns the allocations of shape (B, C, ...) with their exact failure probabilities
+    (B, C, N)."""
+    sensors = np.asarray(sensors, dtype=np.int64)
+    weight = np.asarray(weight, dtype=np.float64)
+    b, c = sensors.shape
+    n, m = csi.shape[-2:]
+    raised = np.where((sensors >= 0)[..., None], raised_first(weight, np.maximum(sensors, 0)),
+                      weight[:, None, :])
+    rows = np.repeat(np.asarray(csi, dtype=np.float64), c, axis=0)
+    channel, power, failure, matrix = plan_rows(
+        scenario, kernels.c_array(raised.reshape(b * c, n)), kernels.c_array(rows),
+        np.full((b * c, n), radio.p_max_w), np.ones(rows.shape, dtype=bool), radio)
+    failure = failure.reshape(b, c, n)
+    if scenario == 2:
+        return Allocation(channel.reshape(b, c, n), power.reshape(b, c, n), failure)
+    return Allocation(None, matrix.reshape(b, c, n, m), failure)
+
+
+def map_choice(action, scenario: int, n_sensors: int, n_channels: int, csi, radio, aoi,
+               costs, choices: int = CHOICES) -> Allocation:
+    """Scenarios 2, 3, ``choice``: of the greedy's plan and the visit-first plans of the
+    ``choices`` sensors of highest score (ties: lower index), the one of least expected
+    next-slot cost (``costs.expected_next`` with the exact failure probabilities; ties: the
+    earlier, the greedy's plan first). ``aoi`` (..., N) ints, ``costs`` a
+    ``core.plant.CostTable`` of the system."""
+    for name, value in (("csi", csi), ("radio", radio), ("aoi", aoi), ("costs", costs)):
+        if value is None:
+            raise ValueError(f"{name}: the 'choice' mapping needs the CSI, the radio, the AoI "
+                             "and the cost table")
+    score = np.asarray(action, dtype=np.float64)
+    if score.shape[-1:] != (n_sensors,):
+        raise ValueError(f"action: expected last dim {n_sensors}, got {score.shape}")
+    batch = score.shape[:-1]
+    score = score.reshape(-1, n_sensors)
+    b = len(score)
+    aoi = np.broadcast_to(np.asarray(aoi, dtype=np.int64), (*batch, n_sensors)).reshape(b, -1)
+    csi = np.broadcast_to(np.asarray(csi, dtype=np.float64),
+                          (*batch, n_sensors, n_channels)).reshape(b, n_sensors, n_channels)
+    top = np.argsort(-score, axis=-1, kind="stable")[:, :min(choices, n_sensors)]
+    sensors = np.concatenate([np.full((b, 1), -1), top], axis=1)
+    plans = choice_plans(scenario, costs.weights(aoi), csi, radio, sensors)
+    cost = costs.expected_next(np.broadcast_to(aoi[:, None, :], plans.failure.shape),
+                               plans.failure)  # (B, 1 + choices)
+    best = np.argmin(cost, axis=1)
+    rows = np.arange(b)
+    failure = plans.failure[rows, best].reshape(*batch, n_sensors)
+    if scenario == 2:
+        return Allocation(plans.channel[rows, best].reshape(*batch, n_sensors),
+                          plans.power[rows, best].reshape(*batch, n_sensors), failure)
+    return Allocation(None, plans.power[rows, best].reshape(*batch, n_sensors, n_channels),
+                      failure)
+
+
 def to_allocation(
     scenario: int, action, n_sensors: int, n_channels: int, p_max: float, mapping: str = "proposed",
-    *, csi=None, radio=None,
+    *, csi=None, radio=None, aoi=None, costs=None,
 ) -> Allocation:
     """Dispatch to the mapping of ``scenario`` and ``mapping``; ``pack`` also needs ``csi``
-    (..., N, M) and ``radio`` (a core.spec.Radio)."""
+    (..., N, M) and ``radio`` (a core.spec.Radio), ``choice`` those and ``aoi`` (..., N) and
+    ``costs`` (the system's ``core.plant.CostTable``)."""
     check_scenario(scenario, mapping)
     if mapping == "assign":
         return map_assign(action, n_sensors, n_channels, p_max)
     if mapping == "pack":
         return map_pack(action, scenario, n_sensors, n_channels, csi, radio)
+    if mapping == "choice":
+        return map_choice(action, scenario, n_sensors, n_channels, csi, radio, aoi, costs)
     if scenario == 1:
         action = np.asarray(action, dtype=np.float64)
         if action.shape[-1:] != (n_sensors,):
@@ -247,6 +328,10 @@ def to_virtual(scenario: int, allocation: Allocation, n_sensors: int, n_channels
     persistent allocation, and at (2,1)-(10,5) 99.6-100% of ``core.teacher``'s).
     """
     check_scenario(scenario, mapping)
+    if mapping == "choice":
+        raise ValueError("mapping: 'choice' has no inverse (which plan it keeps depends on the "
+                         "AoI's costs); its learners are cloned on the best choices "
+                         "(training.expert)")
     n, m, k = n_sensors, n_channels, min(n_sensors, n_channels)
     channel = None if allocation.channel is None else np.asarray(allocation.channel)
     power = np.asarray(allocation.power, dtype=np.float64)

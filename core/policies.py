@@ -121,17 +121,21 @@ def make_policy(name: str, spec, scenario: int, costs: CostTable | None = None) 
 
 def virtual_action_policy(
     actor: Callable[[np.ndarray, np.ndarray], np.ndarray], spec, scenario: int,
-    mapping: str = "proposed",
+    mapping: str = "proposed", costs: CostTable | None = None,
 ) -> Policy:
     """Wrap ``actor(aoi, csi) -> virtual action (B, D)`` (e.g. a trained mean) as a Policy.
 
     The actor gets float32 ``aoi`` (B, N) and ``csi`` (B, N, M), the exported actors' inputs.
+    ``costs``: the system's cost table, which the ``choice`` mapping reads (built if None).
     """
     n, m, p_max = spec.n_sensors, spec.n_channels, spec.radio.p_max_w
+    if mapping == "choice" and costs is None:
+        costs = CostTable(spec.plant_matrices())
 
     def policy(aoi, csi, slot=0) -> Allocation:
         action = actor(np.asarray(aoi, dtype=np.float32), np.asarray(csi, dtype=np.float32))
-        return to_allocation(scenario, action, n, m, p_max, mapping, csi=csi, radio=spec.radio)
+        return to_allocation(scenario, action, n, m, p_max, mapping, csi=csi, radio=spec.radio,
+                             aoi=np.asarray(aoi, dtype=np.int64), costs=costs)
 
     return policy
 

@@ -38,7 +38,7 @@ import numpy as np
 
 from core.access import decode, sample_delivery
 from core.channel import MarkovChannels
-from core.mapping import Allocation, check_scenario, single_channel
+from core.mapping import Allocation, check_scenario, choice_plans, raised_first, single_channel
 from core.packing import POWER_LEVELS, assign, pack, plan_failure
 from core.plant import CostTable
 from core.policies import make_policy
@@ -131,9 +131,9 @@ class Teacher:
         oma_c = assign(weight, csi, np.full(weight.shape, p_max), self.radio)
         oma_p = np.where(oma_c >= 0, p_max, 0.0)
         # Repacked: sensor j visited first (weight above every other's), or excluded.
-        top = 2.0 * weight.max(-1, keepdims=True)[:, :, None] + 1.0
-        varied = np.concatenate([np.where(eye, top, weight[:, None, :]),
-                                 np.where(eye, 0.0, weight[:, None, :])], axis=1)  # (B, 2N, N)
+        first = raised_first(weight, np.broadcast_to(np.arange(n), (b, n)))
+        varied = np.concatenate([first, np.where(eye, 0.0, weight[:, None, :])],
+                                axis=1)  # (B, 2N, N)
         tried = np.broadcast_to(self.powers, (b * 2 * n, n, n_levels))
         pack_c, pack_p = pack(varied.reshape(-1, n), np.repeat(csi, 2 * n, axis=0), tried,
                               self.radio)
@@ -209,6 +209,44 @@ class Teacher:
         strata = self.rng.permuted(np.broadcast_to(np.arange(r), (*shape, r)), axis=-1)
         u = (strata + self.rng.random((*shape, r))) / r
         return np.moveaxis(u, -1, 1)[:, None]
+
+
+class ChoiceTeacher:
+    """The best of the ``choice`` mapping's plans, every slot: the greedy's plan and the
+    greedy's packing with each sensor visited first (:func:`core.mapping.choice_plans`), by
+    exact expected next-slot cost; a policy ``(aoi, csi, slot) -> Allocation`` (ties: the
+    greedy's plan, then the lower sensor). It is the ``choice`` mapping with every sensor among
+    its choices, and the expert its learners are cloned from (:meth:`label`)."""
+
+    def __init__(self, spec, scenario: int, costs: CostTable | None = None):
+        check_scenario(scenario, "choice")
+        self.scenario, self.radio, self.n_sensors = scenario, spec.radio, spec.n_sensors
+        self.costs = CostTable(spec.plant_matrices()) if costs is None else costs
+
+    def urgency(self, aoi: np.ndarray) -> np.ndarray:
+        """(B, N) the greedy's packing weights."""
+        return self.costs.weights(aoi)
+
+    def label(self, aoi, csi) -> tuple[Allocation, np.ndarray]:
+        """The teacher's allocation of each state and (B, N) bool: the sensors whose
+        visit-first plan has the least one-slot cost of the N (within rounding), the right
+        answers of a ``choice`` learner."""
+        aoi = np.asarray(aoi, dtype=np.int64)
+        csi = np.asarray(csi, dtype=np.float64)
+        b, n = aoi.shape
+        sensors = np.broadcast_to(np.arange(-1, n), (b, n + 1))
+        plans = choice_plans(self.scenario, self.urgency(aoi), csi, self.radio, sensors)
+        cost = self.costs.expected_next(np.broadcast_to(aoi[:, None], plans.failure.shape),
+                                        plans.failure)  # (B, 1 + N)
+        least = cost[:, 1:].min(-1, keepdims=True)
+        best = cost[:, 1:] <= least * (1.0 + 1e-9) + 1e-12
+        pick = np.argmin(cost, axis=1)
+        rows = np.arange(b)
+        channel = None if plans.channel is None else plans.channel[rows, pick]
+        return Allocation(channel, plans.power[rows, pick], plans.failure[rows, pick]), best
+
+    def __call__(self, aoi, csi, slot=0) -> Allocation:
+        return self.label(aoi, csi)[0]
 
 
 def _flat(allocation: Allocation, rows: int) -> Allocation:

@@ -108,7 +108,7 @@ class ModelSummary(BaseModel):
     reason: str | None = Field(None, description="Why the folder was skipped (when unavailable).")
     scenario: int | None = Field(None, description="Multiple-access scenario (1, 2 or 3).")
     mapping: str | None = Field(None, description="Action mapping (core.mapping.MAPPINGS): "
-                                "'proposed', 'naive', 'assign' or 'pack'.")
+                                "'proposed', 'naive', 'assign', 'pack' or 'choice'.")
     trained_by: str | None = Field(None, description="How the actor was made (the card's "
                                    "'policy': 'ppo', 'dqn', ...); allocate serves it as "
                                    "?policy=actor.")
@@ -126,7 +126,8 @@ class GeneralistSummary(BaseModel):
 
     id: str = Field(description="Generalist id (its folder name).")
     scenario: int = Field(description="Multiple-access scenario (1, 2 or 3).")
-    mapping: str = Field(description="Action mapping: 'assign' (scenario 1) or 'pack'.")
+    mapping: str = Field(description="Action mapping: 'assign' (scenario 1), 'pack' or "
+                         "'choice'.")
     systems: dict[str, Any] | None = Field(None, description="The systems it was trained on "
                                            "(ranges of N, M, N/M; channel families).")
     version: Any = Field(None, description="Project version that exported it.")

@@ -113,6 +113,7 @@ GOOD = {
     "s1assign-n4-m2": (1, "assign", N, M),
     "s2pack-n4-m2": (2, "pack", N, M),
     "s3pack-n5-m3": (3, "pack", 5, 3),
+    "s2choice-n4-m2": (2, "choice", N, M),
 }
 #: id -> a word the logged reason must contain.
 BAD = {

@@ -93,7 +93,7 @@ def test_actor_allocation_is_the_onnx_mean_mapped_by_core(client, models_dir, mo
         action = session.run(["action"], {"aoi": aoi.astype(np.float32),
                                           "csi": csi.astype(np.float32)})[0]
         want = to_allocation(scenario, action, n, m, spec.radio.p_max_w, mapping, csi=csi,
-                             radio=spec.radio)
+                             radio=spec.radio, aoi=aoi, costs=costs)
         got = _allocation(scenario, r.json())
         if scenario == 3:
             assert out.channel is None

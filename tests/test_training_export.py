@@ -15,7 +15,7 @@ from training.ppo import PPOConfig, make_actor  # noqa: E402
 
 
 @pytest.fixture(scope="module", params=[(3, "proposed", "mlp"), (1, "proposed", "mlp"),
-                                        (1, "assign", "pairs"), (2, "pack", "pairs"),
+                                        (1, "assign", "pairs"), (2, "pack", "pairs"), (2, "choice", "pairs"),
                                         (3, "proposed", "pairs")])
 def exported(request):
     scenario, mapping, structure = request.param

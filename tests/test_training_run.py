@@ -24,7 +24,8 @@ TINY = ["--episodes", "4", "--num-envs", "2", "--set", "episode_length=16",
 OURS = ["--set", "bc_rounds=2", "--set", "bc_envs=2", "--set", "bc_steps=8",
         "--set", "bc_grad_steps=5", "--set", "critic_warmup=1", "--set", "pair_hidden=8"]
 CASES = [(1, "proposed", "paper"), (2, "proposed", "paper"), (2, "naive", "paper"),
-         (3, "proposed", "paper"), (1, "assign", "ours"), (2, "pack", "ours"), (3, "pack", "ours")]
+         (3, "proposed", "paper"), (1, "assign", "ours"), (2, "pack", "ours"), (3, "pack", "ours"),
+         (3, "choice", "ours")]
 
 
 @pytest.fixture(scope="module")

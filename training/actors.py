@@ -51,6 +51,8 @@ def layout(scenario: int, mapping: str, n_channels: int) -> tuple[int, int, bool
         return 0, 1, False
     if mapping == "pack":
         return 2, 1, False  # [priority, power, s_1..s_M]
+    if mapping == "choice":
+        return 1, 0, False  # the visit-first score
     if mapping == "naive":
         return 2, 0, False
     if scenario == 1:
@@ -200,19 +202,23 @@ class PairActor(nn.Module):
                 nn.init.zeros_(head.bias)
                 k = head.out_features // 2
                 nn.init.constant_(head.bias[k:], math.log(math.expm1(init_std)))
-        self.priority_prior = mapping == "pack"
+        # pack's priorities and choice's scores start at the greedy's order (log urgency)
+        self.priority_prior = mapping in ("pack", "choice")
         self.score_prior = mapping == "assign"
         if self.score_prior:  # the prior alone at init: the greedy's assignment
             with torch.no_grad():
                 self.pair_head.weight[0] = 0.0
                 self.pair_head.bias[0] = 0.0
-        if self.priority_prior:  # start at full power, every channel allowed
+        if self.priority_prior:
             with torch.no_grad():
                 self.sensor_head.weight[0] = 0.0  # the prior alone at init
+                # priorities act as exp(PRIORITY_SCALE a): explore them in log-weight units
+                self.sensor_head.bias[self.per_sensor] = math.log(
+                    math.expm1(PRIORITY_NOISE / PRIORITY_SCALE))
+        if mapping == "pack":  # start at full power, every channel allowed
+            with torch.no_grad():
                 self.sensor_head.bias[1] = 2.0
                 self.pair_head.bias[0] = 2.0
-                # priorities act as exp(PRIORITY_SCALE a): explore them in log-weight units
-                self.sensor_head.bias[2] = math.log(math.expm1(PRIORITY_NOISE / PRIORITY_SCALE))
 
     def load_system(self, spec, costs: CostTable | None = None) -> None:
         self.features.load_system(spec, costs)
@@ -237,7 +243,7 @@ class PairActor(nn.Module):
             parts[0] = (parts[0][0] + prior, parts[0][1])
         if not self.pair_first:
             parts = parts[::-1]
-        if self.priority_prior:  # pack: start from the exact greedy order (log urgency)
+        if self.priority_prior:  # pack, choice: start from the exact greedy order (log urgency)
             rel_u = sensor[..., 0] * 10  # SystemFeatures' first sensor feature is rel_u / 10
             prior = torch.atanh(torch.clamp(rel_u / PRIORITY_SCALE, -0.999, 0.999))
             first = parts[0][0]

@@ -5,6 +5,9 @@ The expert (:func:`make_expert`: a ``core.policies`` baseline, the lookahead tea
 where the system is small enough) labels states with its real allocation,
 which is turned into the virtual action of the actor's mapping by the mapping's exact inverse
 (``core.mapping.to_virtual``), and the actor's mean is regressed on it (:func:`loss_weights`).
+The ``choice`` mapping has no inverse: its expert is ``core.teacher.ChoiceTeacher``, which
+labels the sensors whose visit-first plan is best, and the actor's scores are fitted as the
+logits of a choice (:func:`choice_loss`).
 Round 0 visits the states of the expert's own rollouts; every later round (DAgger) visits the
 states of the current actor's deterministic rollouts, labels them with the expert, adds them
 to the data set and refits, so the actor learns to recover from its own mistakes.
@@ -20,7 +23,7 @@ import torch
 
 from core.env import RemoteEstimationVectorEnv, split_observation
 from core.features import feature_constants
-from core.mapping import to_virtual
+from core.mapping import PRIORITY_SCALE, to_virtual
 from core.policies import BASELINES, make_policy
 
 @dataclass
@@ -32,7 +35,8 @@ class CloningConfig:
     """"none" (the paper: PPO from scratch) or a core.policies baseline ("greedy") or
     "teacher" (core.teacher, Scenarios 2 and 3: expert iteration) or "optimum" (core.optimal's
     exact optimum where the system is small enough, ``optimum_states``; the teacher
-    elsewhere) cloned with DAgger before PPO. An actor cloned from the optimum of the system
+    elsewhere) or "choice" (core.teacher.ChoiceTeacher, the expert of mapping "choice" and
+    only of it) cloned with DAgger before PPO. An actor cloned from the optimum of the system
     it is evaluated on is its teacher, not a learning result: "optimum" is for generalists,
     whose training systems are never those they are evaluated on."""
     teacher_rollout_slots: int = 0
@@ -82,7 +86,7 @@ class CloningConfig:
 
 #: What ``cfg.cloning.expert`` may name: a baseline of ``core.policies``, the lookahead teacher
 #: or the exact optimum.
-EXPERTS = (*BASELINES, "teacher", "optimum")
+EXPERTS = (*BASELINES, "teacher", "optimum", "choice")
 
 
 class Optimum:
@@ -107,6 +111,9 @@ def make_expert(cfg, spec, costs=None):
     capped MDP has at most ``optimum_states`` states (the teacher elsewhere). Each has
     ``urgency(aoi)``, the weights :func:`expert_targets` inverts the ``pack`` mapping with."""
     c = cfg.cloning
+    if c.expert == "choice":
+        from core.teacher import ChoiceTeacher
+        return ChoiceTeacher(spec, cfg.scenario, costs)
     if c.expert == "optimum":
         from core.optimal import CappedMDP, capped_states
         if capped_states(spec, c.optimum_aoi_cap) <= c.optimum_states:
@@ -126,6 +133,15 @@ def expert_targets(expert, scenario: int, mapping: str, spec, aoi, csi,
     allocation = expert(aoi, csi) if allocation is None else allocation
     return to_virtual(scenario, allocation, spec.n_sensors, spec.n_channels, spec.radio.p_max_w,
                       mapping, weight=expert.urgency(aoi), csi=csi, radio=spec.radio)
+
+
+def choice_loss(mean: torch.Tensor, best: torch.Tensor) -> torch.Tensor:
+    """``-log P(a best choice)`` of the ``choice`` mapping's scores ``mean`` (B, N), read as
+    logits ``PRIORITY_SCALE x mean`` (the log-urgency prior's units), against ``best`` (B, N)
+    0/1: every choice of least one-slot cost is right (:meth:`ChoiceTeacher.label`)."""
+    logits = PRIORITY_SCALE * mean
+    right = torch.logsumexp(logits.masked_fill(best <= 0, -torch.inf), -1)
+    return (torch.logsumexp(logits, -1) - right).mean()
 
 
 def loss_weights(cfg, n_sensors: int, n_channels: int) -> torch.Tensor:
@@ -208,8 +224,13 @@ def clone(actor, specs, cfg, seed: int, deadline: float = float("inf"), log=None
         for step in range(c.bc_grad_steps):
             system, (x_aoi, x_csi, y) = systems[step % len(systems)], data[step % len(systems)]
             idx = torch.randint(0, y.shape[0], (c.bc_batch,), generator=gen)
-            diff = system.mean(x_aoi[idx], x_csi[idx]) - y[idx]
-            err = (system.dim_weight * torch.where(system.absolute, diff.abs(), diff ** 2)).mean()
+            mean = system.mean(x_aoi[idx], x_csi[idx])
+            if cfg.mapping == "choice":
+                err = choice_loss(mean, y[idx])
+            else:
+                diff = mean - y[idx]
+                err = (system.dim_weight * torch.where(system.absolute, diff.abs(),
+                                                       diff ** 2)).mean()
             opt.zero_grad()
             err.backward()
             opt.step()
@@ -260,9 +281,13 @@ class _ClonedSystem:
             aoi, csi = split_observation(obs, n, m)
             self.aoi.append(aoi.astype(np.float32))
             self.csi.append(csi.astype(np.float32))
-            allocation = self.expert(aoi, csi)
-            self.targets.append(expert_targets(self.expert, cfg.scenario, cfg.mapping,
-                                               self.spec, aoi, csi, allocation))
+            if cfg.mapping == "choice":  # the best choices are the targets
+                allocation, best = self.expert.label(aoi, csi)
+                self.targets.append(best)
+            else:
+                allocation = self.expert(aoi, csi)
+                self.targets.append(expert_targets(self.expert, cfg.scenario, cfg.mapping,
+                                                   self.spec, aoi, csi, allocation))
             if not dagger:
                 obs, *_ = self.env.step_allocation(allocation)
                 continue

@@ -164,6 +164,12 @@ class PPOConfig(BaseConfig):
         if expert in ("teacher", "optimum") and self.scenario == 1:
             raise ValueError(f"expert: {expert!r} (the teacher where the optimum is too large) "
                              "searches SIC plans, scenarios 2 and 3 only")
+        if (expert == "choice") != (self.mapping == "choice") and expert != "none":
+            raise ValueError("expert: 'choice' labels the 'choice' mapping's choices, and that "
+                             f"mapping is cloned from it alone (got expert {expert!r}, mapping "
+                             f"{self.mapping!r})")
+        if self.mapping == "choice" and self.expert_coef:
+            raise ValueError("expert_coef: the 'choice' mapping has no inverse to regress on")
         if self.cloning.bc_priority_loss not in ("l1", "l2"):
             raise ValueError("bc_priority_loss: must be 'l1' or 'l2', got "
                              f"{self.cloning.bc_priority_loss!r}")
@@ -172,9 +178,10 @@ class PPOConfig(BaseConfig):
         check_scenario(self.scenario, self.mapping)
         if self.next_slot_features and self.actor != "pairs":
             raise ValueError("next_slot_features: only the 'pairs' networks read them")
-        if self.generalist and (self.actor != "pairs" or self.mapping not in ("assign", "pack")):
-            raise ValueError("generalist: needs actor 'pairs' and mapping 'assign' or 'pack' (no "
-                             "weight of theirs depends on N or M)")
+        if self.generalist and (self.actor != "pairs"
+                                or self.mapping not in ("assign", "pack", "choice")):
+            raise ValueError("generalist: needs actor 'pairs' and mapping 'assign', 'pack' or "
+                             "'choice' (no weight of theirs depends on N or M)")
         if self.draws.sensors_scale not in ("linear", "log"):
             raise ValueError("sensors_scale: must be 'linear' or 'log', got "
                              f"{self.draws.sensors_scale!r}")

@@ -4,7 +4,9 @@ A recipe is a named set of config fields over a learner's defaults:
 
 - ``ours``: the structured actor (``actor=pairs``), an expert start cloned from the greedy
   (``expert=greedy``), then PPO fine-tuning, with the ``assign`` mapping in Scenario 1 and
-  ``pack`` in Scenarios 2 and 3 (``OURS_EPISODES`` PPO episodes after the start);
+  ``pack`` in Scenarios 2 and 3 (``OURS_EPISODES`` PPO episodes after the start); with
+  ``--mapping choice`` (Scenarios 2, 3) the start is cloned from that mapping's own expert
+  (``CHOICE_CLONING``);
 - ``paper``: the paper's flat MLP, its mappings and pure PPO for its E episodes (Table II with
   the documented deviations);
 - ``dqn``: the paper's DQN benchmark (Scenario 1, the enumerated assignment).
@@ -33,6 +35,8 @@ from training.common import generalist_id, is_hard, load_or_generate, model_id, 
 RECIPES = ("ours", "paper", "dqn")
 CLI_RECIPES = ("ours", "paper")  # --recipe; the DQN's is --algo dqn
 OURS_EPISODES = 800  # PPO fine-tuning after the expert start (the paper's E is from scratch)
+#: ours with the ``choice`` mapping: its expert and a cloning long enough to learn the choice
+CHOICE_CLONING = {"expert": "choice", "bc_rounds": 8, "bc_envs": 16, "bc_grad_steps": 600}
 DEFAULT_SENSORS, DEFAULT_CHANNELS = 10, 5
 
 
@@ -75,6 +79,8 @@ def config(recipe: str, scenario: int, n_sensors: int, n_channels: int, *,
     fields = recipe_fields(recipe, scenario)
     if mapping is not None:
         fields["mapping"] = mapping
+    if recipe == "ours" and mapping == "choice":
+        fields.update(CHOICE_CLONING)
     if episodes is not None:
         fields["episodes"] = episodes
     fields.update(overrides)

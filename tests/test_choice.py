@@ -1,0 +1,124 @@
+"""The ``choice`` mapping (which sensor the greedy's packing visits first, checked by the exact
+one-slot cost), its expert (core.teacher.ChoiceTeacher) and its learner's start."""
+
+import numpy as np
+import pytest
+
+from core.mapping import CHOICES, map_choice, single_channel, to_allocation, to_virtual
+from core.packing import plan
+from core.plant import CostTable
+from core.policies import make_policy
+from core.spec import generate
+from core.teacher import ChoiceTeacher
+
+
+@pytest.fixture(scope="module")
+def system():
+    return generate(6, 3, seed=0, gain_levels="transition")
+
+
+def _states(spec, rng, b=30):
+    aoi = rng.integers(1, 12, (b, spec.n_sensors))
+    csi = spec.gain_levels_array[rng.integers(0, spec.gain_levels_array.size,
+                                              (b, spec.n_sensors, spec.n_channels))]
+    return aoi, csi
+
+
+def _oracle(spec, scenario, score, aoi, csi, costs, choices):
+    """The mapping state by state: the greedy's plan, then core.packing.plan with each of the
+    ``choices`` best-scored sensors' weight raised to 2 max + 1; the first of least cost."""
+    greedy = make_policy("greedy", spec, scenario, costs)
+    p_max = spec.radio.p_max_w
+    out = []
+    for b in range(len(aoi)):
+        a, g = aoi[b:b + 1], csi[b:b + 1]
+        best = greedy(a, g)
+        best_cost = costs.expected_next(a, best.failure)[0]
+        for j in np.argsort(-score[b], kind="stable")[:choices]:
+            w = costs.weights(a).copy()
+            w[0, j] = 2 * w.max() + 1
+            c, p, f = plan(scenario, w, g, np.full(w.shape, p_max), spec.radio,
+                           with_failure=True)
+            cost = costs.expected_next(a, f)[0]
+            if cost < best_cost:
+                best, best_cost = single_channel(scenario, c, p, spec.n_channels, f), cost
+        out.append((best, best_cost))
+    return out
+
+
+@pytest.mark.parametrize("scenario", [2, 3])
+def test_choice_is_the_best_of_the_greedy_and_the_top_scored_visit_first_plans(system, scenario):
+    rng = np.random.default_rng(scenario)
+    n, m, radio = system.n_sensors, system.n_channels, system.radio
+    costs = CostTable(system.plant_matrices())
+    aoi, csi = _states(system, rng)
+    score = rng.normal(size=aoi.shape)
+    got = to_allocation(scenario, score, n, m, radio.p_max_w, "choice", csi=csi, radio=radio,
+                        aoi=aoi, costs=costs)
+    cost = costs.expected_next(aoi, got.failure)
+    greedy = costs.expected_next(aoi, make_policy("greedy", system, scenario, costs)(
+        aoi, csi).failure)
+    assert (cost <= greedy).all() and (cost < greedy - 1e-9).any()  # it does find better plans
+    for b, (want, want_cost) in enumerate(_oracle(system, scenario, score, aoi, csi, costs,
+                                                  CHOICES)):
+        np.testing.assert_allclose(got.power[b], want.power[0], rtol=1e-12, atol=0)
+        if scenario == 2:
+            np.testing.assert_array_equal(got.channel[b], want.channel[0])
+        assert cost[b] == pytest.approx(want_cost, rel=1e-12)
+    # the same numbers one state at a time and with any leading batch shape
+    one = to_allocation(scenario, score[3], n, m, radio.p_max_w, "choice", csi=csi[3],
+                        radio=radio, aoi=aoi[3], costs=costs)
+    np.testing.assert_array_equal(one.power, got.power[3])
+    np.testing.assert_array_equal(one.failure, got.failure[3])
+
+
+def test_choice_needs_the_state_and_names_what_is_missing(system):
+    n, m, radio = system.n_sensors, system.n_channels, system.radio
+    aoi, csi = _states(system, np.random.default_rng(0), b=2)
+    costs = CostTable(system.plant_matrices())
+    for missing in ("aoi", "costs"):
+        given = {"csi": csi, "radio": radio, "aoi": aoi, "costs": costs, missing: None}
+        with pytest.raises(ValueError, match=missing):
+            to_allocation(2, np.zeros((2, n)), n, m, radio.p_max_w, "choice", **given)
+    with pytest.raises(ValueError, match="last dim"):
+        to_allocation(2, np.zeros((2, n + 1)), n, m, radio.p_max_w, "choice", csi=csi,
+                      radio=radio, aoi=aoi, costs=costs)
+    with pytest.raises(ValueError, match="inverse"):
+        to_virtual(2, make_policy("greedy", system, 2)(aoi, csi), n, m, radio.p_max_w, "choice")
+
+
+@pytest.mark.parametrize("scenario", [2, 3])
+def test_the_choice_teacher_is_the_mapping_with_every_sensor_and_labels_its_best(system,
+                                                                               scenario):
+    rng = np.random.default_rng(10 + scenario)
+    n, m, radio = system.n_sensors, system.n_channels, system.radio
+    costs = CostTable(system.plant_matrices())
+    aoi, csi = _states(system, rng)
+    teacher = ChoiceTeacher(system, scenario, costs)
+    allocation, best = teacher.label(aoi, csi)
+    cost = costs.expected_next(aoi, allocation.failure)
+    every = map_choice(rng.normal(size=aoi.shape), scenario, n, m, csi, radio, aoi, costs,
+                       choices=n)
+    np.testing.assert_array_equal(costs.expected_next(aoi, every.failure), cost)
+    # naming one best sensor is enough: the mapping with it alone reaches the teacher's cost
+    one_hot = np.where(np.arange(n) == best.argmax(1)[:, None], 1.0, 0.0)
+    named = map_choice(one_hot, scenario, n, m, csi, radio, aoi, costs, choices=1)
+    np.testing.assert_allclose(costs.expected_next(aoi, named.failure), cost, rtol=1e-9)
+    assert best.any(1).all() and not best.all(1).all()
+
+
+def test_a_choice_actor_starts_at_the_urgency_order(system):
+    torch = pytest.importorskip("torch")
+    from training.actors import PairActor
+
+    n, m, radio = system.n_sensors, system.n_channels, system.radio
+    costs = CostTable(system.plant_matrices())
+    aoi, csi = _states(system, np.random.default_rng(3))
+    actor = PairActor(system, 2, "choice", hidden=8)
+    with torch.no_grad():
+        score = actor.mean(torch.as_tensor(aoi, dtype=torch.float32),
+                           torch.as_tensor(csi, dtype=torch.float32)).numpy()
+    assert score.shape == (len(aoi), n)
+    urgency = costs.weights(aoi)
+    np.testing.assert_array_equal(np.argsort(-score, kind="stable")[:, :CHOICES],
+                                  np.argsort(-urgency, kind="stable")[:, :CHOICES])
