@@ -68,10 +68,11 @@ def distilled(spec, cfg, seed: int, expert=None):
 def baked(spec, folder: str):
     """The generalist in ``folder`` baked for ``spec``, its ONNX session as a policy."""
     graph = (Path(folder) / "actor.onnx").read_bytes()
+    mapping = json.loads((Path(folder) / "card.json").read_text())["mapping"]
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "actor.onnx"
-        path.write_bytes(bake(graph, spec, 2, "pack"))
-        return virtual_action_policy(onnx_mean_fn(path), spec, 2, "pack")
+        path.write_bytes(bake(graph, spec, 2, mapping))
+        return virtual_action_policy(onnx_mean_fn(path), spec, 2, mapping)
 
 
 def pooled(args):

@@ -45,7 +45,7 @@ def _shaken(actor: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
 
 
 @pytest.mark.parametrize("scenario,mapping,next_slot", [(1, "assign", False), (3, "pack", False),
-                                                       (2, "pack", True)])
+                                                       (2, "pack", True), (2, "choice", True)])
 def test_bake_matches_torch_on_the_baked_system(scenario, mapping, next_slot):
     """Also with next-slot features, whose constants have a level axis (H symbolic: 8 on
     both families here, 5 in the export's example, 3 for the three-level system)."""

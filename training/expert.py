@@ -84,8 +84,8 @@ class CloningConfig:
     levels."""
 
 
-#: What ``cfg.cloning.expert`` may name: a baseline of ``core.policies``, the lookahead teacher
-#: or the exact optimum.
+#: What ``cfg.cloning.expert`` may name: a baseline of ``core.policies``, the lookahead teacher,
+#: the exact optimum or the choice teacher.
 EXPERTS = (*BASELINES, "teacher", "optimum", "choice")
 
 
@@ -108,7 +108,8 @@ def make_expert(cfg, spec, costs=None):
     """The expert ``cfg.cloning.expert`` for ``spec``: a ``core.policies`` baseline,
     ``core.teacher.Teacher`` with ``cfg.teacher_*`` options (imported here, not in
     ``core.policies``: the teacher is built on the greedy), or :class:`Optimum` where the
-    capped MDP has at most ``optimum_states`` states (the teacher elsewhere). Each has
+    capped MDP has at most ``optimum_states`` states (the teacher elsewhere), or
+    ``core.teacher.ChoiceTeacher`` (``expert=choice``, whose ``label`` the cloning reads). Each has
     ``urgency(aoi)``, the weights :func:`expert_targets` inverts the ``pack`` mapping with."""
     c = cfg.cloning
     if c.expert == "choice":
