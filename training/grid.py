@@ -94,8 +94,9 @@ class Grid:
     overrides: dict = field(default_factory=dict)
 
 
-#: Our recipe on transition channels in Scenarios 2 and 3: the learner the optimum's work ships
-#: (``hard-s2-n10-m5``'s), distilled from the one-slot teacher (``core.teacher``) before PPO.
+#: Our recipe on transition channels in Scenarios 2 and 3: the ``pack`` learner distilled from
+#: the one-slot teacher (``core.teacher``) before PPO, ``hard-s2-n10-m5``'s until the shipped
+#: actors moved to the ``choice`` mapping; the grid's cells so far were run with it.
 #: In Scenario 1 the teacher has nothing to search (no SIC plans): the greedy start stays.
 TEACHER_START = {"expert": "teacher", "bc_rounds": 10, "bc_envs": 16, "bc_grad_steps": 400,
                  "bc_priority_weight": 100.0}
