@@ -23,7 +23,7 @@ group's weighted delivery the most, at one of the power levels cap/2^k, or the O
 if that delivers more); it needs the CSI and the radio. With priority = log urgency, full power
 and every channel allowed it is exactly the Scenario-2/3 greedy.
 ``choice`` reads one score per sensor: the greedy's plan and the greedy's packing with each of
-the ``CHOICES`` top-scored sensors visited first (:func:`choice_plans`) are decoded exactly, and
+the ``CHOICES`` top-scored sensors visited first (:func:`best_choice`) are decoded exactly, and
 the one of least expected next-slot cost is kept (the greedy's plan on ties), so it is never
 worse than the greedy in the slot. It needs the AoI and the system's cost table besides the
 CSI and the radio; a learner only has to rank, not to set weights to a precision the packing
@@ -218,14 +218,15 @@ def raised_first(weight, sensors) -> np.ndarray:
     return raised
 
 
-def choice_plans(scenario: int, weight, csi, radio, sensors) -> Allocation:
-    """The greedy's plans (``core.packing.plan``, full power, every channel) with sensor
+def best_choice(scenario: int, aoi, csi, radio, costs, sensors):
+    """Of the greedy's plans (``core.packing.plan``, full power, every channel) with sensor
     ``sensors[b, c]`` visited first (:func:`raised_first`; -1: the greedy's own plan, the
-    weights unchanged): ``weight`` (B, N) the urgencies, ``csi`` (B, N, M), ``sensors`` (B, C)
-    ints. Returns the allocations of shape (B, C, ...) with their exact failure probabilities
-    (B, C, N)."""
+    weights unchanged), the one of least expected next-slot cost per state (ties: the earlier
+    column). ``aoi`` (B, N) ints, ``csi`` (B, N, M), ``sensors`` (B, C) ints, ``costs`` the
+    system's ``core.plant.CostTable``. Returns the kept allocation (B, ...), with its exact
+    failure probabilities, and every candidate's cost (B, C)."""
     sensors = np.asarray(sensors, dtype=np.int64)
-    weight = np.asarray(weight, dtype=np.float64)
+    weight = costs.weights(aoi)
     b, c = sensors.shape
     n, m = csi.shape[-2:]
     raised = np.where((sensors >= 0)[..., None], raised_first(weight, np.maximum(sensors, 0)),
@@ -235,18 +236,22 @@ def choice_plans(scenario: int, weight, csi, radio, sensors) -> Allocation:
         scenario, kernels.c_array(raised.reshape(b * c, n)), kernels.c_array(rows),
         np.full((b * c, n), radio.p_max_w), np.ones(rows.shape, dtype=bool), radio)
     failure = failure.reshape(b, c, n)
+    cost = costs.expected_next(np.broadcast_to(aoi[:, None, :], failure.shape), failure)
+    pick = (np.arange(b), np.argmin(cost, axis=1))
     if scenario == 2:
-        return Allocation(channel.reshape(b, c, n), power.reshape(b, c, n), failure)
-    return Allocation(None, matrix.reshape(b, c, n, m), failure)
+        kept = Allocation(channel.reshape(b, c, n)[pick], power.reshape(b, c, n)[pick],
+                          failure[pick])
+    else:
+        kept = Allocation(None, matrix.reshape(b, c, n, m)[pick], failure[pick])
+    return kept, cost
 
 
 def map_choice(action, scenario: int, n_sensors: int, n_channels: int, csi, radio, aoi,
                costs, choices: int = CHOICES) -> Allocation:
     """Scenarios 2, 3, ``choice``: of the greedy's plan and the visit-first plans of the
     ``choices`` sensors of highest score (ties: lower index), the one of least expected
-    next-slot cost (``costs.expected_next`` with the exact failure probabilities; ties: the
-    earlier, the greedy's plan first). ``aoi`` (..., N) ints, ``costs`` a
-    ``core.plant.CostTable`` of the system."""
+    next-slot cost (:func:`best_choice`; ties: the greedy's plan first). ``aoi`` (..., N)
+    ints, ``costs`` a ``core.plant.CostTable`` of the system."""
     for name, value in (("csi", csi), ("radio", radio), ("aoi", aoi), ("costs", costs)):
         if value is None:
             raise ValueError(f"{name}: the 'choice' mapping needs the CSI, the radio, the AoI "
@@ -261,18 +266,12 @@ def map_choice(action, scenario: int, n_sensors: int, n_channels: int, csi, radi
     csi = np.broadcast_to(np.asarray(csi, dtype=np.float64),
                           (*batch, n_sensors, n_channels)).reshape(b, n_sensors, n_channels)
     top = np.argsort(-score, axis=-1, kind="stable")[:, :min(choices, n_sensors)]
-    sensors = np.concatenate([np.full((b, 1), -1), top], axis=1)
-    plans = choice_plans(scenario, costs.weights(aoi), csi, radio, sensors)
-    cost = costs.expected_next(np.broadcast_to(aoi[:, None, :], plans.failure.shape),
-                               plans.failure)  # (B, 1 + choices)
-    best = np.argmin(cost, axis=1)
-    rows = np.arange(b)
-    failure = plans.failure[rows, best].reshape(*batch, n_sensors)
-    if scenario == 2:
-        return Allocation(plans.channel[rows, best].reshape(*batch, n_sensors),
-                          plans.power[rows, best].reshape(*batch, n_sensors), failure)
-    return Allocation(None, plans.power[rows, best].reshape(*batch, n_sensors, n_channels),
-                      failure)
+    kept, _ = best_choice(scenario, aoi, csi, radio, costs,
+                          np.concatenate([np.full((b, 1), -1), top], axis=1))
+    shape = (*batch, n_sensors)
+    channel = None if kept.channel is None else kept.channel.reshape(shape)
+    return Allocation(channel, kept.power.reshape(*shape, *kept.power.shape[2:]),
+                      kept.failure.reshape(shape))
 
 
 def to_allocation(

@@ -38,7 +38,7 @@ import numpy as np
 
 from core.access import decode, sample_delivery
 from core.channel import MarkovChannels
-from core.mapping import Allocation, check_scenario, choice_plans, raised_first, single_channel
+from core.mapping import Allocation, best_choice, check_scenario, raised_first, single_channel
 from core.packing import POWER_LEVELS, assign, pack, plan_failure
 from core.plant import CostTable
 from core.policies import make_policy
@@ -213,7 +213,7 @@ class Teacher:
 
 class ChoiceTeacher:
     """The best of the ``choice`` mapping's plans, every slot: the greedy's plan and the
-    greedy's packing with each sensor visited first (:func:`core.mapping.choice_plans`), by
+    greedy's packing with each sensor visited first (:func:`core.mapping.best_choice`), by
     exact expected next-slot cost; a policy ``(aoi, csi, slot) -> Allocation`` (ties: the
     greedy's plan, then the lower sensor). It is the ``choice`` mapping with every sensor among
     its choices, and the expert its learners are cloned from (:meth:`label`)."""
@@ -232,18 +232,12 @@ class ChoiceTeacher:
         visit-first plan has the least one-slot cost of the N (within rounding), the right
         answers of a ``choice`` learner."""
         aoi = np.asarray(aoi, dtype=np.int64)
-        csi = np.asarray(csi, dtype=np.float64)
         b, n = aoi.shape
-        sensors = np.broadcast_to(np.arange(-1, n), (b, n + 1))
-        plans = choice_plans(self.scenario, self.urgency(aoi), csi, self.radio, sensors)
-        cost = self.costs.expected_next(np.broadcast_to(aoi[:, None], plans.failure.shape),
-                                        plans.failure)  # (B, 1 + N)
+        every = np.broadcast_to(np.arange(-1, n), (b, n + 1))  # the greedy's plan, then each
+        kept, cost = best_choice(self.scenario, aoi, np.asarray(csi, dtype=np.float64),
+                                 self.radio, self.costs, every)
         least = cost[:, 1:].min(-1, keepdims=True)
-        best = cost[:, 1:] <= least * (1.0 + 1e-9) + 1e-12
-        pick = np.argmin(cost, axis=1)
-        rows = np.arange(b)
-        channel = None if plans.channel is None else plans.channel[rows, pick]
-        return Allocation(channel, plans.power[rows, pick], plans.failure[rows, pick]), best
+        return kept, cost[:, 1:] <= least * (1.0 + 1e-9) + 1e-12
 
     def __call__(self, aoi, csi, slot=0) -> Allocation:
         return self.label(aoi, csi)[0]

@@ -122,3 +122,21 @@ def test_a_choice_actor_starts_at_the_urgency_order(system):
     urgency = costs.weights(aoi)
     np.testing.assert_array_equal(np.argsort(-score, kind="stable")[:, :CHOICES],
                                   np.argsort(-urgency, kind="stable")[:, :CHOICES])
+
+
+def test_the_choice_mapping_and_its_expert_go_together():
+    pytest.importorskip("torch")
+    from training.ppo import PPOConfig
+    from training.recipes import compose_generalist, config
+
+    common = dict(scenario=2, n_sensors=4, n_channels=2, actor="pairs")
+    for mapping, expert in (("pack", "choice"), ("choice", "greedy"), ("choice", "teacher")):
+        with pytest.raises(ValueError, match="expert"):
+            PPOConfig.build(**common, mapping=mapping, expert=expert).finalize()
+    with pytest.raises(ValueError, match="expert_coef"):
+        PPOConfig.build(**common, mapping="choice", expert="choice", expert_coef=0.1).finalize()
+    PPOConfig.build(**common, mapping="choice", expert="none").finalize()
+    # recipe ours picks the mapping's own expert, per system and across systems alike
+    assert config("ours", 2, 4, 2, mapping="choice").finalize().cloning.expert == "choice"
+    run = compose_generalist(2, mapping="choice", sensors_range=(2, 4), channels_range=(1, 2))
+    assert run.cfg.cloning.expert == "choice" and run.cfg.mapping == "choice"

@@ -134,6 +134,8 @@ def compose_generalist(scenario: int, *, episodes: int | None = None, seed: int 
     from training.generalist import Generalist, reference_system
     from training.ppo import PPOConfig, train
     fields = recipe_fields("ours", scenario)
+    if overrides.get("mapping") == "choice":
+        fields.update(CHOICE_CLONING)
     if episodes is not None:
         fields["episodes"] = episodes
     fields.update(overrides)
