@@ -1043,6 +1043,74 @@ def expected_cost(table, aoi, failure):
     return out
 
 
+@njit(cache=True, nogil=True)
+def raised_rows(weight, sensors):
+    """core.mapping.raised_first on rows: ``weight`` (B, N), ``sensors`` (B, C) int64.
+    Returns (B, C, N): row c of state b is ``weight[b]`` with sensor ``sensors[b, c]`` raised
+    to ``2 max(weight[b]) + 1`` (numpy's max: a NaN wins), unchanged where it is -1."""
+    b, n = weight.shape
+    c = sensors.shape[1]
+    out = np.empty((b, c, n))
+    for r in range(b):
+        top = weight[r, 0]
+        for i in range(1, n):
+            if weight[r, i] > top or math.isnan(weight[r, i]):
+                top = weight[r, i]
+        for j in range(c):
+            out[r, j] = weight[r]
+            if sensors[r, j] >= 0:
+                out[r, j, sensors[r, j]] = 2.0 * top + 1.0
+    return out
+
+
+@njit(cache=True, nogil=True)
+def top_choices(score, k):
+    """core.mapping.map_choice's candidates: per row of ``score`` (B, N), -1 (the greedy's
+    own plan) then the ``k`` highest-scored sensors, highest first (ties: the lower index).
+    Returns (B, k + 1) int64."""
+    b = score.shape[0]
+    out = np.empty((b, k + 1), dtype=np.int64)
+    for r in range(b):
+        out[r, 0] = -1
+        out[r, 1:] = np.argsort(-score[r], kind="mergesort")[:k]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def keep_least(table, aoi, channel, power, failure, matrix):
+    """core.mapping.best_choice's pick: of each state's C candidate plans (rows ``b C`` ..
+    ``b C + C - 1`` of ``channel``, ``power``, ``failure`` (B C, N) and ``matrix`` (B C, N,
+    M')), the first of least :func:`expected_cost` (``table``, ``aoi`` (B, N) int64 as
+    there; numpy's argmin: a NaN wins). Returns the costs (B, C) and the kept rows' channel,
+    power, failure (B, N) and matrix (B, N, M')."""
+    b, n = aoi.shape
+    c = channel.shape[0] // b
+    cost = np.empty((b, c))
+    terms = np.empty(n)
+    kept_channel = np.empty((b, n), dtype=np.int64)
+    kept_power = np.empty((b, n))
+    kept_failure = np.empty((b, n))
+    kept_matrix = np.empty((b, n, matrix.shape[2]))
+    for r in range(b):
+        best = 0
+        for j in range(c):
+            row = r * c + j
+            for i in range(n):
+                q = failure[row, i]
+                terms[i] = ((1.0 - q) * table[i, 1]
+                            + (q * table[i, aoi[r, i] + 1] if q > 0 else 0.0))
+            cost[r, j] = _np_sum(terms, n, n)
+            if not math.isnan(cost[r, best]) and (math.isnan(cost[r, j])
+                                                   or cost[r, j] < cost[r, best]):
+                best = j
+        row = r * c + best
+        kept_channel[r] = channel[row]
+        kept_power[r] = power[row]
+        kept_failure[r] = failure[row]
+        kept_matrix[r] = matrix[row]
+    return cost, kept_channel, kept_power, kept_failure, kept_matrix
+
+
 def warm() -> None:
     """Compile (first run after a change: about a minute) or load from the cache (about a
     second) every kernel, on tiny inputs, so that no decision pays for it; ``python -m
@@ -1074,6 +1142,9 @@ def warm() -> None:
         plan_finish(scenario, np.ones((1, 2)), one, np.ones((1, 2)), allowed, channel, power,
                     channel,
                     1.0, radio, sure, 1e3, 1e10, 1e-9, 1e-9, unscheduled)
+    raised = raised_rows(np.ones((1, 2)), top_choices(np.ones((1, 2)), 1))
+    keep_least(np.ones((2, 3)), np.ones((1, 2), dtype=np.int64),
+               np.zeros((2, 2), dtype=np.int64), raised[0], raised[0], np.zeros((2, 2, 0)))
     levels = np.zeros((1, 2), dtype=np.int64)
     outcomes = np.zeros(4, dtype=np.int64)
     markov_step(levels, np.zeros((1, 2)), np.zeros(2), outcomes, levels[0], 1, np.ones(1),

@@ -209,13 +209,16 @@ def map_pack(action, scenario: int, n_sensors: int, n_channels: int, csi, radio)
 
 def raised_first(weight, sensors) -> np.ndarray:
     """(..., C, N) ``weight`` (..., N) with sensor ``sensors[..., c]`` raised to ``2 max(w) + 1``
-    in row c: the packing visits it first, the others in their order (``core.teacher``'s
-    repack with one sensor first)."""
+    in row c (-1: none raised): the packing visits it first, the others in their order
+    (``core.teacher``'s repack with one sensor first)."""
     weight = np.asarray(weight, dtype=np.float64)
-    raised = np.repeat(weight[..., None, :], np.shape(sensors)[-1], axis=-2)
-    np.put_along_axis(raised, np.asarray(sensors)[..., None],
-                      (2.0 * weight.max(-1) + 1.0)[..., None, None], -1)
-    return raised
+    sensors = np.asarray(sensors, dtype=np.int64)
+    batch, (n, c) = np.broadcast_shapes(weight.shape[:-1], sensors.shape[:-1]), \
+        (weight.shape[-1], sensors.shape[-1])
+    raised = kernels.raised_rows(
+        kernels.c_array(np.broadcast_to(weight, (*batch, n)).reshape(-1, n)),
+        kernels.c_array(np.broadcast_to(sensors, (*batch, c)).reshape(-1, c), np.int64))
+    return raised.reshape(*batch, c, n)
 
 
 def best_choice(scenario: int, aoi, csi, radio, costs, sensors):
@@ -225,25 +228,21 @@ def best_choice(scenario: int, aoi, csi, radio, costs, sensors):
     column). ``aoi`` (B, N) ints, ``csi`` (B, N, M), ``sensors`` (B, C) ints, ``costs`` the
     system's ``core.plant.CostTable``. Returns the kept allocation (B, ...), with its exact
     failure probabilities, and every candidate's cost (B, C)."""
-    sensors = np.asarray(sensors, dtype=np.int64)
-    weight = costs.weights(aoi)
+    sensors = kernels.c_array(sensors, np.int64)
     b, c = sensors.shape
-    n, m = csi.shape[-2:]
-    raised = np.where((sensors >= 0)[..., None], raised_first(weight, np.maximum(sensors, 0)),
-                      weight[:, None, :])
-    rows = np.repeat(np.asarray(csi, dtype=np.float64), c, axis=0)
+    n = csi.shape[-2]
+    raised = kernels.raised_rows(kernels.c_array(costs.weights(aoi)), sensors)
+    rows = np.repeat(kernels.c_array(csi), c, axis=0)
     channel, power, failure, matrix = plan_rows(
-        scenario, kernels.c_array(raised.reshape(b * c, n)), kernels.c_array(rows),
-        np.full((b * c, n), radio.p_max_w), np.ones(rows.shape, dtype=bool), radio)
-    failure = failure.reshape(b, c, n)
-    cost = costs.expected_next(np.broadcast_to(aoi[:, None, :], failure.shape), failure)
-    pick = (np.arange(b), np.argmin(cost, axis=1))
+        scenario, raised.reshape(b * c, n), rows, np.full((b * c, n), radio.p_max_w),
+        np.ones(rows.shape, dtype=bool), radio)
+    aoi = kernels.c_array(aoi, np.int64)
+    costs.reserve(int(aoi.max(initial=0)) + 1)
+    cost, channel, power, failure, matrix = kernels.keep_least(costs.table, aoi, channel,
+                                                                power, failure, matrix)
     if scenario == 2:
-        kept = Allocation(channel.reshape(b, c, n)[pick], power.reshape(b, c, n)[pick],
-                          failure[pick])
-    else:
-        kept = Allocation(None, matrix.reshape(b, c, n, m)[pick], failure[pick])
-    return kept, cost
+        return Allocation(channel, power, failure), cost
+    return Allocation(None, matrix, failure), cost
 
 
 def map_choice(action, scenario: int, n_sensors: int, n_channels: int, csi, radio, aoi,
@@ -260,14 +259,15 @@ def map_choice(action, scenario: int, n_sensors: int, n_channels: int, csi, radi
     if score.shape[-1:] != (n_sensors,):
         raise ValueError(f"action: expected last dim {n_sensors}, got {score.shape}")
     batch = score.shape[:-1]
-    score = score.reshape(-1, n_sensors)
-    b = len(score)
-    aoi = np.broadcast_to(np.asarray(aoi, dtype=np.int64), (*batch, n_sensors)).reshape(b, -1)
-    csi = np.broadcast_to(np.asarray(csi, dtype=np.float64),
-                          (*batch, n_sensors, n_channels)).reshape(b, n_sensors, n_channels)
-    top = np.argsort(-score, axis=-1, kind="stable")[:, :min(choices, n_sensors)]
-    kept, _ = best_choice(scenario, aoi, csi, radio, costs,
-                          np.concatenate([np.full((b, 1), -1), top], axis=1))
+    aoi, csi = (np.asarray(x, dtype=t) for x, t in ((aoi, np.int64), (csi, np.float64)))
+    if aoi.shape != score.shape:
+        aoi = np.broadcast_to(aoi, score.shape)
+    if csi.shape != (*batch, n_sensors, n_channels):
+        csi = np.broadcast_to(csi, (*batch, n_sensors, n_channels))
+    rows = (-1, n_sensors)
+    kept, _ = best_choice(scenario, aoi.reshape(rows), csi.reshape(*rows, n_channels), radio,
+                          costs, kernels.top_choices(kernels.c_array(score.reshape(rows)),
+                                                     min(choices, n_sensors)))
     shape = (*batch, n_sensors)
     channel = None if kept.channel is None else kept.channel.reshape(shape)
     return Allocation(channel, kept.power.reshape(*shape, *kept.power.shape[2:]),
