@@ -221,21 +221,28 @@ def raised_first(weight, sensors) -> np.ndarray:
     return raised.reshape(*batch, c, n)
 
 
-def best_choice(scenario: int, aoi, csi, radio, costs, sensors):
-    """Of the greedy's plans (``core.packing.plan``, full power, every channel) with sensor
+def visit_first_plans(scenario: int, aoi, csi, radio, costs, sensors):
+    """The greedy's plans (``core.packing.plan``, full power, every channel) with sensor
     ``sensors[b, c]`` visited first (:func:`raised_first`; -1: the greedy's own plan, the
-    weights unchanged), the one of least expected next-slot cost per state (ties: the earlier
-    column). ``aoi`` (B, N) ints, ``csi`` (B, N, M), ``sensors`` (B, C) ints, ``costs`` the
-    system's ``core.plant.CostTable``. Returns the kept allocation (B, ...), with its exact
-    failure probabilities, and every candidate's cost (B, C)."""
+    weights unchanged). ``aoi`` (B, N) ints, ``csi`` (B, N, M), ``sensors`` (B, C) ints,
+    ``costs`` the system's ``core.plant.CostTable``. Returns channel, power, failure (B C, N)
+    and, in scenario 3, the power matrices (B C, N, M) (else (B C, N, 0)), row ``b C + c``
+    the plan of ``sensors[b, c]``."""
     sensors = kernels.c_array(sensors, np.int64)
     b, c = sensors.shape
     n = csi.shape[-2]
     raised = kernels.raised_rows(kernels.c_array(costs.weights(aoi)), sensors)
     rows = np.repeat(kernels.c_array(csi), c, axis=0)
-    channel, power, failure, matrix = plan_rows(
-        scenario, raised.reshape(b * c, n), rows, np.full((b * c, n), radio.p_max_w),
-        np.ones(rows.shape, dtype=bool), radio)
+    return plan_rows(scenario, raised.reshape(b * c, n), rows,
+                     np.full((b * c, n), radio.p_max_w), np.ones(rows.shape, dtype=bool), radio)
+
+
+def best_choice(scenario: int, aoi, csi, radio, costs, sensors):
+    """Of :func:`visit_first_plans`, the one of least expected next-slot cost per state (ties:
+    the earlier column). Returns the kept allocation (B, ...), with its exact failure
+    probabilities, and every candidate's cost (B, C)."""
+    channel, power, failure, matrix = visit_first_plans(scenario, aoi, csi, radio, costs,
+                                                        sensors)
     aoi = kernels.c_array(aoi, np.int64)
     costs.reserve(int(aoi.max(initial=0)) + 1)
     cost, channel, power, failure, matrix = kernels.keep_least(costs.table, aoi, channel,

@@ -4,7 +4,8 @@ one-slot cost), its expert (core.teacher.ChoiceTeacher) and its learner's start.
 import numpy as np
 import pytest
 
-from core.mapping import CHOICES, map_choice, single_channel, to_allocation, to_virtual
+from core.mapping import (CHOICES, map_choice, raised_first, single_channel, to_allocation,
+                          to_virtual, visit_first_plans)
 from core.packing import plan
 from core.plant import CostTable
 from core.policies import make_policy
@@ -105,6 +106,32 @@ def test_the_choice_teacher_is_the_mapping_with_every_sensor_and_labels_its_best
     named = map_choice(one_hot, scenario, n, m, csi, radio, aoi, costs, choices=1)
     np.testing.assert_allclose(costs.expected_next(aoi, named.failure), cost, rtol=1e-9)
     assert best.any(1).all() and not best.all(1).all()
+
+
+def test_raised_first_raises_one_sensor_per_row_by_hand():
+    weight = np.array([[1.0, 3.0, 2.0], [0.5, 0.0, 0.25]])
+    raised = raised_first(weight, np.array([[-1, 0, 2], [1, 1, -1]]))
+    np.testing.assert_array_equal(raised, [
+        [[1.0, 3.0, 2.0], [7.0, 3.0, 2.0], [1.0, 3.0, 7.0]],
+        [[0.5, 2.0, 0.25], [0.5, 2.0, 0.25], [0.5, 0.0, 0.25]]])
+    # leading shapes broadcast: one weight row for a (2, 2) batch of choices
+    assert raised_first(weight[0], np.zeros((2, 2, 1), dtype=int)).shape == (2, 2, 1, 3)
+
+
+def test_the_visit_first_plans_are_the_packing_of_each_raised_row(system):
+    rng = np.random.default_rng(5)
+    costs = CostTable(system.plant_matrices())
+    aoi, csi = _states(system, rng, b=4)
+    sensors = np.array([[-1, 0, 3], [2, -1, 5], [1, 1, 1], [-1, -1, 4]])
+    channel, power, failure, _ = visit_first_plans(2, aoi, csi, system.radio, costs, sensors)
+    raised = raised_first(costs.weights(aoi), sensors)
+    for b in range(4):
+        for c in range(3):
+            want = plan(2, raised[b, c][None], csi[b][None],
+                        np.full((1, system.n_sensors), system.radio.p_max_w), system.radio,
+                        with_failure=True)
+            np.testing.assert_array_equal(channel[3 * b + c], want[0][0])
+            np.testing.assert_array_equal(failure[3 * b + c], want[2][0])
 
 
 def test_a_choice_actor_starts_at_the_urgency_order(system):
