@@ -151,9 +151,8 @@ class Lookahead:
 
 
 def after_aoi(mdp: CappedMDP, aoi) -> np.ndarray:
-    """(B, 2^N, N) the AoI after each outcome of ``aoi`` (B, N), capped at K (outcome o
-    delivers sensor n iff bit n of o is set, as in ``core.optimal``)."""
-    delivered = (np.arange(mdp.n_outcomes)[:, None] >> np.arange(mdp.n_sensors)) & 1 == 1
+    """(B, 2^N, N) the AoI after each outcome of ``aoi`` (B, N), capped at K."""
+    delivered = mdp.delivers(np.arange(mdp.n_outcomes))
     return np.where(delivered, 1, np.minimum(aoi[:, None, :] + 1, mdp.aoi_cap))
 
 

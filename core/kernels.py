@@ -1027,6 +1027,17 @@ def plan_finish(scenario, weight, csi, cap, allowed, channel, power, oma, noise,
 
 
 @njit(cache=True, nogil=True)
+def _expected_row(table, aoi, failure, terms):
+    """One state's ``sum_n (1 - q_n) J_n(1) + q_n J_n(tau_n + 1)`` (the second term 0 where
+    q_n = 0, even for an overflowed cost), numpy's summation order; ``terms`` (N,) scratch."""
+    n = aoi.shape[0]
+    for i in range(n):
+        q = failure[i]
+        terms[i] = (1.0 - q) * table[i, 1] + (q * table[i, aoi[i] + 1] if q > 0 else 0.0)
+    return _np_sum(terms, n, n)
+
+
+@njit(cache=True, nogil=True)
 def expected_cost(table, aoi, failure):
     """core.plant.CostTable.expected_next on rows: ``table`` (N, T) the costs J_n(tau),
     ``aoi`` (B, N) int64 with ``aoi + 1 < T``, ``failure`` (B, N). Returns (B,)
@@ -1036,10 +1047,7 @@ def expected_cost(table, aoi, failure):
     out = np.empty(b)
     terms = np.empty(n)
     for r in range(b):
-        for i in range(n):
-            q = failure[r, i]
-            terms[i] = (1.0 - q) * table[i, 1] + (q * table[i, aoi[r, i] + 1] if q > 0 else 0.0)
-        out[r] = _np_sum(terms, n, n)
+        out[r] = _expected_row(table, aoi[r], failure[r], terms)
     return out
 
 
@@ -1080,9 +1088,9 @@ def top_choices(score, k):
 def keep_least(table, aoi, channel, power, failure, matrix):
     """core.mapping.best_choice's pick: of each state's C candidate plans (rows ``b C`` ..
     ``b C + C - 1`` of ``channel``, ``power``, ``failure`` (B C, N) and ``matrix`` (B C, N,
-    M')), the first of least :func:`expected_cost` (``table``, ``aoi`` (B, N) int64 as
-    there; numpy's argmin: a NaN wins). Returns the costs (B, C) and the kept rows' channel,
-    power, failure (B, N) and matrix (B, N, M')."""
+    M')), the first of least expected cost (:func:`expected_cost`'s, ``table`` and ``aoi``
+    (B, N) int64 as there; numpy's argmin: a NaN wins). Returns the costs (B, C) and the kept
+    rows' channel, power, failure (B, N) and matrix (B, N, M')."""
     b, n = aoi.shape
     c = channel.shape[0] // b
     cost = np.empty((b, c))
@@ -1094,12 +1102,7 @@ def keep_least(table, aoi, channel, power, failure, matrix):
     for r in range(b):
         best = 0
         for j in range(c):
-            row = r * c + j
-            for i in range(n):
-                q = failure[row, i]
-                terms[i] = ((1.0 - q) * table[i, 1]
-                            + (q * table[i, aoi[r, i] + 1] if q > 0 else 0.0))
-            cost[r, j] = _np_sum(terms, n, n)
+            cost[r, j] = _expected_row(table, aoi[r], failure[r * c + j], terms)
             if not math.isnan(cost[r, best]) and (math.isnan(cost[r, j])
                                                    or cost[r, j] < cost[r, best]):
                 best = j

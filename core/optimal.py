@@ -225,7 +225,7 @@ class CappedMDP:
 
     # ---- the model ------------------------------------------------------------------------
 
-    def _delivers(self, outcome) -> np.ndarray:
+    def delivers(self, outcome) -> np.ndarray:
         """(..., N) bool: who outcome(s) ``outcome`` (bit masks) deliver."""
         return (np.asarray(outcome)[..., None] >> np.arange(self.n_sensors)) & 1 == 1
 
@@ -307,7 +307,7 @@ class CappedMDP:
         shift = np.minimum(np.arange(1, k + 1), k - 1)
         x = w.reshape(len(w), *self.aoi_shape)
         out = []
-        for delivered in self._delivers(np.arange(self.n_outcomes)):
+        for delivered in self.delivers(np.arange(self.n_outcomes)):
             y = x[(slice(None), *(slice(0, 1) if d else slice(None) for d in delivered))]
             for axis in np.flatnonzero(~delivered) + 1:
                 y = np.take(y, shift, axis=axis)
