@@ -6,7 +6,8 @@ with N <= ``CHOICES`` sensors it is its teacher whatever the learner says (1.009
 at (2,1)). This benchmark keeps the same candidates and replaces the next slot's cost by a
 value of the state the candidate leads to, ``argmin_A E[V(s') | s, A]``, and evaluates the
 resulting policy exactly (``core.optimal``, Scenario 2, transition channels, cost /
-optimum). The values:
+optimum). ``--every-action`` judges every action of the optimum's action set instead: the
+``value`` mapping (``core.mapping.map_value``). The values:
 
 - ``h*``: the optimum's own relative value (the limit of the candidates);
 - ``h greedy``: the greedy's exact relative value, one policy-iteration step from it;
@@ -17,15 +18,17 @@ optimum). The values:
   the system's seed), Monte-Carlo then n-step TD targets of the differential cost in units of
   the mean cost; the lookahead takes its expectation over the next channel levels exactly;
 - ``after-state critic``: the same learning on after-states (the AoI after the slot's outcome,
-  the channel levels the decision saw), the lookahead ``sum_o P(o | A) V(tau'(o), g)``: the
-  form a mapping could evaluate at decision time (``2^N`` values a state).
+  the gains the decision saw), the lookahead ``sum_o P(o | A) V(tau'(o), g)``: the form a
+  mapping evaluates at decision time (``2^N`` values a state), ``training.value``'s learner
+  (``--iterations`` its rounds).
 
-Bounded: ``--seeds`` systems, ``CriticConfig.slots`` x ``envs`` simulated slots each (a
+Bounded: ``--seeds`` systems, ``ValueConfig.slots`` x ``envs`` simulated slots each (a
 few minutes a (2,1) system; ``--sensors 3 --aoi-cap 20 --no-additive`` is tens of minutes a
 seed).
 
     python benchmarks/critic_lookahead.py                  # (2,1), seeds 0-4
     python benchmarks/critic_lookahead.py --seeds 2 --no-after-state
+    python benchmarks/critic_lookahead.py --every-action --iterations 2   # the value mapping
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -41,27 +44,16 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from core.env import Simulator  # noqa: E402
-from core.mapping import Allocation, visit_first_plans  # noqa: E402
+from core.mapping import Allocation, to_allocation, visit_first_plans  # noqa: E402
 from core.optimal import CappedMDP  # noqa: E402
 from core.plant import CostTable  # noqa: E402
 from core.policies import make_policy  # noqa: E402
 from core.spec import generate  # noqa: E402
 from core.teacher import ChoiceTeacher  # noqa: E402
+from training.common import set_torch_threads  # noqa: E402
+from training.value import ValueConfig, fit_differential, learn, value_net  # noqa: E402
 
 SCENARIO = 2
-
-
-@dataclass(frozen=True)
-class CriticConfig:
-    envs: int = 64
-    slots: int = 4000
-    hidden: int = 128
-    mc_horizon: int = 60  # slots of the first fit's Monte-Carlo returns
-    td_steps: int = 8  # n of the n-step TD targets of the refits
-    td_rounds: int = 6
-    epochs: int = 30  # the first fit's; each refit a fifth (at least 3)
-    batch: int = 1024
-    lr: float = 1e-3
 
 
 def features(costs: CostTable, aoi, levels, n_levels: int, aoi_cap: int) -> np.ndarray:
@@ -72,7 +64,7 @@ def features(costs: CostTable, aoi, levels, n_levels: int, aoi_cap: int) -> np.n
                           -1).astype(np.float32)
 
 
-def simulate(spec, costs: CostTable, cfg: CriticConfig, seed: int):
+def simulate_levels(spec, costs: CostTable, cfg: ValueConfig, seed: int):
     """The greedy for ``cfg.slots`` slots on ``cfg.envs`` rows. Returns the levels each
     decision saw and the AoI after its slot (S, E, N[, M]) and the slot's cost (S, E)."""
     sim = Simulator(spec, SCENARIO, cfg.envs)
@@ -88,56 +80,20 @@ def simulate(spec, costs: CostTable, cfg: CriticConfig, seed: int):
     return np.array(seen), np.array(after), np.array(cost)
 
 
-def learn_value(x: np.ndarray, cost: np.ndarray, cfg: CriticConfig, seed: int):
-    """An MLP ``x`` (S, E, F) -> the differential cost from slot t on, in units of the mean
-    cost: Monte-Carlo targets over ``mc_horizon`` slots, then ``td_rounds`` refits on n-step
-    TD targets of the previous fit. Returns ``f(features) -> value`` in cost units."""
-    import torch
-    torch.manual_seed(seed)
-    s, e, f = x.shape
-    mean = cost.mean()
-    cum = np.concatenate([np.zeros((1, e)), np.cumsum((cost - mean) / mean, 0)])
-    net = torch.nn.Sequential(torch.nn.Linear(f, cfg.hidden), torch.nn.Tanh(),
-                              torch.nn.Linear(cfg.hidden, cfg.hidden), torch.nn.Tanh(),
-                              torch.nn.Linear(cfg.hidden, 1))
-    opt = torch.optim.Adam(net.parameters(), cfg.lr)
-    flat = torch.from_numpy(x.reshape(-1, f))
-
-    def train(rows: int, target: np.ndarray, epochs: int) -> None:
-        xs, ys = flat[:rows * e], torch.from_numpy(target.reshape(-1).astype(np.float32))
-        for _ in range(epochs):
-            perm = torch.randperm(len(xs))
-            for i in range(0, len(xs), cfg.batch):
-                b = perm[i:i + cfg.batch]
-                loss = ((net(xs[b]).squeeze(-1) - ys[b]) ** 2).mean()
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-
-    h, n = cfg.mc_horizon, cfg.td_steps
-    train(s - h, (cum[h:] - cum[:-h])[:s - h], cfg.epochs)
-    for _ in range(cfg.td_rounds):
-        with torch.no_grad():
-            v = net(flat).numpy().reshape(s, e)
-        y = cum[n:s] - cum[:s - n] + v[n:]
-        train(s - n, y - y.mean(), max(3, cfg.epochs // 5))
-
-    def value(feat: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return mean * net(torch.from_numpy(feat)).numpy()[:, 0]
-    return value
-
-
 class Lookahead:
-    """The policy ``argmin_A sum_o P(o | s, A) q(s, o)`` over the ``choice`` candidates of
-    every sensor (ties: the greedy's plan, then the lower sensor), ``q(aoi, csi, g) -> (B,
-    2^N)`` the value after outcome o; decoding laws from ``mdp`` (exact)."""
+    """The policy ``argmin_A sum_o P(o | s, A) q(aoi, csi)[o]`` over the ``choice``
+    candidates of every sensor (ties: the greedy's plan, then the lower sensor), or over every
+    action (``every_action``: the ``value`` mapping), ``q(aoi, csi) -> (B, 2^N)`` the value
+    after each outcome; decoding laws from ``mdp`` (exact)."""
 
-    def __init__(self, mdp: CappedMDP, q):
-        self.mdp, self.q = mdp, q
+    def __init__(self, mdp: CappedMDP, q, every_action: bool = False):
+        self.mdp, self.q, self.every_action = mdp, q, every_action
 
     def __call__(self, aoi, csi, slot=0) -> Allocation:
         mdp = self.mdp
+        if self.every_action:
+            return to_allocation(SCENARIO, self.q(aoi, csi), mdp.n_sensors, mdp.n_channels,
+                                 mdp.spec.radio.p_max_w, "value", csi=csi, radio=mdp.spec.radio)
         b, n = aoi.shape
         every = np.broadcast_to(np.arange(-1, n), (b, n + 1))
         channel, power, _, _ = visit_first_plans(SCENARIO, aoi, csi, mdp.spec.radio,
@@ -145,26 +101,9 @@ class Lookahead:
         g, _ = mdp.state_index(aoi, csi)
         law = mdp.outcome_law(np.repeat(mdp.gains[g], n + 1, axis=0),
                               Allocation(channel, power)).reshape(b, n + 1, -1)
-        pick = np.arange(b) * (n + 1) + np.einsum("bco,bo->bc", law, self.q(aoi, csi, g)
+        pick = np.arange(b) * (n + 1) + np.einsum("bco,bo->bc", law, self.q(aoi, csi)
                                                   ).argmin(1)
         return Allocation(channel[pick], power[pick])
-
-
-def after_aoi(mdp: CappedMDP, aoi) -> np.ndarray:
-    """(B, 2^N, N) the AoI after each outcome of ``aoi`` (B, N), capped at K."""
-    delivered = mdp.delivers(np.arange(mdp.n_outcomes))
-    return np.where(delivered, 1, np.minimum(aoi[:, None, :] + 1, mdp.aoi_cap))
-
-
-def table_q(mdp: CappedMDP, value: np.ndarray):
-    """``q`` of a relative value table (G, T): ``E[value(tau', g') | g]`` at each outcome."""
-    expected = mdp.expect(value[None])[0]
-
-    def q(aoi, csi, g):
-        nxt = after_aoi(mdp, aoi) - 1
-        t = np.ravel_multi_index(tuple(np.moveaxis(nxt, -1, 0)), mdp.aoi_shape)
-        return expected[g[:, None], t]
-    return q
 
 
 def level_grid(mdp: CappedMDP, g) -> np.ndarray:
@@ -187,39 +126,39 @@ def additive_fit(mdp: CappedMDP, value: np.ndarray) -> np.ndarray:
     return (x @ coef).reshape(value.shape)
 
 
-def state_critic(mdp: CappedMDP, seen, after, cost, cfg: CriticConfig, seed: int):
-    """``q`` of the critic of states (the AoI after a slot with the levels after it)."""
+def state_critic(mdp: CappedMDP, cfg: ValueConfig, seed: int):
+    """``q`` of a critic of states (the AoI after a slot with the levels after it) learned
+    from the greedy's slots, its expectation over the next levels exact."""
+    import torch
     costs, n, m, h = mdp.costs, mdp.n_sensors, mdp.n_channels, mdp.n_levels
+    seen, after, cost = simulate_levels(mdp.spec, costs, cfg, seed)
     s, e = cost.shape
     # the state after slot t has slot t + 1's levels: the next decision's (the last dropped)
     x = features(costs, after[:-1].reshape(-1, n), seen[1:].reshape(-1, n, m), h,
                  mdp.aoi_cap).reshape(s - 1, e, -1)
-    value = learn_value(x, cost[:-1], cfg, seed)
+    net = value_net(x.shape[-1], cfg.hidden)
+    fit_differential(net, torch.from_numpy(x), cost[:-1], cfg, seed)
     levels = np.repeat(level_grid(mdp, np.arange(mdp.n_channel_states)), mdp.n_aoi_states, 0)
-    table = value(features(costs, np.tile(mdp.aoi, (mdp.n_channel_states, 1)), levels, h,
-                           mdp.aoi_cap)).reshape(mdp.n_channel_states, mdp.n_aoi_states)
-    return table_q(mdp, table)
+    grid = features(costs, np.tile(mdp.aoi, (mdp.n_channel_states, 1)), levels, h, mdp.aoi_cap)
+    with torch.no_grad():
+        table = cost.mean() * net(torch.from_numpy(grid)).numpy()[:, 0]
+    return mdp.after_values(table.reshape(mdp.n_channel_states, mdp.n_aoi_states))
 
 
-def after_state_critic(mdp: CappedMDP, seen, after, cost, cfg: CriticConfig, seed: int):
-    """``q`` of the critic of after-states (the AoI after a slot, the levels it was
-    decided on)."""
-    costs, n, m, h = mdp.costs, mdp.n_sensors, mdp.n_channels, mdp.n_levels
-    s, e = cost.shape
-    x = features(costs, after.reshape(-1, n), seen.reshape(-1, n, m), h,
-                 mdp.aoi_cap).reshape(s, e, -1)
-    value = learn_value(x, cost, cfg, seed)
+def critic_q(critic):
+    """``q`` of ``training.value``'s after-state critic (the ``value`` mapping's learner)."""
+    import torch
 
-    def q(aoi, csi, g):
-        nxt = after_aoi(mdp, aoi)  # (B, O, N)
-        b, o, _ = nxt.shape
-        levels = np.repeat(level_grid(mdp, g), o, axis=0)
-        return value(features(costs, nxt.reshape(-1, n), levels, h, mdp.aoi_cap)).reshape(b, o)
+    def q(aoi, csi):
+        with torch.no_grad():
+            return critic(torch.from_numpy(np.asarray(aoi, dtype=np.float32)),
+                          torch.from_numpy(np.asarray(csi, dtype=np.float32))).numpy()
     return q
 
 
-def run_seed(n_sensors: int, seed: int, aoi_cap: int, cfg: CriticConfig,
-             after_state: bool = True, additive: bool = True) -> dict:
+def run_seed(n_sensors: int, seed: int, aoi_cap: int, cfg: ValueConfig,
+             after_state: bool = True, additive: bool = True, every_action: bool = False,
+             state: bool = True) -> dict:
     spec = generate(n_sensors, 1, seed=seed, gain_levels="transition")
     costs = CostTable(spec.plant_matrices())
     mdp = CappedMDP(spec, SCENARIO, aoi_cap, costs=costs)
@@ -233,14 +172,19 @@ def run_seed(n_sensors: int, seed: int, aoi_cap: int, cfg: CriticConfig,
     if additive:
         values["additive"] = additive_fit(mdp, greedy.value[0])
     for name, value in values.items():
-        ratio[name] = mdp.evaluate(Lookahead(mdp, table_q(mdp, value))).cost / optimum.cost
-    data = simulate(spec, costs, cfg, seed)
-    critics = {"critic": state_critic}
-    if after_state:
-        critics["after-state critic"] = after_state_critic
-    for name, make in critics.items():
-        ratio[name] = (mdp.evaluate(Lookahead(mdp, make(mdp, *data, cfg, seed))).cost
+        ratio[name] = (mdp.evaluate(Lookahead(mdp, mdp.after_values(value), every_action)).cost
                        / optimum.cost)
+    if state:
+        ratio["critic"] = (mdp.evaluate(Lookahead(mdp, state_critic(mdp, cfg, seed),
+                                                  every_action)).cost / optimum.cost)
+    if after_state:
+        def judge(critic):
+            cost = mdp.evaluate(Lookahead(mdp, critic_q(critic), every_action)).cost
+            return {"ratio": cost / optimum.cost}
+        _, history = learn(spec, SCENARIO, replace(cfg, seed=seed, aoi_cap=aoi_cap),
+                           log=lambda line: None, judge=judge)
+        for r in history:
+            ratio[f"after-state critic {r['iteration'] + 1}"] = r["ratio"]
     return {"seed": seed, "optimum": optimum.cost, "ratio": ratio,
             "seconds": time.perf_counter() - start}
 
@@ -252,14 +196,21 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--aoi-cap", type=int, default=30)
     p.add_argument("--no-after-state", action="store_true")
+    p.add_argument("--no-state-critic", action="store_true")
     p.add_argument("--no-additive", action="store_true",
                    help="skip the additive fit (its dense least squares: (3,1) needs --no-additive)")
+    p.add_argument("--iterations", type=int, default=1,
+                   help="the after-state critic's rounds (training.value.ValueConfig)")
+    p.add_argument("--every-action", action="store_true",
+                   help="judge every action of the greedy's action set, not the candidates")
     args = p.parse_args(argv)
-    cfg = CriticConfig()
+    set_torch_threads(1)
+    cfg = ValueConfig(iterations=args.iterations)
     rows = []
     for seed in args.seeds:
         rows.append(run_seed(args.sensors, seed, args.aoi_cap, cfg, not args.no_after_state,
-                             not args.no_additive))
+                             not args.no_additive, args.every_action,
+                             not args.no_state_critic))
         print(f"seed {seed}: " + ", ".join(f"{k} {v:.4f}" for k, v in rows[-1]["ratio"].items())
               + f" ({rows[-1]['seconds']:.0f} s)", file=sys.stderr, flush=True)
     names = list(rows[0]["ratio"])

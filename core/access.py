@@ -78,6 +78,38 @@ def sample_delivery(decoding: Decoding, uniforms: np.ndarray) -> np.ndarray:
         decoding.order.shape)
 
 
+def delivery_law(failure: np.ndarray, chain: np.ndarray) -> np.ndarray:
+    """Exact law of the delivered set of one slot.
+
+    Parameters
+    ----------
+    failure : (..., N) float
+        Marginal failure probability of each sensor's packet (``Decoding.failure()``; 1 if
+        not scheduled).
+    chain : (..., N) int
+        Decoding chain of each sensor (``Decoding.chain``); chains are independent, and within
+        one the failures are nested (a sensor is delivered only if every one decoded before it
+        is).
+
+    Returns
+    -------
+    (..., 2^N) float: ``[..., o]`` is the probability that exactly the sensors of bit mask
+    ``o`` are delivered (bit n = sensor n); sums to 1.
+    """
+    failure = np.asarray(failure, dtype=np.float64)
+    chain = np.broadcast_to(np.asarray(chain), failure.shape)
+    n = failure.shape[-1]
+    member = ((np.arange(2**n)[:, None] >> np.arange(n)) & 1).astype(bool)  # (O, N)
+    f = failure[..., None, :]
+    law = np.ones((*failure.shape[:-1], 2**n))
+    for c in np.unique(chain):
+        in_c = (chain == c)[..., None, :]
+        top_in = np.where(in_c & member, f, 0.0).max(-1)
+        low_out = np.where(in_c & ~member, f, 1.0).min(-1)
+        law *= np.maximum(low_out - top_in, 0.0)
+    return law
+
+
 def _scheduled_gain(gains: np.ndarray, channel: np.ndarray) -> np.ndarray:
     """Power gain of each sensor on its own channel, (..., N); 0 where channel == -1."""
     # Flat indexing: the entries take_along_axis would pick, without its index grids.

@@ -12,8 +12,9 @@ takes a leading batch shape ``...`` and returns an :class:`Allocation`.
 | 1, ``assign``     | N M                | score matrix -> best assignment (min(M, N) pairs) |
 | 2, 3, ``pack``    | N (M+2)            | priority, power, channel scores -> SIC packing  |
 | 2, 3, ``choice``  | N                  | which sensor the greedy's packing visits first  |
+| 1, 2, 3, ``value``| 2^N                | the value after each delivered set -> best action |
 
-The last three are the project's mappings beyond the paper. ``assign`` schedules the
+The last four are the project's mappings beyond the paper. ``assign`` schedules the
 assignment that maximises the sum of the clamped scores (``linear_sum_assignment``).
 ``pack`` reads per sensor ``[priority, power, s_1..s_M]``: weight
 ``exp(PRIORITY_SCALE clamp(priority))``, power cap ``p_max (clamp(power / POWER_REACH)+1)/2``
@@ -29,13 +30,23 @@ worse than the greedy in the slot. It needs the AoI and the system's cost table 
 CSI and the radio; a learner only has to rank, not to set weights to a precision the packing
 resolves (``docs/results.md``).
 
-Every mapping but ``choice`` has an inverse, :func:`to_virtual`: a real allocation -> a
-virtual action that maps back to that same allocation (for ``pack``, given the weights that
-ordered it).
+``value`` reads the value (cost units) of the state after each outcome of the slot, outcome
+``o`` delivering sensor n iff bit n of ``o`` is set, at the AoI it leads to and the CSI the
+decision saw (an after-state critic, ``training.value``), and keeps the action of least
+expected value over the whole action set the exact optimum is computed over
+(:func:`action_set`, per sensor off or one (channel, power level); ties: the first), each
+decoded exactly (:func:`core.access.delivery_law`): a one-step lookahead, for small systems
+(at most ``VALUE_MAX_SENSORS`` sensors and ``VALUE_MAX_ACTIONS`` actions).
+
+Every mapping but ``choice`` and ``value`` has an inverse, :func:`to_virtual`: a real
+allocation -> a virtual action that maps back to that same allocation (for ``pack``, given the
+weights that ordered it).
 """
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -43,18 +54,21 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from core import kernels
-from core.packing import plan_rows, power_matrix
+from core.access import decode, delivery_law
+from core.packing import POWER_LEVELS, plan_rows, power_matrix
 
 SCENARIOS = (1, 2, 3)
-MAPPINGS = ("proposed", "naive", "assign", "pack", "choice")
+MAPPINGS = ("proposed", "naive", "assign", "pack", "choice", "value")
 MAPPING_SCENARIOS = {"proposed": (1, 2, 3), "naive": (2,), "assign": (1,), "pack": (2, 3),
-                     "choice": (2, 3)}
+                     "choice": (2, 3), "value": (1, 2, 3)}
 PRIORITY_SCALE = 100.0  # pack: weight = exp(PRIORITY_SCALE * clamp(priority)), e^-100 .. e^100
 POWER_REACH = 0.95  # pack: power = p_max unit(a / POWER_REACH), so a tanh mean reaches p_max
 #: pack's inverse: margins (priority units, PRIORITY_SCALE x nats) tried first when it explains
 #: a plan by one sensor visited first (:func:`_pack_virtual`)
 RAISE_MARGINS = (0.05, 0.02)
 CHOICES = 3  # choice: the top-scored sensors whose visit-first plans are decoded
+VALUE_MAX_SENSORS = 10  # value: its actor outputs 2^N values
+VALUE_MAX_ACTIONS = 1024  # value: the actions a decision decodes per state
 
 
 @dataclass(frozen=True)
@@ -95,6 +109,9 @@ def virtual_dim(scenario: int, n_sensors: int, n_channels: int, mapping: str = "
         return n_sensors * n_channels
     if mapping == "pack":
         return n_sensors * (n_channels + 2)
+    if mapping == "value":
+        check_value_size(scenario, n_sensors, n_channels)
+        return 2**n_sensors
     if mapping == "choice" or scenario == 1:
         return n_sensors
     if scenario == 2:
@@ -111,6 +128,54 @@ def check_scenario(scenario: int, mapping: str = "proposed") -> None:
     if scenario not in MAPPING_SCENARIOS[mapping]:
         raise ValueError(f"mapping: {mapping!r} exists only for scenario(s) "
                          f"{MAPPING_SCENARIOS[mapping]}, got scenario {scenario}")
+
+
+def check_value_size(scenario: int, n_sensors: int, n_channels: int) -> None:
+    """ValueError naming the limit where the ``value`` mapping cannot serve a system."""
+    if n_sensors > VALUE_MAX_SENSORS:
+        raise ValueError(f"n_sensors: the 'value' mapping is for small systems: N = {n_sensors} "
+                         f"> VALUE_MAX_SENSORS = {VALUE_MAX_SENSORS} (its actor outputs 2^N "
+                         "values)")
+    count = action_count(scenario, n_sensors, n_channels)
+    if count > VALUE_MAX_ACTIONS:
+        raise ValueError(f"n_channels: the 'value' mapping decodes every action a state, "
+                         f"{count:,} at (N, M) = ({n_sensors}, {n_channels}), above "
+                         f"VALUE_MAX_ACTIONS = {VALUE_MAX_ACTIONS:,}")
+
+
+def action_count(scenario: int, n_sensors: int, n_channels: int,
+                 levels: int = POWER_LEVELS) -> int:
+    """Size of :func:`action_set`."""
+    n, m = n_sensors, n_channels
+    if scenario == 1:
+        return math.comb(n, min(n, m)) * math.perm(m, min(n, m))
+    return (1 + m * levels) ** n
+
+
+@functools.lru_cache(maxsize=64)
+def action_set(scenario: int, n_sensors: int, n_channels: int, p_max: float,
+               levels: int = POWER_LEVELS) -> Allocation:
+    """The small systems' action set, batch shape (A,): Scenario 1 every assignment of exactly
+    min(M, N) sensors to distinct channels; Scenarios 2 and 3 per sensor off or one (channel,
+    power ``p_max / 2^k``, k < ``levels``), the greedy's own set, so (1 + M levels)^N actions
+    (sensor-major, the first sensor slowest; "off" first). Read-only arrays (cached)."""
+    n, m = n_sensors, n_channels
+    if scenario == 1:
+        k = min(n, m)
+        channel = np.array([c for c in itertools.product(range(-1, m), repeat=n)
+                            if sum(x >= 0 for x in c) == k
+                            and len({x for x in c if x >= 0}) == k], dtype=np.int64)
+        out = single_channel(1, channel, np.where(channel >= 0, p_max, 0.0), m)
+    else:
+        choices = [(-1, 0.0)] + [(c, p_max / 2.0**j) for c in range(m) for j in range(levels)]
+        combo = np.array(list(itertools.product(range(len(choices)), repeat=n)))  # (A, N)
+        channel = np.array([c for c, _ in choices], dtype=np.int64)[combo]
+        power = np.array([p for _, p in choices])[combo]
+        out = single_channel(scenario, channel, power, m)
+    for x in (out.channel, out.power):
+        if x is not None:
+            x.flags.writeable = False
+    return out
 
 
 def _unit(a: np.ndarray) -> np.ndarray:
@@ -281,13 +346,40 @@ def map_choice(action, scenario: int, n_sensors: int, n_channels: int, csi, radi
                       kept.failure.reshape(shape))
 
 
+def map_value(action, scenario: int, n_sensors: int, n_channels: int, csi, radio
+              ) -> Allocation:
+    """Any scenario, ``value``: ``action`` (..., 2^N) the value after each outcome (module
+    docstring); of :func:`action_set`, the action of least ``sum_o P(o | csi, a) action[o]``
+    (ties: the first), with its exact failure probabilities. ``csi`` (..., N, M)."""
+    if csi is None or radio is None:
+        raise ValueError("csi: the 'value' mapping needs the CSI and the radio")
+    check_value_size(scenario, n_sensors, n_channels)
+    q = np.asarray(action, dtype=np.float64)
+    if q.shape[-1:] != (2**n_sensors,):
+        raise ValueError(f"action: expected last dim {2**n_sensors}, got {q.shape}")
+    batch, n, m = q.shape[:-1], n_sensors, n_channels
+    q = q.reshape(-1, 2**n)
+    csi = np.broadcast_to(np.asarray(csi, dtype=np.float64), (*batch, n, m)).reshape(-1, n, m)
+    acts = action_set(scenario, n, m, float(radio.p_max_w))
+    a, b = len(acts.power), len(q)
+    every = acts[np.tile(np.arange(a), b)]
+    decoding = decode(scenario, np.repeat(csi, a, axis=0), every, radio)
+    failure = decoding.failure()  # (B A, N)
+    law = delivery_law(failure, decoding.chain).reshape(b, a, -1)
+    rows = np.arange(b) * a + np.einsum("bao,bo->ba", law, q).argmin(1)
+    kept = every[rows]
+    return Allocation(None if kept.channel is None else kept.channel.reshape(*batch, n),
+                      kept.power.reshape(*batch, *kept.power.shape[1:]),
+                      failure[rows].reshape(*batch, n))
+
+
 def to_allocation(
     scenario: int, action, n_sensors: int, n_channels: int, p_max: float, mapping: str = "proposed",
     *, csi=None, radio=None, aoi=None, costs=None,
 ) -> Allocation:
     """Dispatch to the mapping of ``scenario`` and ``mapping``; ``pack`` also needs ``csi``
     (..., N, M) and ``radio`` (a core.spec.Radio), ``choice`` those and ``aoi`` (..., N) and
-    ``costs`` (the system's ``core.plant.CostTable``)."""
+    ``costs`` (the system's ``core.plant.CostTable``), ``value`` the CSI and the radio."""
     check_scenario(scenario, mapping)
     if mapping == "assign":
         return map_assign(action, n_sensors, n_channels, p_max)
@@ -295,6 +387,8 @@ def to_allocation(
         return map_pack(action, scenario, n_sensors, n_channels, csi, radio)
     if mapping == "choice":
         return map_choice(action, scenario, n_sensors, n_channels, csi, radio, aoi, costs)
+    if mapping == "value":
+        return map_value(action, scenario, n_sensors, n_channels, csi, radio)
     if scenario == 1:
         action = np.asarray(action, dtype=np.float64)
         if action.shape[-1:] != (n_sensors,):
@@ -338,6 +432,9 @@ def to_virtual(scenario: int, allocation: Allocation, n_sensors: int, n_channels
         raise ValueError("mapping: 'choice' has no inverse (which plan it keeps depends on the "
                          "AoI's costs); its learners are cloned on the best choices "
                          "(training.expert)")
+    if mapping == "value":
+        raise ValueError("mapping: 'value' has no inverse (its action is a value per outcome, "
+                         "learned by training.value, not regressed)")
     n, m, k = n_sensors, n_channels, min(n_sensors, n_channels)
     channel = None if allocation.channel is None else np.asarray(allocation.channel)
     power = np.asarray(allocation.power, dtype=np.float64)

@@ -22,7 +22,8 @@ The average-cost MDP of DESIGN, with the AoI capped at ``K`` slots:
   iff ``u >= f_n`` (its marginal failure probability, increasing along the chain), so
   ``P(exactly S) = max(0, min_{n in chain, not in S} f_n - max_{n in chain and S} f_n)`` per
   chain (min over nothing 1, max over nothing 0), times over the independent chains
-  (:func:`delivery_law`). Outcome ``o`` in 0..2^N-1 delivers sensor n iff bit n of ``o`` is set.
+  (:func:`core.access.delivery_law`). Outcome ``o`` in 0..2^N-1 delivers sensor n iff bit n
+  of ``o`` is set.
 - **Channels**: independent pairs, so ``E[V(tau', g') | g]`` is V contracted with each pair's
   transition matrix along that pair's axis (:meth:`CappedMDP.expect`).
 
@@ -49,7 +50,6 @@ CLI::
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import math
 import sys
@@ -59,8 +59,8 @@ from pathlib import Path
 
 import numpy as np
 
-from core.access import decode
-from core.mapping import Allocation, check_scenario, single_channel
+from core.access import decode, delivery_law
+from core.mapping import Allocation, action_count, action_set, check_scenario
 from core.packing import POWER_LEVELS
 from core.plant import CostTable
 
@@ -79,38 +79,6 @@ CHUNK = 1 << 22
 #: periodic policy). At (2,1), 0.9 takes 31 sweeps to evaluate the greedy and 56 to solve, where
 #: 0.5 takes 70 and 89.
 DAMPING = 0.9
-
-
-def delivery_law(failure: np.ndarray, chain: np.ndarray) -> np.ndarray:
-    """Exact law of the delivered set of one slot.
-
-    Parameters
-    ----------
-    failure : (..., N) float
-        Marginal failure probability of each sensor's packet (``Decoding.failure()``; 1 if
-        not scheduled).
-    chain : (..., N) int
-        Decoding chain of each sensor (``Decoding.chain``); chains are independent, and within
-        one the failures are nested (a sensor is delivered only if every one decoded before it
-        is).
-
-    Returns
-    -------
-    (..., 2^N) float: ``[..., o]`` is the probability that exactly the sensors of bit mask
-    ``o`` are delivered (bit n = sensor n); sums to 1.
-    """
-    failure = np.asarray(failure, dtype=np.float64)
-    chain = np.broadcast_to(np.asarray(chain), failure.shape)
-    n = failure.shape[-1]
-    member = ((np.arange(2**n)[:, None] >> np.arange(n)) & 1).astype(bool)  # (O, N)
-    f = failure[..., None, :]
-    law = np.ones((*failure.shape[:-1], 2**n))
-    for c in np.unique(chain):
-        in_c = (chain == c)[..., None, :]
-        top_in = np.where(in_c & member, f, 0.0).max(-1)
-        low_out = np.where(in_c & ~member, f, 1.0).min(-1)
-        law *= np.maximum(low_out - top_in, 0.0)
-    return law
 
 
 def capped_states(spec, aoi_cap: int) -> int:
@@ -201,8 +169,7 @@ class CappedMDP:
         self.n_sensors, self.n_channels, self.n_levels = n, m, h
         self.n_channel_states, self.n_aoi_states = h ** (n * m), aoi_cap**n
         self.n_outcomes = 2**n
-        self.n_actions = (math.comb(n, min(n, m)) * math.perm(m, min(n, m)) if scenario == 1
-                          else (1 + m * levels) ** n)
+        self.n_actions = action_count(scenario, n, m, levels)
         states = capped_states(spec, aoi_cap)
         if states > MAX_STATES:
             raise ValueError(
@@ -232,22 +199,9 @@ class CappedMDP:
     def actions(self) -> Allocation:
         """The action set as one Allocation with batch shape (A,) (module docstring)."""
         if self._actions is None:
-            self._actions = self._enumerate_actions()
+            self._actions = action_set(self.scenario, self.n_sensors, self.n_channels,
+                                       self.spec.radio.p_max_w, self.levels)
         return self._actions
-
-    def _enumerate_actions(self) -> Allocation:
-        n, m, p_max = self.n_sensors, self.n_channels, self.spec.radio.p_max_w
-        if self.scenario == 1:
-            k = min(n, m)
-            channel = np.array([c for c in itertools.product(range(-1, m), repeat=n)
-                                if sum(x >= 0 for x in c) == k
-                                and len({x for x in c if x >= 0}) == k], dtype=np.int64)
-            return single_channel(1, channel, np.where(channel >= 0, p_max, 0.0), m)
-        choices = [(-1, 0.0)] + [(c, p_max / 2.0**k) for c in range(m) for k in range(self.levels)]
-        combo = np.array(list(itertools.product(range(len(choices)), repeat=n)))  # (A, N)
-        channel = np.array([c for c, _ in choices], dtype=np.int64)[combo]
-        power = np.array([p for _, p in choices])[combo]
-        return single_channel(self.scenario, channel, power, m)
 
     def outcome_law(self, gains: np.ndarray, allocation: Allocation) -> np.ndarray:
         """(B, 2^N) law of the delivered set of ``allocation`` (batch B) at ``gains`` (B, N, M)."""
@@ -285,6 +239,22 @@ class CappedMDP:
         for i, p in enumerate(self.pair_transitions):
             x = np.matmul(p, x.reshape(*v.shape[:-2], h**i, h, -1))
         return x.reshape(v.shape)
+
+    def after_values(self, value: np.ndarray):
+        """``q(aoi, csi) -> (B, 2^N)``: for observations ``aoi`` (B, N), ``csi`` (B, N, M),
+        ``E[value(tau'(o), g') | g]`` after each outcome o, of a relative value table ``value``
+        (G, T) (:meth:`solve`'s, :meth:`evaluate`'s): the after-state values the ``value``
+        mapping reads (``core.mapping.map_value``), exact."""
+        expected = self.expect(value[None])[0]
+        delivered = self.delivers(np.arange(self.n_outcomes))  # (O, N)
+
+        def q(aoi, csi) -> np.ndarray:
+            g, _ = self.state_index(aoi, csi)
+            tau = np.clip(np.asarray(aoi, dtype=np.int64), 1, self.aoi_cap)[:, None, :]
+            after = np.where(delivered, 1, np.minimum(tau + 1, self.aoi_cap)) - 1
+            return expected[g[:, None], np.ravel_multi_index(tuple(np.moveaxis(after, -1, 0)),
+                                                             self.aoi_shape)]
+        return q
 
     def state_index(self, aoi, csi) -> tuple[np.ndarray, np.ndarray]:
         """(g, t) indices (B,) of observations ``aoi`` (B, N) ints and ``csi`` (B, N, M) gains

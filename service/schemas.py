@@ -108,7 +108,7 @@ class ModelSummary(BaseModel):
     reason: str | None = Field(None, description="Why the folder was skipped (when unavailable).")
     scenario: int | None = Field(None, description="Multiple-access scenario (1, 2 or 3).")
     mapping: str | None = Field(None, description="Action mapping (core.mapping.MAPPINGS): "
-                                "'proposed', 'naive', 'assign', 'pack' or 'choice'.")
+                                "'proposed', 'naive', 'assign', 'pack', 'choice' or 'value'.")
     trained_by: str | None = Field(None, description="How the actor was made (the card's "
                                    "'policy': 'ppo', 'dqn', ...); allocate serves it as "
                                    "?policy=actor.")

@@ -114,6 +114,7 @@ GOOD = {
     "s2pack-n4-m2": (2, "pack", N, M),
     "s3pack-n5-m3": (3, "pack", 5, 3),
     "s2choice-n4-m2": (2, "choice", N, M),
+    "s2value-n3-m1": (2, "value", 3, 1),
 }
 #: id -> a word the logged reason must contain.
 BAD = {

@@ -108,7 +108,7 @@ def _states(spec, rng, b=40):
     return aoi, csi
 
 
-@pytest.mark.parametrize("scenario,mapping", [(s, mp) for mp in MAPPINGS if mp != "choice"
+@pytest.mark.parametrize("scenario,mapping", [(s, mp) for mp in MAPPINGS if mp not in ("choice", "value")
                                               for s in MAPPING_SCENARIOS[mp]])
 def test_inverse_round_trip(system, scenario, mapping):
     """to_virtual then to_allocation gives back the allocation: for random allocations of the

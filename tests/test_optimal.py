@@ -11,7 +11,8 @@ from core.access import decode
 from core.bler import block_error_rate
 from core.evaluate import evaluate_policy
 from core.mapping import Allocation
-from core.optimal import CappedMDP, cap_change, delivery_law, main, round_robin_period
+from core.access import delivery_law
+from core.optimal import CappedMDP, cap_change, main, round_robin_period
 from core.policies import make_policy
 from core.spec import Channel, Plant, SystemSpec, generate
 

@@ -69,7 +69,7 @@ def test_next_slot_features_are_the_pairs_law_one_slot_on():
     np.testing.assert_allclose(sensor[..., 2].numpy() * 10, log_u(a + 1) - log_u(a), atol=2e-4)
 
 
-@pytest.mark.parametrize("scenario,mapping", [(s, mp) for mp in MAPPINGS
+@pytest.mark.parametrize("scenario,mapping", [(s, mp) for mp in MAPPINGS if mp != "value"
                                               for s in MAPPING_SCENARIOS[mp]])
 def test_pair_actor_layout_and_critic(spec, scenario, mapping):
     actor = PairActor(spec, scenario, mapping, hidden=8)

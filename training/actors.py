@@ -47,6 +47,9 @@ SCORE_PRIOR_SCALE = 0.5  # assign: the greedy's relative values enter as atanh(t
 
 def layout(scenario: int, mapping: str, n_channels: int) -> tuple[int, int, bool]:
     """(outputs per sensor, outputs per pair, pair outputs first) of a mapping's virtual action."""
+    if mapping == "value":
+        raise ValueError("mapping: 'value' reads an after-state critic's values "
+                         "(training.value), not a policy network's action")
     if mapping == "assign":
         return 0, 1, False
     if mapping == "pack":

@@ -100,10 +100,15 @@ def random_states(spec: SystemSpec, batch: int, rng: np.random.Generator, aoi_ma
 
 def to_onnx_bytes(actor: nn.Module, n_sensors: int, n_channels: int) -> bytes:
     """The ONNX model of ``DeployedActor(actor)`` as one self-contained protobuf."""
+    return graph_onnx_bytes(DeployedActor(actor), n_sensors, n_channels)
+
+
+def graph_onnx_bytes(graph: nn.Module, n_sensors: int, n_channels: int) -> bytes:
+    """The ONNX model of ``graph(aoi [B, N], csi [B, N, M]) -> action [B, D]`` (batch
+    symbolic) as one self-contained protobuf."""
     example = (torch.ones(3, n_sensors), torch.full((3, n_sensors, n_channels), 1e-4))
     batch = torch.export.Dim("batch", min=1, max=1_000_000)
-    return _onnx_bytes(DeployedActor(actor).eval(), example,
-                       {"aoi": {0: batch}, "csi": {0: batch}})
+    return _onnx_bytes(graph.eval(), example, {"aoi": {0: batch}, "csi": {0: batch}})
 
 
 def generalist_onnx_bytes(actor: nn.Module) -> bytes:
@@ -158,13 +163,19 @@ def check_contract(data: bytes, spec: SystemSpec):
     return session
 
 
-def check_onnx(data: bytes, actor: nn.Module, spec: SystemSpec, *, batches=(1, 7, 256),
-               seed: int = 0) -> float:
-    """:func:`check_contract` + onnxruntime vs torch on random states; returns max |diff|."""
+def check_onnx(data: bytes, actor: nn.Module, spec: SystemSpec, **kwargs) -> float:
+    """:func:`check_graph` of the policy network ``actor`` (``DeployedActor(actor)``)."""
+    return check_graph(data, DeployedActor(actor), spec, **kwargs)
+
+
+def check_graph(data: bytes, graph: nn.Module, spec: SystemSpec, *, batches=(1, 7, 256),
+                seed: int = 0, scale: float = 1.0) -> float:
+    """:func:`check_contract` + onnxruntime vs ``graph(aoi, csi)`` in torch on random states;
+    returns max |diff| in units of ``scale`` (the outputs' own: 1 for actions in [-1, 1])."""
     sess = check_contract(data, spec)
     rng = np.random.default_rng(seed)
     worst = 0.0
-    module = DeployedActor(actor).eval()
+    module = graph.eval()
     for b in batches:
         aoi, csi = random_states(spec, b, rng)
         got = sess.run(["action"], {"aoi": aoi, "csi": csi})[0]
@@ -172,7 +183,7 @@ def check_onnx(data: bytes, actor: nn.Module, spec: SystemSpec, *, batches=(1, 7
             want = module(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
         if got.shape != want.shape or got.dtype != np.float32:
             raise ValueError(f"ONNX output: {got.shape} {got.dtype}, torch {want.shape}")
-        worst = max(worst, float(np.abs(got - want).max()))
+        worst = max(worst, float(np.abs(got - want).max()) / scale)
     if not worst <= TOLERANCE:
         raise ValueError(f"onnxruntime differs from torch by {worst:.3g} > {TOLERANCE:g}")
     return worst

@@ -168,6 +168,9 @@ class PPOConfig(BaseConfig):
             raise ValueError("expert: 'choice' labels the 'choice' mapping's choices, and that "
                              f"mapping is cloned from it alone (got expert {expert!r}, mapping "
                              f"{self.mapping!r})")
+        if self.mapping == "value":
+            raise ValueError("mapping: 'value' is learned by training.value (an after-state "
+                             "critic), not by PPO")
         if self.mapping == "choice" and self.expert_coef:
             raise ValueError("expert_coef: the 'choice' mapping has no inverse to regress on")
         if self.cloning.bc_priority_loss not in ("l1", "l2"):
