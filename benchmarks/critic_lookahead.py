@@ -43,7 +43,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from core.env import Simulator  # noqa: E402
 from core.mapping import Allocation, to_allocation, visit_first_plans  # noqa: E402
 from core.optimal import CappedMDP  # noqa: E402
 from core.plant import CostTable  # noqa: E402
@@ -51,7 +50,7 @@ from core.policies import make_policy  # noqa: E402
 from core.spec import generate  # noqa: E402
 from core.teacher import ChoiceTeacher  # noqa: E402
 from training.common import set_torch_threads  # noqa: E402
-from training.value import ValueConfig, fit_differential, learn, value_net  # noqa: E402
+from training.value import ValueConfig, fit_differential, learn, simulate, value_net  # noqa: E402
 
 SCENARIO = 2
 
@@ -62,22 +61,6 @@ def features(costs: CostTable, aoi, levels, n_levels: int, aoi_cap: int) -> np.n
     log_j = costs.log_cost(np.clip(aoi, 1, aoi_cap)) - np.log(costs.table[:, 1])
     return np.concatenate([log_j, np.eye(n_levels)[levels].reshape(len(aoi), -1)],
                           -1).astype(np.float32)
-
-
-def simulate_levels(spec, costs: CostTable, cfg: ValueConfig, seed: int):
-    """The greedy for ``cfg.slots`` slots on ``cfg.envs`` rows. Returns the levels each
-    decision saw and the AoI after its slot (S, E, N[, M]) and the slot's cost (S, E)."""
-    sim = Simulator(spec, SCENARIO, cfg.envs)
-    sim.seed(seed)
-    sim.reset_rows(np.arange(cfg.envs))
-    greedy = make_policy("greedy", spec, SCENARIO, costs)
-    seen, after, cost = [], [], []
-    for t in range(cfg.slots):
-        seen.append(sim.levels.copy())
-        c, _ = sim.step(greedy(sim.aoi, sim.gains, t))
-        after.append(sim.aoi.copy())
-        cost.append(c)
-    return np.array(seen), np.array(after), np.array(cost)
 
 
 class Lookahead:
@@ -131,7 +114,9 @@ def state_critic(mdp: CappedMDP, cfg: ValueConfig, seed: int):
     from the greedy's slots, its expectation over the next levels exact."""
     import torch
     costs, n, m, h = mdp.costs, mdp.n_sensors, mdp.n_channels, mdp.n_levels
-    seen, after, cost = simulate_levels(mdp.spec, costs, cfg, seed)
+    greedy = make_policy("greedy", mdp.spec, SCENARIO, costs)
+    after, gains, cost = simulate(mdp.spec, SCENARIO, greedy, cfg, seed)
+    seen = np.searchsorted(mdp.spec.gain_levels_array, gains)  # the levels, exactly
     s, e = cost.shape
     # the state after slot t has slot t + 1's levels: the next decision's (the last dropped)
     x = features(costs, after[:-1].reshape(-1, n), seen[1:].reshape(-1, n, m), h,
