@@ -362,12 +362,20 @@ def map_value(action, scenario: int, n_sensors: int, n_channels: int, csi, radio
     csi = np.broadcast_to(np.asarray(csi, dtype=np.float64), (*batch, n, m)).reshape(-1, n, m)
     acts = action_set(scenario, n, m, float(radio.p_max_w))
     a, b = len(acts.power), len(q)
-    every = acts[np.tile(np.arange(a), b)]
-    decoding = decode(scenario, np.repeat(csi, a, axis=0), every, radio)
-    failure = decoding.failure()  # (B A, N)
-    law = delivery_law(failure, decoding.chain).reshape(b, a, -1)
-    rows = np.arange(b) * a + np.einsum("bao,bo->ba", law, q).argmin(1)
-    kept = every[rows]
+    # The laws depend on the CSI alone: each distinct CSI row is decoded once (an exact
+    # evaluation asks for every AoI state at each channel state).
+    if b == 1:  # np.unique's row sort would cost more than it saves
+        unique, inverse = csi, np.zeros(1, dtype=np.int64)
+    else:
+        unique, inverse = np.unique(csi.reshape(b, -1), axis=0, return_inverse=True)
+    u = len(unique)
+    every = acts[np.tile(np.arange(a), u)]
+    decoding = decode(scenario, np.repeat(unique.reshape(u, n, m), a, axis=0), every, radio)
+    failure = decoding.failure()  # (U A, N)
+    law = delivery_law(failure, decoding.chain).reshape(u, a, -1)
+    inverse = inverse.reshape(-1)
+    pick = np.einsum("bao,bo->ba", law[inverse], q).argmin(1)
+    kept, rows = acts[pick], inverse * a + pick
     return Allocation(None if kept.channel is None else kept.channel.reshape(*batch, n),
                       kept.power.reshape(*batch, *kept.power.shape[1:]),
                       failure[rows].reshape(*batch, n))

@@ -32,6 +32,7 @@ def test_value_mapping_is_the_least_expected_value_action(scenario, n, m):
     spec = generate(n, m, seed=3, gain_levels="transition")
     radio, rng = spec.radio, np.random.default_rng(scenario)
     aoi, csi = _states(spec, rng, 12)
+    csi[7] = csi[2]  # one CSI, two value rows: decoded once, judged apart
     q = rng.normal(size=(12, 2**n))
     q[0] = 0.0  # every action ties: the first (no sensor scheduled; in S1, the first assignment)
     got = to_allocation(scenario, q, n, m, radio.p_max_w, "value", csi=csi, radio=radio)
