@@ -43,7 +43,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from core.mapping import Allocation, visit_first_plans  # noqa: E402
+from core.mapping import Allocation, to_allocation, visit_first_plans  # noqa: E402
 from core.optimal import CappedMDP  # noqa: E402
 from core.plant import CostTable  # noqa: E402
 from core.policies import make_policy  # noqa: E402
@@ -66,19 +66,17 @@ def features(costs: CostTable, aoi, levels, n_levels: int, aoi_cap: int) -> np.n
 class Lookahead:
     """The policy ``argmin_A sum_o P(o | s, A) q(aoi, csi)[o]`` over the ``choice``
     candidates of every sensor (ties: the greedy's plan, then the lower sensor), or over every
-    action (``every_action``: ``core.mapping.map_value``'s choice, the laws those of the
-    MDP's channel states, precomputed), ``q(aoi, csi) -> (B, 2^N)`` the value after each
-    outcome; decoding laws from ``mdp`` (exact)."""
+    action (``every_action``: the ``value`` mapping itself), ``q(aoi, csi) -> (B, 2^N)`` the
+    value after each outcome; decoding laws from ``mdp`` (exact)."""
 
     def __init__(self, mdp: CappedMDP, q, every_action: bool = False):
         self.mdp, self.q, self.every_action = mdp, q, every_action
 
     def __call__(self, aoi, csi, slot=0) -> Allocation:
         mdp = self.mdp
-        if self.every_action:  # map_value's choice, with the laws of the MDP's channel states
-            g, _ = mdp.state_index(aoi, csi)
-            law = mdp.action_laws()[g]  # (B, A, O), the same action set
-            return mdp.actions()[np.einsum("bao,bo->ba", law, self.q(aoi, csi)).argmin(1)]
+        if self.every_action:
+            return to_allocation(SCENARIO, self.q(aoi, csi), mdp.n_sensors, mdp.n_channels,
+                                 mdp.spec.radio.p_max_w, "value", csi=csi, radio=mdp.spec.radio)
         b, n = aoi.shape
         every = np.broadcast_to(np.arange(-1, n), (b, n + 1))
         channel, power, _, _ = visit_first_plans(SCENARIO, aoi, csi, mdp.spec.radio,

@@ -248,13 +248,13 @@ def export(checkpoint, models_dir="models", *, slots: int | None = None, seed: i
     actor, cfg, spec = load_actor(checkpoint)
     if cfg.generalist:
         card = generalist_card(actor, cfg, checkpoint, model_name)
-        _refuse_existing(models_dir, card.id, replace)
+        refuse_existing(models_dir, card.id, replace)
         return write_model(models_dir, card.id, generalist_onnx_bytes(actor), card.to_json(),
                            replace=replace)
     recipe = cfg.recipe
     mid = model_name or model_id(cfg.scenario, cfg.n_sensors, cfg.n_channels, cfg.mapping,
                                  recipe, is_hard(spec))
-    _refuse_existing(models_dir, mid, replace)
+    refuse_existing(models_dir, mid, replace)
     data = to_onnx_bytes(actor, cfg.n_sensors, cfg.n_channels)
     max_diff = check_onnx(data, actor, spec)
     card = Card(
@@ -272,11 +272,11 @@ def export(checkpoint, models_dir="models", *, slots: int | None = None, seed: i
         card.evaluation = evaluation(data, spec, cfg.scenario, cfg.mapping, slots=slots,
                                      seed=seed, num_envs=num_envs, cache=baseline_cache)
     if optimum is not None:
-        card.optimum = _optimum(data, spec, cfg.scenario, cfg.mapping, optimum or None)
+        card.optimum = onnx_optimum(data, spec, cfg.scenario, cfg.mapping, optimum or None)
     return write_model(models_dir, mid, data, card.to_json(), replace=replace)
 
 
-def _optimum(data: bytes, spec: SystemSpec, scenario: int, mapping: str, cache):
+def onnx_optimum(data: bytes, spec: SystemSpec, scenario: int, mapping: str, cache):
     """The card's ``optimum`` of the ONNX actor ``data`` (:func:`export`'s ``optimum``)."""
     from core.artifact import Optimum
     from core.optimal import card_optimum
@@ -287,7 +287,7 @@ def _optimum(data: bytes, spec: SystemSpec, scenario: int, mapping: str, cache):
     return Optimum(**card_optimum(spec, scenario, policy, cache=cache))
 
 
-def _refuse_existing(models_dir, model_id: str, replace: bool) -> None:
+def refuse_existing(models_dir, model_id: str, replace: bool) -> None:
     """Fail early (before the evaluation) where :func:`core.bake.write_model` would at the
     end; the id checked for portability too."""
     check_model_id(model_id)
@@ -396,7 +396,7 @@ def bake_model(source, system, models_dir="models", *, scenario: int | None = No
     spec = SystemSpec.load(system)
     baked = bake(data, spec, gcard.scenario, gcard.mapping)
     mid = model_name or baked_id(gcard.id, spec)
-    _refuse_existing(models_dir, mid, replace)
+    refuse_existing(models_dir, mid, replace)
     card = baked_card(gcard.model_dump(), spec, mid, source=str(source))
     card.baked_from["bake_s"] = round(time.perf_counter() - t0, 3)
     if actor is not None:

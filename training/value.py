@@ -207,9 +207,9 @@ def export(critic: AfterStateCritic, spec: SystemSpec, scenario: int, cfg: Value
     """``models_dir/<model_id>/``: the critic's ONNX graph and its card (the simulated
     evaluation beside the baselines; ``optimum``: the exact optimum, as
     :func:`training.export.export`'s)."""
-    from training.export import (OPSET, TOLERANCE, _optimum, _refuse_existing, check_graph,
-                                 evaluation, graph_onnx_bytes)
-    _refuse_existing(models_dir, model_id, replace)
+    from training.export import (OPSET, TOLERANCE, check_graph, evaluation, graph_onnx_bytes,
+                                 onnx_optimum, refuse_existing)
+    refuse_existing(models_dir, model_id, replace)
     n, m = spec.n_sensors, spec.n_channels
     data = graph_onnx_bytes(critic, n, m)
     max_diff = check_graph(data, critic, spec, scale=float(critic.scale))
@@ -228,7 +228,7 @@ def export(critic: AfterStateCritic, spec: SystemSpec, scenario: int, cfg: Value
     if evaluate:
         card.evaluation = evaluation(data, spec, scenario, "value")
     if optimum is not None:
-        card.optimum = _optimum(data, spec, scenario, "value", optimum or None)
+        card.optimum = onnx_optimum(data, spec, scenario, "value", optimum or None)
     return write_model(models_dir, model_id, data, card.to_json(), replace=replace)
 
 
