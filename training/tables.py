@@ -266,7 +266,8 @@ def table4_markdown(grid: Grid, cells: dict, times: dict) -> str:
 
 
 def figures(grid: Grid, cells: dict, out: Path) -> list[Path]:
-    """Fig. 5a (every learner of the largest row that trained, the paper's (51,17)) and
+    """Fig. 5a (every learner of the row where the most trained, the largest of those: the
+    paper's (51,17)) and
     Fig. 5b (the paper recipe's Scenario 1 at each SCR: the largest row at full budget, else
     the largest at any); a scaled budget is named in the title or the legend's row."""
     runs = {key: (out / "runs" / row_name(key[0]) / cell_name(key[1], r["budget_scale"]),
@@ -274,7 +275,7 @@ def figures(grid: Grid, cells: dict, out: Path) -> list[Path]:
     written = []
     trained = [row for row in grid.rows if any((row, c) in runs for c in COLUMN)]
     if trained:
-        row = max(trained, key=lambda r: r[0] * r[1])
+        row = max(trained, key=lambda r: (sum((r, c) in runs for c in COLUMN), r[0] * r[1]))
         written += _figure([runs[(row, c.name)] for c in COLUMNS if (row, c.name) in runs],
                            out / "fig5a.png", f"Fig. 5a: ({row[0]},{row[1]}), every learner{{}}",
                            " [budget x{}]")
