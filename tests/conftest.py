@@ -1,13 +1,35 @@
-"""Fixtures shared by several test files."""
+"""Fixtures shared by several test files.
 
+The tests compare the compiled kernels with the numpy versions bit for bit, and training runs
+with values recorded before: on a host with AVX-512, numpy's SVML log1p and expm1 and torch's
+AVX-512 kernels round differently from the scalar and AVX2 paths these were written and
+recorded on (by about 1e-15 in an error rate, 3e-9 relative in the weights after two PPO
+updates), so the test process and its children run numpy and torch on their AVX2 paths (set
+here, before either is imported).
+"""
+
+import os
 import shutil
 import warnings
 from pathlib import Path
 
-import pytest
-from threadpoolctl import threadpool_limits
 
-from standin import build_models
+def _avx2_paths() -> None:
+    try:
+        cpu = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return
+    if " avx512f" in cpu:
+        os.environ.setdefault("NPY_DISABLE_CPU_FEATURES", "X86_V4 AVX512_ICL AVX512_SPR")
+        os.environ.setdefault("ATEN_CPU_CAPABILITY", "avx2")
+
+
+_avx2_paths()
+
+import pytest  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
+
+from standin import build_models  # noqa: E402
 
 with warnings.catch_warnings():  # imported once here, quietly: starlette's TestClient prefers
     warnings.filterwarnings("ignore", message=".*httpx2.*")  # httpx2, httpx still works
