@@ -13,11 +13,11 @@ Then the ``value`` mapping over every action with that critic, given each unseen
 constants only, is evaluated exactly on ``generate(N, M, seed)`` for ``--seeds`` (cost /
 optimum), beside the greedy::
 
-    python benchmarks/value_generalist.py                 # (2,1): 16 systems, 40 epochs
-    python benchmarks/value_generalist.py --pool 32 --epochs 60
+    python benchmarks/value_generalist.py                 # (2,1): 32 systems, 40 epochs
+    python benchmarks/value_generalist.py --seed 1        # another initialisation and order
 
 Bounded: ``--pool`` solves of the training systems and one exact evaluation per seed; about
-6 minutes at (2,1) with the defaults on an idle core.
+15 minutes at (2,1) with the defaults, beside other jobs on the 2 cores.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ from core.spec import generate  # noqa: E402
 from critic_lookahead import SCENARIO, Lookahead  # noqa: E402
 from training.actors import SystemFeatures  # noqa: E402
 from training.common import set_torch_threads  # noqa: E402
-from training.value import value_net  # noqa: E402
+from training.value import after_state_tables, value_net  # noqa: E402
 
 NAMES = constant_names(True)
 
@@ -62,12 +62,7 @@ class CrossSystemCritic(nn.Module):
     def set_system(self, spec, costs: CostTable) -> None:
         values = feature_constants(spec, costs)
         self.constants = tuple(torch.from_numpy(values[k]) for k in NAMES)
-        tau = np.maximum(np.arange(self.aoi_cap + 1), 1)
-        log_j = costs.log_cost(np.broadcast_to(tau[:, None], (tau.size, spec.n_sensors))).T
-        self.log_j = torch.tensor(log_j - log_j[:, 1:2], dtype=torch.float32)
-        outcome = np.arange(2**spec.n_sensors)
-        self.member = torch.tensor((outcome[:, None] >> np.arange(spec.n_sensors)) & 1,
-                                   dtype=torch.bool)
+        self.log_j, self.member = after_state_tables(costs, spec.n_sensors, self.aoi_cap)
 
     def value(self, tau: torch.Tensor, csi: torch.Tensor) -> torch.Tensor:
         pair, sensor = self.features(tau, csi, self.constants)
@@ -149,7 +144,7 @@ def main(argv=None) -> list[dict]:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sensors", type=int, default=2)
     p.add_argument("--channels", type=int, default=1)
-    p.add_argument("--pool", type=int, default=16, help="training systems")
+    p.add_argument("--pool", type=int, default=32, help="training systems")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--aoi-cap", type=int, default=30)
     p.add_argument("--epochs", type=int, default=40)

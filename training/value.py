@@ -71,6 +71,17 @@ def value_net(features: int, hidden: int) -> nn.Sequential:
                          nn.Tanh(), nn.Linear(hidden, 1))
 
 
+def after_state_tables(costs: CostTable, n_sensors: int, aoi_cap: int):
+    """``log(J_n(tau) / J_n(1))`` for tau = 0..aoi_cap (tau = 0 reads as 1), (N, aoi_cap + 1)
+    float32, and the outcomes' delivered sets, (2^N, N) bool (outcome ``o`` delivers sensor n
+    iff bit n of ``o`` is set): what an after-state critic builds its after-states from."""
+    tau = np.maximum(np.arange(aoi_cap + 1), 1)
+    log_j = costs.log_cost(np.broadcast_to(tau[:, None], (tau.size, n_sensors))).T
+    outcome = np.arange(2**n_sensors)
+    return (torch.tensor(log_j - log_j[:, 1:2], dtype=torch.float32),
+            torch.tensor((outcome[:, None] >> np.arange(n_sensors)) & 1, dtype=torch.bool))
+
+
 class AfterStateCritic(nn.Module):
     """``forward(aoi (B, N), csi (B, N, M)) -> (B, 2^N)``: the value (cost units) of the state
     after each outcome, outcome ``o`` delivering sensor n iff bit n of ``o`` is set;
@@ -79,15 +90,12 @@ class AfterStateCritic(nn.Module):
     def __init__(self, spec: SystemSpec, costs: CostTable, cfg: ValueConfig):
         super().__init__()
         n, m = spec.n_sensors, spec.n_channels
-        tau = np.arange(cfg.aoi_cap + 1)
-        log_j = costs.log_cost(np.broadcast_to(np.maximum(tau, 1)[:, None], (tau.size, n))).T
-        self.register_buffer("log_j", torch.tensor(log_j - log_j[:, 1:2], dtype=torch.float32))
+        log_j, member = after_state_tables(costs, n, cfg.aoi_cap)
+        self.register_buffer("log_j", log_j)
         levels = np.log(spec.gain_levels_array)
         self.register_buffer("log_levels", torch.tensor(levels, dtype=torch.float32))
         self.register_buffer("level_index", torch.arange(levels.size))
-        outcome = np.arange(2**n)
-        self.register_buffer("member", torch.tensor((outcome[:, None] >> np.arange(n)) & 1,
-                                                    dtype=torch.bool))
+        self.register_buffer("member", member)
         self.register_buffer("scale", torch.ones(()))  # the mean cost, set by the fit
         self.aoi_cap = cfg.aoi_cap
         self.net = value_net(n + n * m * levels.size, cfg.hidden)
