@@ -42,14 +42,24 @@ from core.spec import generate  # noqa: E402
 from critic_lookahead import SCENARIO, Lookahead  # noqa: E402
 from training.actors import SystemFeatures  # noqa: E402
 from training.common import set_torch_threads  # noqa: E402
-from training.value import after_state_tables, value_net  # noqa: E402
+from training.value import (after_state_tables, after_states, log_cost_at,  # noqa: E402
+                            value_net)
 
 NAMES = constant_names(True)
 
 
+def system_tables(spec, costs: CostTable, aoi_cap: int) -> tuple:
+    """What the critic reads of one system (:meth:`CrossSystemCritic.set_system`), computed
+    once: its ``core.features`` constants, its ``log_j`` and its outcomes' delivered sets
+    (``training.value.after_state_tables``)."""
+    values = feature_constants(spec, costs)
+    return (tuple(torch.from_numpy(values[k]) for k in NAMES),
+            *after_state_tables(costs, spec.n_sensors, aoi_cap))
+
+
 class CrossSystemCritic(nn.Module):
     """``value(tau (B, N), csi (B, N, M)) -> (B,)`` the log after-state value of the system
-    last given to :meth:`set_system` (its constants only: the weights are every system's)."""
+    last given to :meth:`set_system` (its tables only: the weights are every system's)."""
 
     def __init__(self, spec, hidden: int, aoi_cap: int):
         super().__init__()
@@ -59,27 +69,24 @@ class CrossSystemCritic(nn.Module):
                              + n * (self.features.sensor_features + 1), hidden)
         self.aoi_cap = aoi_cap
 
-    def set_system(self, spec, costs: CostTable) -> None:
-        values = feature_constants(spec, costs)
-        self.constants = tuple(torch.from_numpy(values[k]) for k in NAMES)
-        self.log_j, self.member = after_state_tables(costs, spec.n_sensors, self.aoi_cap)
+    def set_system(self, tables: tuple) -> None:
+        """Read the system of ``tables`` (:func:`system_tables`) from now on."""
+        self.constants, self.log_j, self.member = tables
 
     def value(self, tau: torch.Tensor, csi: torch.Tensor) -> torch.Tensor:
         pair, sensor = self.features(tau, csi, self.constants)
-        index = tau.clamp(1, self.aoi_cap).long().unsqueeze(-1)
-        log_j = self.log_j.expand(tau.shape[0], -1, -1).gather(-1, index)
-        x = torch.cat([pair.flatten(1), sensor.flatten(1), log_j.flatten(1) / 10], -1)
+        log_j = log_cost_at(self.log_j, tau, self.aoi_cap)
+        x = torch.cat([pair.flatten(1), sensor.flatten(1), log_j / 10], -1)
         return self.net(x)[:, 0]
 
     def q(self, aoi, csi, monotone: bool = False) -> np.ndarray:
         """(B, 2^N) after-state values of observations (the ``value`` mapping's input);
         ``monotone``: each outcome's value raised to the largest of the outcomes that deliver
-        at least its sensors (:func:`monotone`)."""
+        at least its sensors (:func:`monotone_values`)."""
         aoi = torch.from_numpy(np.asarray(aoi, dtype=np.float32))
         csi = torch.from_numpy(np.asarray(csi, dtype=np.float32))
         b, n = aoi.shape
-        after = torch.where(self.member, torch.ones_like(aoi[:, None]),
-                            (aoi[:, None] + 1).clamp(max=self.aoi_cap))
+        after = after_states(aoi, self.member, self.aoi_cap)
         o = after.shape[1]
         with torch.no_grad():
             z = self.value(after.reshape(b * o, n),
@@ -102,15 +109,17 @@ def monotone_values(value: np.ndarray) -> np.ndarray:
 
 
 def optimum_data(spec, aoi_cap: int):
-    """The after-states (tau (S, N), csi (S, N, M)) of ``spec``'s capped MDP and their targets
-    ``log(1 + h - min h)`` (S,), h the optimum's after-state value over its cost."""
+    """``spec``'s tables (:func:`system_tables`), the after-states (tau (S, N), csi (S, N, M))
+    of its capped MDP and their targets ``log(1 + h - min h)`` (S,), h the optimum's
+    after-state value over its cost."""
     costs = CostTable(spec.plant_matrices())
     mdp = CappedMDP(spec, SCENARIO, aoi_cap, costs=costs)
     solution = mdp.solve()
     h = mdp.expect(solution.value[0][None])[0] / solution.cost  # (G, T)
     g, t = np.meshgrid(np.arange(h.shape[0]), np.arange(h.shape[1]), indexing="ij")
     target = np.log1p(h - h.min()).reshape(-1)
-    return (costs, torch.tensor(mdp.aoi[t.reshape(-1)], dtype=torch.float32),
+    return (system_tables(spec, costs, aoi_cap),
+            torch.tensor(mdp.aoi[t.reshape(-1)], dtype=torch.float32),
             torch.tensor(mdp.csi[g.reshape(-1)], dtype=torch.float32),
             torch.tensor(target, dtype=torch.float32))
 
@@ -123,13 +132,13 @@ def train(critic: CrossSystemCritic, pool: list, epochs: int, batch: int, lr: fl
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
     rng = np.random.default_rng(seed)
     for _ in range(epochs):
-        order = [(j, part) for j, (_, _, tau, _, _) in enumerate(pool)
+        order = [(j, part) for j, (_, tau, _, _) in enumerate(pool)
                  for part in torch.randperm(len(tau)).split(batch)]
         rng.shuffle(order)
         total = 0.0
         for j, rows in order:
-            spec, costs, tau, csi, target = pool[j]
-            critic.set_system(spec, costs)
+            tables, tau, csi, target = pool[j]
+            critic.set_system(tables)
             loss = ((critic.value(tau[rows], csi[rows]) - target[rows]) ** 2).mean()
             opt.zero_grad()
             loss.backward()
@@ -160,8 +169,8 @@ def main(argv=None) -> list[dict]:
     pool = []
     for k in range(args.pool):
         spec = generate(n, m, seed=1000 + 17 * k + n, gain_levels="transition")
-        pool.append((spec, *optimum_data(spec, cap)))
-    critic = CrossSystemCritic(pool[0][0], args.hidden, cap)
+        pool.append(optimum_data(spec, cap))
+    critic = CrossSystemCritic(spec, args.hidden, cap)
     loss = train(critic, pool, args.epochs, args.batch, args.lr, args.seed)
     print(f"trained on {args.pool} systems in {time.perf_counter() - start:.0f} s, last loss "
           f"{loss:.5f}", file=sys.stderr, flush=True)
@@ -171,7 +180,7 @@ def main(argv=None) -> list[dict]:
         costs = CostTable(spec.plant_matrices())
         mdp = CappedMDP(spec, SCENARIO, cap, costs=costs)
         optimum = mdp.solve().cost
-        critic.set_system(spec, costs)
+        critic.set_system(system_tables(spec, costs, cap))
         rows.append({"seed": seed,
                      "greedy": mdp.evaluate(make_policy("greedy", spec, SCENARIO, costs)).cost
                      / optimum,

@@ -82,6 +82,21 @@ def after_state_tables(costs: CostTable, n_sensors: int, aoi_cap: int):
             torch.tensor((outcome[:, None] >> np.arange(n_sensors)) & 1, dtype=torch.bool))
 
 
+def after_states(aoi: torch.Tensor, member: torch.Tensor, aoi_cap: int) -> torch.Tensor:
+    """(B, O, N) the AoI after each outcome of observations ``aoi`` (B, N): 1 where outcome
+    ``o`` delivers (``member`` (O, N), :func:`after_state_tables`), else tau + 1 up to the
+    cap."""
+    return torch.where(member, torch.ones_like(aoi[:, None]),
+                       (aoi[:, None] + 1).clamp(max=aoi_cap))
+
+
+def log_cost_at(log_j: torch.Tensor, tau: torch.Tensor, aoi_cap: int) -> torch.Tensor:
+    """(..., N) ``log(J_n(min(tau_n, aoi_cap)) / J_n(1))`` of AoI ``tau`` (..., N), from
+    :func:`after_state_tables`' ``log_j`` (N, aoi_cap + 1)."""
+    index = tau.clamp(1, aoi_cap).long().unsqueeze(-1)
+    return log_j.expand(*tau.shape, log_j.shape[-1]).gather(-1, index)[..., 0]
+
+
 class AfterStateCritic(nn.Module):
     """``forward(aoi (B, N), csi (B, N, M)) -> (B, 2^N)``: the value (cost units) of the state
     after each outcome, outcome ``o`` delivering sensor n iff bit n of ``o`` is set;
@@ -102,8 +117,7 @@ class AfterStateCritic(nn.Module):
 
     def features(self, tau: torch.Tensor, csi: torch.Tensor) -> torch.Tensor:
         """(..., F) of after-states: AoI ``tau`` (..., N), gains ``csi`` (..., N, M)."""
-        index = tau.clamp(1, self.aoi_cap).long().unsqueeze(-1)
-        log_j = self.log_j.expand(*tau.shape, self.log_j.shape[-1]).gather(-1, index)[..., 0]
+        log_j = log_cost_at(self.log_j, tau, self.aoi_cap)
         distance = (csi.clamp_min(1e-30).log().unsqueeze(-1) - self.log_levels).abs()
         level = (distance.argmin(-1, keepdim=True) == self.level_index).float()
         return torch.cat([log_j, level.flatten(-3)], -1)
@@ -112,8 +126,7 @@ class AfterStateCritic(nn.Module):
         return self.scale * self.net(self.features(tau, csi))[..., 0]
 
     def forward(self, aoi: torch.Tensor, csi: torch.Tensor) -> torch.Tensor:
-        after = torch.where(self.member, torch.ones_like(aoi[:, None]),
-                            (aoi[:, None] + 1).clamp(max=self.aoi_cap))  # (B, O, N)
+        after = after_states(aoi, self.member, self.aoi_cap)
         return self.value(after, csi[:, None].expand(-1, after.shape[1], -1, -1))
 
 
