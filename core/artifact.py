@@ -90,7 +90,7 @@ class GeneralistCard(_CardFile):
     id: str
     kind: Literal["generalist"]
     scenario: Literal[1, 2, 3]
-    mapping: Literal["assign", "pack", "choice"]
+    mapping: Literal["assign", "pack", "choice", "value"]
     policy: str | None = None
     training: dict[str, Any] | None = None
     version: Any = None

@@ -19,9 +19,10 @@ from core.artifact import Card
 from core.features import constant_names, feature_constants
 from core.mapping import virtual_dim
 
-#: The inputs a generalist graph may have: with or without the next-slot constants.
-GENERALIST_INPUTS = tuple(("aoi", "csi", *constant_names(next_slot))
-                          for next_slot in (False, True))
+#: The inputs a generalist graph may have: with or without the next-slot constants, or those
+#: of a value generalist.
+GENERALIST_INPUTS = tuple(("aoi", "csi", *constant_names(next_slot, value))
+                          for next_slot, value in ((False, False), (True, False), (True, True)))
 
 
 def bake(generalist: bytes, spec, scenario: int, mapping: str, costs=None) -> bytes:
@@ -35,7 +36,10 @@ def bake(generalist: bytes, spec, scenario: int, mapping: str, costs=None) -> by
     costs : optional core.plant.CostTable of ``spec``.
 
     Returns the serialised model: inputs ``aoi`` [batch, N], ``csi`` [batch, N, M], output
-    ``action`` [batch, D]; raises ValueError if ``generalist`` is not a generalist graph.
+    ``action`` [batch, D]; raises ValueError if ``generalist`` is not a generalist graph, or
+    if it is one of a fixed size (N, M) (a value generalist) that ``spec`` has not, the message
+    starting with the field of the spec that differs (``system.plants``,
+    ``system.channel.transitions``) and a colon.
     """
     import onnx
     from onnx import numpy_helper
@@ -43,6 +47,7 @@ def bake(generalist: bytes, spec, scenario: int, mapping: str, costs=None) -> by
     graph = model.graph
     constants = generalist_constants([i.name for i in graph.input])
     n, m = spec.n_sensors, spec.n_channels
+    check_size(graph, n, m)
     values = feature_constants(spec, costs)
     keep = [i for i in graph.input if i.name in ("aoi", "csi")]
     del graph.input[:]
@@ -64,6 +69,18 @@ def generalist_constants(names) -> tuple[str, ...]:
             return want[2:]
     raise ValueError(f"generalist: graph inputs are {list(names)}, expected "
                      + " or ".join(str(list(want)) for want in GENERALIST_INPUTS))
+
+
+def check_size(graph, n_sensors: int, n_channels: int) -> None:
+    """ValueError (:func:`bake`'s) where a generalist ``graph``'s ``csi`` input has a fixed N or
+    M other than the system's."""
+    csi = next(i for i in graph.input if i.name == "csi").type.tensor_type.shape.dim
+    for axis, field, what, have in ((1, "system.plants", "sensors", n_sensors),
+                                    (2, "system.channel.transitions", "channels", n_channels)):
+        fixed = csi[axis].dim_value if len(csi) == 3 and csi[axis].HasField("dim_value") else 0
+        if fixed and fixed != have:
+            raise ValueError(f"{field}: this generalist is for systems of {fixed} {what} "
+                             f"(a network of fixed size), the system has {have}")
 
 
 def _fix_dims(value, dims: list[int]) -> None:

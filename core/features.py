@@ -19,6 +19,13 @@ more (:data:`NEXT_SLOT_CONSTANTS`):
 - ``log_levels`` (H,) float32: ``log10`` of the gain levels, by which the graph finds the level
   of a gain (the nearest in log).
 
+A value generalist (``training.value_generalist``: after-state values, the ``value`` mapping)
+reads one more (:data:`VALUE_CONSTANTS`):
+
+- ``log_cost`` (N, TAU_CAP + 1) float32: ``log(J_n(tau) / J_n(1))`` for tau = 0..TAU_CAP (tau
+  = 0 reads as tau = 1), how far each sensor's cost has grown with its AoI (``log_urgency``
+  says how fast, relative to the state's other sensors).
+
 A per-system export bakes them into the ONNX graph; a generalist graph takes them as inputs of
 these names, and ``core.bake`` turns those inputs into the graph's constants for one system.
 """
@@ -34,12 +41,24 @@ TAU_CAP = 100  # AoI above this reads as TAU_CAP in the features
 LOG_URGENCY_CLIP = 700.0  # |log urgency| beyond this (0 or inf urgency) reads as this
 CONSTANTS = ("log_urgency", "gain_norm", "radio")
 NEXT_SLOT_CONSTANTS = ("next_ok", "log_levels")
+VALUE_CONSTANTS = ("log_cost",)
 
 
-def constant_names(next_slot: bool) -> tuple[str, ...]:
+def constant_names(next_slot: bool, value: bool = False) -> tuple[str, ...]:
     """The constants an actor reads, in its graph's input order: :data:`CONSTANTS`, then
-    :data:`NEXT_SLOT_CONSTANTS` with next-slot features."""
-    return CONSTANTS + NEXT_SLOT_CONSTANTS if next_slot else CONSTANTS
+    :data:`NEXT_SLOT_CONSTANTS` with next-slot features, then :data:`VALUE_CONSTANTS` for a
+    value generalist (which has next-slot features)."""
+    names = CONSTANTS + NEXT_SLOT_CONSTANTS if next_slot or value else CONSTANTS
+    return names + VALUE_CONSTANTS if value else names
+
+
+def log_cost_table(costs: CostTable, n_sensors: int, tau_max: int) -> np.ndarray:
+    """(N, tau_max + 1) float32 ``log(J_n(tau) / J_n(1))`` for tau = 0..tau_max (tau = 0 reads
+    as 1); a zero-cost plant's row reads 0."""
+    tau = np.maximum(np.arange(tau_max + 1), 1)
+    log_j = costs.log_cost(np.broadcast_to(tau[:, None], (tau.size, n_sensors))).T
+    with np.errstate(invalid="ignore"):
+        return np.nan_to_num(log_j - log_j[:, 1:2], nan=0.0).astype(np.float32)
 
 
 def feature_constants(spec, costs: CostTable | None = None) -> dict[str, np.ndarray]:
@@ -69,4 +88,5 @@ def feature_constants(spec, costs: CostTable | None = None) -> dict[str, np.ndar
             "gain_norm": np.array([centre, scale], dtype=np.float32),
             "radio": np.array([r.p_max_w / r.noise_w, r.blocklength, r.rate], dtype=np.float32),
             "next_ok": (spec.transitions_array @ ok).astype(np.float32),
-            "log_levels": logs.astype(np.float32)}
+            "log_levels": logs.astype(np.float32),
+            "log_cost": log_cost_table(costs, spec.n_sensors, TAU_CAP)}

@@ -63,8 +63,12 @@ def run(job: dict, body: bytes) -> dict:
         check_model_id(model_id)
     except ValueError as exc:
         raise ApiError(422, "id", str(exc)) from None
-    graph = bake((Path(folder) / ACTOR_FILE).read_bytes(), spec, card["scenario"],
-                 card["mapping"])
+    try:
+        graph = bake((Path(folder) / ACTOR_FILE).read_bytes(), spec, card["scenario"],
+                     card["mapping"])
+    except ValueError as exc:  # a generalist of a fixed size, for another size of system
+        field, _, message = str(exc).partition(": ")
+        raise ApiError(422, field, message) from None
     baked = baked_card(card, spec, model_id, source="POST /v1/models")
     staging = Path(job["staging"])
     atomic_write_bytes(staging / ACTOR_FILE, graph)

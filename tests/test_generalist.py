@@ -84,6 +84,9 @@ def test_feature_constants_shapes_and_values():
     np.testing.assert_allclose(c["gain_norm"], [-4.5, 3.5])  # paper levels 1e-8 .. 1e-1
     np.testing.assert_allclose(c["radio"], [spec.radio.p_max_w / spec.radio.noise_w, 200, 2],
                                rtol=1e-6)
+    assert c["log_cost"].shape == (4, TAU_CAP + 1) and c["log_cost"].dtype == np.float32
+    np.testing.assert_allclose(c["log_cost"][:, 7], np.log(table[:, 7] / table[:, 1]), rtol=1e-5)
+    np.testing.assert_array_equal(c["log_cost"][:, :2], 0.0)  # tau = 0 reads as 1
 
 
 def test_draws_are_deterministic_and_in_range():

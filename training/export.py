@@ -108,7 +108,7 @@ def graph_onnx_bytes(graph: nn.Module, n_sensors: int, n_channels: int) -> bytes
     symbolic) as one self-contained protobuf."""
     example = (torch.ones(3, n_sensors), torch.full((3, n_sensors, n_channels), 1e-4))
     batch = torch.export.Dim("batch", min=1, max=1_000_000)
-    return _onnx_bytes(graph.eval(), example, {"aoi": {0: batch}, "csi": {0: batch}})
+    return onnx_bytes(graph.eval(), example, {"aoi": {0: batch}, "csi": {0: batch}})
 
 
 def generalist_onnx_bytes(actor: nn.Module) -> bytes:
@@ -127,7 +127,7 @@ def generalist_onnx_bytes(actor: nn.Module) -> bytes:
               "gain_norm": None, "radio": None, "next_ok": {0: n, 1: m, 2: levels},
               "log_levels": {0: levels}}
     names = ("aoi", "csi", *actor.features.names)
-    return _onnx_bytes(GeneralistGraph(actor).eval(), tuple(example[k] for k in names),
+    return onnx_bytes(GeneralistGraph(actor).eval(), tuple(example[k] for k in names),
                        {k: shapes[k] for k in names})
 
 
@@ -136,7 +136,9 @@ def generalist_onnx_bytes(actor: nn.Module) -> bytes:
 _EXPORT_NOISE = (r"# The axis name: \w+ will not be used", r".*LeafSpec.* is deprecated")
 
 
-def _onnx_bytes(module: nn.Module, example: tuple, dynamic_shapes: dict) -> bytes:
+def onnx_bytes(module: nn.Module, example: tuple, dynamic_shapes: dict) -> bytes:
+    """``module`` exported (dynamo, opset :data:`OPSET`) as one self-contained protobuf: inputs
+    named as ``dynamic_shapes``' keys, in order, output ``action``."""
     with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         for message in _EXPORT_NOISE:
             warnings.filterwarnings("ignore", message=message)
@@ -169,9 +171,10 @@ def check_onnx(data: bytes, actor: nn.Module, spec: SystemSpec, **kwargs) -> flo
 
 
 def check_graph(data: bytes, graph: nn.Module, spec: SystemSpec, *, batches=(1, 7, 256),
-                seed: int = 0, scale: float = 1.0) -> float:
+                seed: int = 0, scale: float = 1.0, relative: bool = False) -> float:
     """:func:`check_contract` + onnxruntime vs ``graph(aoi, csi)`` in torch on random states;
-    returns max |diff| in units of ``scale`` (the outputs' own: 1 for actions in [-1, 1])."""
+    returns max |diff| in units of ``scale`` (the outputs' own: 1 for actions in [-1, 1]), or
+    with ``relative`` of ``max(|torch's output|, scale)`` (outputs spanning magnitudes)."""
     sess = check_contract(data, spec)
     rng = np.random.default_rng(seed)
     worst = 0.0
@@ -183,7 +186,8 @@ def check_graph(data: bytes, graph: nn.Module, spec: SystemSpec, *, batches=(1, 
             want = module(torch.from_numpy(aoi), torch.from_numpy(csi)).numpy()
         if got.shape != want.shape or got.dtype != np.float32:
             raise ValueError(f"ONNX output: {got.shape} {got.dtype}, torch {want.shape}")
-        worst = max(worst, float(np.abs(got - want).max()) / scale)
+        unit = np.maximum(np.abs(want), scale) if relative else scale
+        worst = max(worst, float((np.abs(got - want) / unit).max()))
     if not worst <= TOLERANCE:
         raise ValueError(f"onnxruntime differs from torch by {worst:.3g} > {TOLERANCE:g}")
     return worst
@@ -209,7 +213,8 @@ def _training_summary(cfg, run_dir: Path | None) -> dict:
 
 
 def verdict(evaluation: dict) -> str:
-    """One honest sentence on how the PPO actor compares with the baselines and the bound.
+    """One honest sentence on how the actor (results key ``ppo``: a PPO actor, a critic through
+    the ``value`` mapping, a baked generalist) compares with the baselines and the bound.
 
     Means may be the JSON-safe strings "inf" / "nan" of a diverging actor."""
     res, best = evaluation["results"], evaluation["best_baseline"]
@@ -217,16 +222,16 @@ def verdict(evaluation: dict) -> str:
     bound = max(evaluation["lower_bounds"].values())
     rel = (ppo - b) / b
     if abs(rel) < 5e-5:  # what would print as 0.00%
-        head = f"PPO ties the best baseline ({best}, {b:.3f})"
+        head = f"The actor ties the best baseline ({best}, {b:.3f})"
     elif rel < 0:
-        head = f"PPO beats the best baseline ({best}, {b:.3f}) by {-100 * rel:.2f}%"
+        head = f"The actor beats the best baseline ({best}, {b:.3f}) by {-100 * rel:.2f}%"
     elif rel <= 0.01:
-        head = f"PPO is within 1% of the best baseline ({best}, {b:.3f}): +{100 * rel:.2f}%"
+        head = f"The actor is within 1% of the best baseline ({best}, {b:.3f}): +{100 * rel:.2f}%"
     elif rel <= 0.05:
-        head = f"PPO is within 5% of the best baseline ({best}, {b:.3f}): +{100 * rel:.2f}%"
+        head = f"The actor is within 5% of the best baseline ({best}, {b:.3f}): +{100 * rel:.2f}%"
     else:
-        head = (f"PPO FALLS SHORT of the best baseline ({best}, {b:.3f}) by {100 * rel:.2f}% "
-                "(more than the 5% target)")
+        head = (f"The actor FALLS SHORT of the best baseline ({best}, {b:.3f}) by "
+                f"{100 * rel:.2f}% (more than the 5% target)")
     return (f"{head}; average sum MSE {ppo:.3f} vs round robin {rr:.3f} "
             f"({100 * (ppo - rr) / rr:+.1f}%), {100 * (ppo - bound) / bound:.2f}% above the "
             f"lower bound {bound:.3f}.")

@@ -40,6 +40,7 @@ from core import __version__
 from core.artifact import Card, write_model
 from core.cli import user_errors
 from core.env import Simulator
+from core.features import log_cost_table
 from core.mapping import check_scenario, virtual_dim
 from core.plant import CostTable
 from core.policies import make_policy, virtual_action_policy
@@ -75,10 +76,8 @@ def after_state_tables(costs: CostTable, n_sensors: int, aoi_cap: int):
     """``log(J_n(tau) / J_n(1))`` for tau = 0..aoi_cap (tau = 0 reads as 1), (N, aoi_cap + 1)
     float32, and the outcomes' delivered sets, (2^N, N) bool (outcome ``o`` delivers sensor n
     iff bit n of ``o`` is set): what an after-state critic builds its after-states from."""
-    tau = np.maximum(np.arange(aoi_cap + 1), 1)
-    log_j = costs.log_cost(np.broadcast_to(tau[:, None], (tau.size, n_sensors))).T
     outcome = np.arange(2**n_sensors)
-    return (torch.tensor(log_j - log_j[:, 1:2], dtype=torch.float32),
+    return (torch.from_numpy(log_cost_table(costs, n_sensors, aoi_cap)),
             torch.tensor((outcome[:, None] >> np.arange(n_sensors)) & 1, dtype=torch.bool))
 
 
@@ -91,9 +90,12 @@ def after_states(aoi: torch.Tensor, member: torch.Tensor, aoi_cap: int) -> torch
 
 
 def log_cost_at(log_j: torch.Tensor, tau: torch.Tensor, aoi_cap: int) -> torch.Tensor:
-    """(..., N) ``log(J_n(min(tau_n, aoi_cap)) / J_n(1))`` of AoI ``tau`` (..., N), from
-    :func:`after_state_tables`' ``log_j`` (N, aoi_cap + 1)."""
-    index = tau.clamp(1, aoi_cap).long().unsqueeze(-1)
+    """(..., N) ``log(J_n(min(tau_n, aoi_cap)) / J_n(1))`` of AoI ``tau`` (..., N), from a
+    log-cost table ``log_j`` (N, at least aoi_cap + 1): :func:`after_state_tables`' or
+    ``core.features``' ``log_cost``."""
+    # An integer clamp: a float one of a reshaped input can leave the bounds of the Clip that
+    # torch's ONNX exporter writes undefined (a graph onnx.checker refuses).
+    index = tau.long().clamp(1, aoi_cap).unsqueeze(-1)
     return log_j.expand(*tau.shape, log_j.shape[-1]).gather(-1, index)[..., 0]
 
 
@@ -274,23 +276,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _config(pairs: list[str]) -> ValueConfig:
-    fields = {f: type(v) for f, v in asdict(ValueConfig()).items()}
+def config_from_sets(config_cls, pairs: list[str]):
+    """``config_cls`` (a flat dataclass of scalars) with the ``--set FIELD=VALUE`` options
+    given, each typed by its field's default."""
+    fields = {f: type(v) for f, v in asdict(config_cls()).items()}
     given = {}
     for pair in pairs:
         key, _, raw = pair.partition("=")
         if key not in fields:
-            raise SystemExit(f"error: --set {key}: not a ValueConfig field ({', '.join(fields)})")
+            raise SystemExit(f"error: --set {key}: not a {config_cls.__name__} field "
+                             f"({', '.join(fields)})")
         try:
             given[key] = fields[key](raw)
         except ValueError:
             raise SystemExit(f"error: --set {key}: expected {fields[key].__name__}, got {raw!r}")
-    return ValueConfig(**given)
+    return config_cls(**given)
 
 
 def main(argv=None) -> Path:
     args = build_parser().parse_args(argv)
-    cfg = _config(args.set)
+    cfg = config_from_sets(ValueConfig, args.set)
     set_torch_threads(1)
     with user_errors(args.system):
         spec = (SystemSpec.model_validate_json(Path(args.system).read_bytes()) if args.system
