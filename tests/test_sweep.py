@@ -97,7 +97,8 @@ def test_dqn_cells_only_where_enumerable():
     assert rows == {(6, 3), (10, 5), (10, 4)}  # 120, 30240 and 5040 actions; (15,5): 360360
 
 
-SHIPPED_STYLE = re.compile(r"(hard-|small-)?(paper-)?s\d(naive|value)?-n\d+-m\d+|generalist-s\d+")
+SHIPPED_STYLE = re.compile(r"(hard-|small-)?(paper-)?s\d(naive|value)?-n\d+-m\d+"
+                           r"|generalist-s\d+(value-n\d+-m\d+)?")
 
 
 def test_a_cells_actor_id_names_its_cell_and_is_never_a_shipped_models():

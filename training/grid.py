@@ -125,7 +125,7 @@ def cell_model_id(grid_name: str, row, column: str, scale: float) -> str:
     """The id of a cell's exported actor, the one place it is made: ``t3-`` (Table III; the
     grid's name after it for the others: ``t3hard-``, ``t3smoke-``), then the cell as its
     file names it: ``t3-n10-m5-ours-s1``, ``t3-n51-m17-paper-s1-x0.05``. No shipped id
-    (``training.common.model_id``'s ``[hard-][paper-]sS[naive]-nN-mM``, ``generalist-sS``)
+    (``training.common.model_id``'s ``[hard-][paper-]sS[naive]-nN-mM``, ``generalist-sS[...]``)
     starts so, so a cell's actor never shares an id with a model in ``models/``."""
     prefix = "t3" if grid_name == "paper" else f"t3{grid_name}"
     return check_model_id(f"{prefix}-{row_name(row)}-{cell_name(column, scale)}")
