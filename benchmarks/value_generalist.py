@@ -8,12 +8,12 @@ each unseen system's constants only, on ``generate(N, M, seed)`` for ``--seeds``
 optimum), beside the greedy; each member alone, their ensemble (the shipped form), and, with
 ``--held-out H``, the member that is best on H more draws of the pool's kind::
 
-    python benchmarks/value_generalist.py                 # (2,1): 32 systems, 40 epochs
-    python benchmarks/value_generalist.py --members 4 --held-out 8
+    python benchmarks/value_generalist.py --pool 32 --rows 0   # (2,1): one critic, 32 systems
+    python benchmarks/value_generalist.py --members 3 --held-out 8  # the shipped recipe
     python benchmarks/value_generalist.py --generalist models/generalist-s2value-n2-m1
 
 Bounded: ``--pool`` solves and fits, one exact evaluation per system and member; a member
-takes about 13 minutes at (2,1) with the defaults, beside another job on the 2 cores.
+takes about 14 minutes at (2,1) with the defaults, beside another job on the 2 cores.
 """
 
 from __future__ import annotations

@@ -2,6 +2,7 @@
 
 import json
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -24,7 +25,8 @@ with warnings.catch_warnings():
     warnings.filterwarnings("ignore", message=".*httpx2.*")
     from fastapi.testclient import TestClient  # noqa: E402
 
-TINY = vg.ValueGeneralistConfig(pool=2, members=2, hidden=16, epochs=2, aoi_cap=12, validate=1)
+TINY = vg.ValueGeneralistConfig(pool=2, rows=0, members=2, hidden=16, epochs=2, aoi_cap=12,
+                                validate=1)
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +61,11 @@ def test_training_rows_are_what_the_graph_reads(learned):
     with torch.no_grad():
         means = [critic.nets[i](x[g * n_aoi + row])[:, 0] for i in (0, 1)]
     np.testing.assert_allclose(q[:, 0], np.exp(((means[0] + means[1]) / 2).numpy()), rtol=1e-5)
+    # rows: a subset of those, drawn without replacement from the seed
+    x_s, target_s = vg.optimum_data(critic, spec, replace(TINY, rows=100), seed=3)
+    drawn = np.sort(np.random.default_rng(3).choice(len(target), 100, replace=False))
+    torch.testing.assert_close(x_s, x[drawn])
+    torch.testing.assert_close(target_s, target[drawn])
 
 
 def test_export_writes_a_generalist_that_bakes_to_the_torch_critic(learned, shipped):

@@ -76,9 +76,13 @@ def after_state_tables(costs: CostTable, n_sensors: int, aoi_cap: int):
     """``log(J_n(tau) / J_n(1))`` for tau = 0..aoi_cap (tau = 0 reads as 1), (N, aoi_cap + 1)
     float32, and the outcomes' delivered sets, (2^N, N) bool (outcome ``o`` delivers sensor n
     iff bit n of ``o`` is set): what an after-state critic builds its after-states from."""
+    return torch.from_numpy(log_cost_table(costs, n_sensors, aoi_cap)), outcome_masks(n_sensors)
+
+
+def outcome_masks(n_sensors: int) -> torch.Tensor:
+    """(2^N, N) bool: outcome ``o`` delivers sensor n iff bit n of ``o`` is set."""
     outcome = np.arange(2**n_sensors)
-    return (torch.from_numpy(log_cost_table(costs, n_sensors, aoi_cap)),
-            torch.tensor((outcome[:, None] >> np.arange(n_sensors)) & 1, dtype=torch.bool))
+    return torch.tensor((outcome[:, None] >> np.arange(n_sensors)) & 1, dtype=torch.bool)
 
 
 def after_states(aoi: torch.Tensor, member: torch.Tensor, aoi_cap: int) -> torch.Tensor:

@@ -49,7 +49,7 @@ from core.policies import virtual_action_policy
 from core.spec import generate
 from training.actors import SystemFeatures
 from training.common import FORMAT_VERSION, set_torch_threads
-from training.value import (after_state_tables, after_states, config_from_sets, log_cost_at,
+from training.value import (after_states, config_from_sets, log_cost_at, outcome_masks,
                             value_net)
 
 NAMES = constant_names(True, value=True)
@@ -62,11 +62,11 @@ class ValueGeneralistConfig:
     scenario: int = 2
     sensors: int = 2
     channels: int = 1
-    pool: int = 32  # training systems (pool_system)
-    rows: int = 0  # after-states of each drawn at random for the fit (0: all of them)
+    pool: int = 128  # training systems (pool_system)
+    rows: int = 14400  # after-states of each drawn at random for the fit (0: all of them)
     aoi_cap: int = 30  # the MDP's, and the critic reads min(tau, aoi_cap)
     hidden: int = 256  # two tanh layers
-    members: int = 4  # MLPs fitted apart; the graph averages their log values
+    members: int = 3  # MLPs fitted apart; the graph averages their log values
     epochs: int = 40
     batch: int = 512
     lr: float = 1e-3  # Adam, cosine-decayed over the epochs
@@ -96,8 +96,7 @@ class CrossSystemCritic(nn.Module):
         super().__init__()
         n, m = spec.n_sensors, spec.n_channels
         self.features = SystemFeatures(spec, next_slot=True)
-        self.register_buffer("member", after_state_tables(CostTable(spec.plant_matrices()), n,
-                                                          cfg.aoi_cap)[1])
+        self.register_buffer("member", outcome_masks(n))
         self.width = n * m * self.features.pair_features + n * (self.features.sensor_features + 1)
         self.hidden, self.aoi_cap = cfg.hidden, cfg.aoi_cap
         self.nets, self.use = nn.ModuleList(), []
