@@ -36,7 +36,7 @@ from core.spec import generate  # noqa: E402
 from critic_lookahead import SCENARIO, Lookahead  # noqa: E402
 from training.common import set_torch_threads  # noqa: E402
 from training.value_generalist import (ValueGeneralistConfig, exact_ratios,  # noqa: E402
-                                       export, learn, pool_system)
+                                       export, learn, pool_seed, pool_system)
 
 
 def monotone_values(value: np.ndarray) -> np.ndarray:
@@ -112,7 +112,7 @@ def main(argv=None) -> dict:
     judged = members + [list(range(args.members))] * (args.members > 1)
     unseen = [(f"seed {seed}", generate(n, m, seed=seed, gain_levels="transition"))
               for seed in args.seeds]
-    held = [(f"held-out {1000 + 17 * k + n}", pool_system(cfg, k))
+    held = [(f"held-out {pool_seed(cfg, k)}", pool_system(cfg, k))
             for k in range(args.pool, args.pool + args.held_out)]
     rows = {}
     for name, spec in held + unseen:

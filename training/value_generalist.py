@@ -74,10 +74,14 @@ class ValueGeneralistConfig:
     validate: int = 4  # draws after the pool on which the card states the exact ratio
 
 
+def pool_seed(cfg: ValueGeneralistConfig, k: int) -> int:
+    """The ``generate`` seed of the k-th draw of the pool (k >= cfg.pool: held-out draws)."""
+    return 1000 + 17 * k + cfg.sensors
+
+
 def pool_system(cfg: ValueGeneralistConfig, k: int):
-    """The k-th draw of the pool (k >= cfg.pool: the validation draws)."""
-    return generate(cfg.sensors, cfg.channels, seed=1000 + 17 * k + cfg.sensors,
-                    gain_levels="transition")
+    """The k-th draw of the pool (k >= cfg.pool: held-out draws)."""
+    return generate(cfg.sensors, cfg.channels, seed=pool_seed(cfg, k), gain_levels="transition")
 
 
 def system_constants(spec, costs: CostTable | None = None) -> tuple[torch.Tensor, ...]:
@@ -204,6 +208,18 @@ def learn(cfg: ValueGeneralistConfig, log=print) -> tuple[CrossSystemCritic, dic
                            "wall_s": round(time.perf_counter() - start, 1)}
 
 
+class GeneralistValueGraph(nn.Module):
+    """``critic`` with the constants as named inputs: the exported graph's signature."""
+
+    def __init__(self, critic: CrossSystemCritic):
+        super().__init__()
+        self.critic = critic
+
+    def forward(self, aoi, csi, log_urgency, gain_norm, radio, next_ok, log_levels, log_cost):
+        return self.critic(aoi, csi, (log_urgency, gain_norm, radio, next_ok, log_levels,
+                                      log_cost))
+
+
 def generalist_bytes(critic: CrossSystemCritic) -> bytes:
     """The generalist ONNX graph of ``critic`` (module docstring): batch and gain levels
     symbolic."""
@@ -216,18 +232,6 @@ def generalist_bytes(critic: CrossSystemCritic) -> bytes:
               "radio": None, "next_ok": {2: levels}, "log_levels": {0: levels}, "log_cost": None}
     return onnx_bytes(GeneralistValueGraph(critic).eval(), example,
                       {k: shapes[k] for k in ("aoi", "csi", *NAMES)})
-
-
-class GeneralistValueGraph(nn.Module):
-    """``critic`` with the constants as named inputs: the exported graph's signature."""
-
-    def __init__(self, critic: CrossSystemCritic):
-        super().__init__()
-        self.critic = critic
-
-    def forward(self, aoi, csi, log_urgency, gain_norm, radio, next_ok, log_levels, log_cost):
-        return self.critic(aoi, csi, (log_urgency, gain_norm, radio, next_ok, log_levels,
-                                      log_cost))
 
 
 def exact_ratios(data: bytes, specs, scenario: int, aoi_cap: int) -> list[dict]:
@@ -255,7 +259,7 @@ def validation(data: bytes, cfg: ValueGeneralistConfig) -> dict:
     ks = range(cfg.pool, cfg.pool + cfg.validate)
     rows = exact_ratios(data, [pool_system(cfg, k) for k in ks], cfg.scenario, cfg.aoi_cap)
     ratios = [r["actor_over_optimal"] for r in rows]
-    return {"systems": [{"seed": 1000 + 17 * k + cfg.sensors, **r} for k, r in zip(ks, rows)],
+    return {"systems": [{"seed": pool_seed(cfg, k), **r} for k, r in zip(ks, rows)],
             "aoi_cap": cfg.aoi_cap, "generator": "core.spec.generate",
             "gain_levels": "transition",
             "mean": float(np.mean(ratios)) if rows else None,
