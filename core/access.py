@@ -78,6 +78,12 @@ def sample_delivery(decoding: Decoding, uniforms: np.ndarray) -> np.ndarray:
         decoding.order.shape)
 
 
+def outcome_members(n_sensors: int) -> np.ndarray:
+    """(2^N, N) bool: the sensors each outcome delivers, outcome ``o`` a bit mask (bit n =
+    sensor n), the order of :func:`delivery_law`'s outcomes."""
+    return (np.arange(2**n_sensors)[:, None] >> np.arange(n_sensors)) & 1 == 1
+
+
 def delivery_law(failure: np.ndarray, chain: np.ndarray) -> np.ndarray:
     """Exact law of the delivered set of one slot.
 
@@ -99,7 +105,7 @@ def delivery_law(failure: np.ndarray, chain: np.ndarray) -> np.ndarray:
     failure = np.asarray(failure, dtype=np.float64)
     chain = np.broadcast_to(np.asarray(chain), failure.shape)
     n = failure.shape[-1]
-    member = ((np.arange(2**n)[:, None] >> np.arange(n)) & 1).astype(bool)  # (O, N)
+    member = outcome_members(n)  # (O, N)
     f = failure[..., None, :]
     law = np.ones((*failure.shape[:-1], 2**n))
     for c in np.unique(chain):

@@ -59,7 +59,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.access import decode, delivery_law
+from core.access import decode, delivery_law, outcome_members
 from core.mapping import Allocation, action_count, action_set, check_scenario
 from core.packing import POWER_LEVELS
 from core.plant import CostTable
@@ -194,7 +194,7 @@ class CappedMDP:
 
     def delivers(self, outcome) -> np.ndarray:
         """(..., N) bool: who outcome(s) ``outcome`` (bit masks) deliver."""
-        return (np.asarray(outcome)[..., None] >> np.arange(self.n_sensors)) & 1 == 1
+        return outcome_members(self.n_sensors)[np.asarray(outcome)]
 
     def actions(self) -> Allocation:
         """The action set as one Allocation with batch shape (A,) (module docstring)."""

@@ -37,6 +37,7 @@ import torch
 from torch import nn
 
 from core import __version__
+from core.access import outcome_members
 from core.artifact import Card, write_model
 from core.cli import user_errors
 from core.env import Simulator
@@ -80,9 +81,9 @@ def after_state_tables(costs: CostTable, n_sensors: int, aoi_cap: int):
 
 
 def outcome_masks(n_sensors: int) -> torch.Tensor:
-    """(2^N, N) bool: outcome ``o`` delivers sensor n iff bit n of ``o`` is set."""
-    outcome = np.arange(2**n_sensors)
-    return torch.tensor((outcome[:, None] >> np.arange(n_sensors)) & 1, dtype=torch.bool)
+    """(2^N, N) bool: outcome ``o`` delivers sensor n iff bit n of ``o`` is set
+    (``core.access.outcome_members``)."""
+    return torch.from_numpy(outcome_members(n_sensors))
 
 
 def after_states(aoi: torch.Tensor, member: torch.Tensor, aoi_cap: int) -> torch.Tensor:
