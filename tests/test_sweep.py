@@ -58,10 +58,12 @@ def test_finished_cells_are_skipped_and_a_lost_cell_resumes(smoke):
     assert sw.sweep("smoke", out, cpus=2, log=lambda *_: None) == []  # no Ray started
     path = gr.cell_path(out, ROW, "paper-s2", 1.0)
     before = json.loads(path.read_text())
+    metrics = out / "runs" / gr.row_name(ROW) / "paper-s2" / "metrics.jsonl"
+    logged = metrics.read_text()
     path.unlink()  # as if the sweep was killed before writing it
     [again] = sw.sweep("smoke", out, cpus=2, cells=["paper-s2"], log=lambda *_: None)
     assert again["column"] == "paper-s2" and again["mean"] == before["mean"]
-    assert again["train_call_s"] < before["train_call_s"] + 5  # the finished run, not retrained
+    assert metrics.read_text() == logged  # the finished run, not one update retrained
 
 
 def test_tables_and_figures_from_the_cells(smoke):
@@ -168,6 +170,17 @@ def test_estimate_scales_measured_cells_by_the_input_size():
     assert (total, longest, count) == (144.0, 144.0, 1)  # (8,4): 4x the inputs of (4,2)
     assert "n8-m4 paper-s1" in unknown and "n4-m2 baselines-s1" not in unknown
     assert "| 2 | 0.0 h |" in tb.estimate(grid, cells, machines=(2,), cores=1)
+
+
+def test_estimate_lists_each_cell_and_the_cluster_command():
+    grid = gr.Grid(((4, 2), (8, 4)))
+    cells = {((4, 2), "baselines-s1"): _baseline((4, 2), wall_s=36.0)}
+    seconds, _ = tb.cell_seconds(grid, cells)
+    assert seconds == {((8, 4), "baselines-s1"): 144.0}
+    text = tb.estimate(grid, cells, command="python -m training.sweep --grid hard")
+    assert "python -m training.sweep --grid hard --address ray://HEAD:10001 --out OUT" in text
+    assert "| (N, M) | baselines-s1 |" in text and "| (8, 4) | 0.04 |" in text
+    assert "| (4, 2) |" not in text  # its one estimable cell ran at full budget
 
 
 def test_estimate_borrows_the_columns_it_has_not_measured_from_a_reference_grid():

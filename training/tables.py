@@ -306,11 +306,11 @@ def _figure(picked: list, path: Path, title: str, scaled: str) -> list[Path]:
     return [plot([f for f, _ in picked], path, smooth=20, log=True, title=title.format(note))]
 
 
-def estimate_seconds(grid: Grid, cells: dict,
-                     reference: dict | None = None) -> tuple[float, float, int, list[str]]:
-    """(total CPU seconds, longest cell, cells estimated, cells without an estimate) of the
-    cells not run at full budget, from the measured ones (``reference``: another grid's
-    cells, for the columns this one has not measured: the hard grid's from the paper's).
+def cell_seconds(grid: Grid, cells: dict,
+                 reference: dict | None = None) -> tuple[dict, list[str]]:
+    """({(row, column): estimated CPU seconds}, cells without an estimate) of the cells not run
+    at full budget, from the measured ones (``reference``: another grid's cells, for the
+    columns this one has not measured: the hard grid's from the paper's).
 
     A cell run at a smaller budget gives its own cost per training slot (its evaluation does
     not scale). Otherwise a column's cost per slot and its evaluation (or a baseline cell)
@@ -322,30 +322,40 @@ def estimate_seconds(grid: Grid, cells: dict,
         for (row, column), r in sorted(source.items(), key=lambda kv: kv[0][0][0] * kv[0][0][1]):
             if r["budget_scale"] == 1:
                 measured[column] = (row, r)
-    total, longest, count, unknown = 0.0, 0.0, 0, []
+    seconds, unknown = {}, []
     for row, col in grid_cells(grid):
         r = cells.get((row, col.name))
         if r is not None and r["budget_scale"] == 1:
             continue
         slots = full_episodes(grid, row, col) * EPISODE_SLOTS
         if r is not None:
-            seconds = r["train_s"] / r["slots"] * slots + r["eval_s"]
+            seconds[row, col.name] = r["train_s"] / r["slots"] * slots + r["eval_s"]
         elif col.name in measured and col.kind != "dqn":
             r0, m0 = measured[col.name]
             size = row[0] * row[1] / (r0[0] * r0[1])
-            seconds = size * (m0["wall_s"] if col.kind == "baselines" else
-                              m0["train_s"] / m0["slots"] * slots + m0["eval_s"])
+            seconds[row, col.name] = size * (m0["wall_s"] if col.kind == "baselines" else
+                                             m0["train_s"] / m0["slots"] * slots + m0["eval_s"])
         else:
             unknown.append(f"{row_name(row)} {col.name}")
-            continue
-        total, longest, count = total + seconds, max(longest, seconds), count + 1
-    return total, longest, count, unknown
+    return seconds, unknown
+
+
+def estimate_seconds(grid: Grid, cells: dict,
+                     reference: dict | None = None) -> tuple[float, float, int, list[str]]:
+    """(total CPU seconds, longest cell, cells estimated, cells without an estimate) of
+    :func:`cell_seconds`."""
+    seconds, unknown = cell_seconds(grid, cells, reference)
+    return (sum(seconds.values()), max(seconds.values(), default=0.0), len(seconds), unknown)
 
 
 def estimate(grid: Grid, cells: dict, machines=(1, 4, 16), cores: int = 16,
-             reference: dict | None = None, reference_name: str = "") -> str:
-    """Markdown: :func:`estimate_seconds` and the wall time on k machines of ``cores`` cores,
-    about max(total / (k cores), longest cell) (one CPU per cell)."""
+             reference: dict | None = None, reference_name: str = "",
+             command: str = "python -m training.sweep --grid GRID") -> str:
+    """Markdown: :func:`estimate_seconds`, the wall time on k machines of ``cores`` cores,
+    about max(total / (k cores), longest cell) (one CPU per cell), the command that runs the
+    rest on a Ray cluster (``command``: the sweep's, without ``--address``) and each cell's
+    estimate in hours."""
+    seconds, _ = cell_seconds(grid, cells, reference)
     total, longest, count, unknown = estimate_seconds(grid, cells, reference)
     lines = [f"Cells not run at full budget: {count} estimated, {len(unknown)} without a "
              "measured cell of their column"
@@ -355,6 +365,20 @@ def estimate(grid: Grid, cells: dict, machines=(1, 4, 16), cores: int = 16,
              f"| machines ({cores} cores each) | wall time |", "|---|---|"]
     for k in machines:
         lines.append(f"| {k} | {max(total / (k * cores), longest) / 3600:.1f} h |")
+    lines += ["", "On a Ray cluster (the nodes with this package installed, OUT on storage "
+              "every node sees; finished cells are skipped, cells in flight resume from their "
+              "checkpoints):", "", "```bash", f"{command} --address ray://HEAD:10001 --out OUT",
+              "```"]
+    if seconds:
+        columns = [c.name for c in COLUMNS if any(col == c.name for _, col in seconds)]
+        lines += ["", "Each cell's estimate, core-hours ('-': run at full budget or no "
+                  "estimate):", "", "| (N, M) | " + " | ".join(columns) + " |",
+                  "|---|" + "---|" * len(columns)]
+        for row in grid.rows:
+            hours = [seconds.get((row, c)) for c in columns]
+            if any(h is not None for h in hours):
+                lines.append(f"| ({row[0]}, {row[1]}) | " + " | ".join(
+                    "-" if h is None else f"{h / 3600:.2f}" for h in hours) + " |")
     if unknown:
         lines += ["", "No estimate (no measured cell of the column): " + ", ".join(unknown)]
     return "\n".join(lines)
@@ -374,9 +398,10 @@ def write_tables(grid_name: str, out, *, timing: bool = True,
     files = {out / "table3.md": header + table3_markdown(grid, cells),
              out / "table3.csv": table3_csv(grid, cells),
              out / "claims.md": header + claims_markdown(grid, cells),
-             out / "estimate.md": header + estimate(grid, cells, reference=ref,
-                                                    reference_name=f"{reference.name}/"
-                                                    if reference else "") + "\n"}
+             out / "estimate.md": header + estimate(
+                 grid, cells, reference=ref,
+                 reference_name=f"{reference.name}/" if reference else "",
+                 command=f"python -m training.sweep --grid {grid_name}") + "\n"}
     if timing:
         files[out / "table4.md"] = header + table4_markdown(grid, cells,
                                                            timings(cells, out)) + "\n"

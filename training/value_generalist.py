@@ -66,7 +66,7 @@ class ValueGeneralistConfig:
     rows: int = 14400  # after-states of each drawn at random for the fit (0: all of them)
     aoi_cap: int = 30  # the MDP's, and the critic reads min(tau, aoi_cap)
     hidden: int = 256  # two tanh layers
-    members: int = 3  # MLPs fitted apart; the graph averages their log values
+    members: int = 8  # MLPs fitted apart; the graph averages their log values
     epochs: int = 40
     batch: int = 512
     lr: float = 1e-3  # Adam, cosine-decayed over the epochs
