@@ -9,7 +9,7 @@ optimum), beside the greedy; each member alone, their ensemble (the shipped form
 ``--held-out H``, the member that is best on H more draws of the pool's kind::
 
     python benchmarks/value_generalist.py --pool 32 --rows 0   # (2,1): one critic, 32 systems
-    python benchmarks/value_generalist.py --members 3 --held-out 8  # the shipped recipe
+    python benchmarks/value_generalist.py --members 8 --held-out 8  # the shipped recipe
     python benchmarks/value_generalist.py --generalist models/generalist-s2value-n2-m1
 
 Bounded: ``--pool`` solves and fits, one exact evaluation per system and member; a member

@@ -345,18 +345,23 @@ def estimate_seconds(grid: Grid, cells: dict,
     """(total CPU seconds, longest cell, cells estimated, cells without an estimate) of
     :func:`cell_seconds`."""
     seconds, unknown = cell_seconds(grid, cells, reference)
-    return (sum(seconds.values()), max(seconds.values(), default=0.0), len(seconds), unknown)
+    return (*_totals(seconds), unknown)
+
+
+def _totals(seconds: dict) -> tuple[float, float, int]:
+    """(total, longest, count) of :func:`cell_seconds`' estimates."""
+    return sum(seconds.values()), max(seconds.values(), default=0.0), len(seconds)
 
 
 def estimate(grid: Grid, cells: dict, machines=(1, 4, 16), cores: int = 16,
              reference: dict | None = None, reference_name: str = "",
              command: str = "python -m training.sweep --grid GRID") -> str:
-    """Markdown: :func:`estimate_seconds`, the wall time on k machines of ``cores`` cores,
+    """Markdown: the totals of :func:`cell_seconds`, the wall time on k machines of ``cores`` cores,
     about max(total / (k cores), longest cell) (one CPU per cell), the command that runs the
     rest on a Ray cluster (``command``: the sweep's, without ``--address``) and each cell's
     estimate in hours."""
-    seconds, _ = cell_seconds(grid, cells, reference)
-    total, longest, count, unknown = estimate_seconds(grid, cells, reference)
+    seconds, unknown = cell_seconds(grid, cells, reference)
+    total, longest, count = _totals(seconds)
     lines = [f"Cells not run at full budget: {count} estimated, {len(unknown)} without a "
              "measured cell of their column"
              + (f" (here or in {reference_name})." if reference else "."), "",
