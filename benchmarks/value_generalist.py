@@ -6,11 +6,14 @@ flat MLPs fitted to the log of the optimum's after-state values, on features wit
 identity), judged exactly: the ``value`` mapping over every action with that critic, given
 each unseen system's constants only, on ``generate(N, M, seed)`` for ``--seeds`` (cost /
 optimum), beside the greedy; each member alone, their ensemble (the shipped form), and, with
-``--held-out H``, the member that is best on H more draws of the pool's kind::
+``--held-out H``, the member that is best on H more draws of the pool's kind (after the
+members' joint tune, ``--tune-epochs``, a member alone is only a part of the ensemble)::
 
     python benchmarks/value_generalist.py --pool 32 --rows 0   # (2,1): one critic, 32 systems
     python benchmarks/value_generalist.py --members 8 --held-out 8  # the shipped recipe
-    python benchmarks/value_generalist.py --generalist models/generalist-s2value-n2-m1
+    python benchmarks/value_generalist.py --members 8 --tune-epochs 2  # and the joint tune
+    python benchmarks/value_generalist.py --generalist models/generalist-s2value-n2-m1 \
+        --seeds 0 1 2 3 4 5 6 7 8 9 10 11 12 13 14
 
 Bounded: ``--pool`` solves and fits, one exact evaluation per system and member; a member
 takes about 14 minutes at (2,1) with the defaults, beside another job on the 2 cores.
@@ -89,6 +92,8 @@ def main(argv=None) -> dict:
     p.add_argument("--seed", type=int, default=defaults.seed,
                    help="the first member's initialisation and order (member i: seed + i)")
     p.add_argument("--members", type=int, default=1, help="critics fitted apart, averaged")
+    p.add_argument("--tune-epochs", type=int, default=defaults.tune_epochs,
+                   help="epochs of the members' joint tune on their decisions (0: none)")
     p.add_argument("--held-out", type=int, default=0,
                    help="draws after the pool, not trained on, to select a member by")
     p.add_argument("--monotone", action="store_true",
@@ -102,7 +107,7 @@ def main(argv=None) -> dict:
     cfg = ValueGeneralistConfig(
         scenario=SCENARIO, sensors=args.sensors, channels=args.channels, pool=args.pool,
         rows=args.rows, aoi_cap=args.aoi_cap, hidden=args.hidden, members=args.members,
-        epochs=args.epochs, seed=args.seed)
+        epochs=args.epochs, seed=args.seed, tune_epochs=args.tune_epochs)
     n, m, cap = args.sensors, args.channels, args.aoi_cap
     start = time.perf_counter()
     critic, record = learn(cfg, log=lambda line: print(line, file=sys.stderr, flush=True))

@@ -246,15 +246,39 @@ class CappedMDP:
         (G, T) (:meth:`solve`'s, :meth:`evaluate`'s): the after-state values the ``value``
         mapping reads (``core.mapping.map_value``), exact."""
         expected = self.expect(value[None])[0]
-        delivered = self.delivers(np.arange(self.n_outcomes))  # (O, N)
+        after = self.after_index()
 
         def q(aoi, csi) -> np.ndarray:
-            g, _ = self.state_index(aoi, csi)
-            tau = np.clip(np.asarray(aoi, dtype=np.int64), 1, self.aoi_cap)[:, None, :]
-            after = np.where(delivered, 1, np.minimum(tau + 1, self.aoi_cap)) - 1
-            return expected[g[:, None], np.ravel_multi_index(tuple(np.moveaxis(after, -1, 0)),
-                                                             self.aoi_shape)]
+            g, t = self.state_index(aoi, csi)
+            return expected[g[:, None], after[t]]
         return q
+
+    def after_index(self) -> np.ndarray:
+        """(T, 2^N) index of the AoI state after each outcome, from each AoI state."""
+        tau = self.aoi[:, None, :]
+        after = np.where(self.delivers(np.arange(self.n_outcomes)), 1,
+                         np.minimum(tau + 1, self.aoi_cap)) - 1
+        return np.ravel_multi_index(tuple(np.moveaxis(after, -1, 0)), self.aoi_shape)
+
+    def stationary(self, law: np.ndarray, tol: float = 1e-12,
+                   max_sweeps: int = 10_000) -> np.ndarray:
+        """(G, T) long-run share of the slots in each state under the stationary policy of
+        ``law`` (1, G, 2^N, T) (:meth:`policy_law`, :meth:`table_law`), by damped power
+        iteration from the uniform law until a sweep moves less than ``tol`` of the mass."""
+        if len(law) != 1:
+            raise ValueError(f"law: a stationary policy's (period 1), got period {len(law)}")
+        g, t = self.n_channel_states, self.n_aoi_states
+        into = (np.arange(g)[:, None, None] * t + self.after_index().T[None]).reshape(-1)
+        channel = self.expect(np.eye(g)[None])[0]  # (G, G'): P(g' | g)
+        mass = np.full((g, t), 1.0 / (g * t))
+        for _ in range(max_sweeps):
+            moved = np.bincount(into, weights=(mass[:, None, :] * law[0]).reshape(-1),
+                                minlength=g * t).reshape(g, t)
+            new = (1.0 - DAMPING) * mass + DAMPING * (channel.T @ moved)
+            if np.abs(new - mass).sum() <= tol:
+                return new / new.sum()
+            mass = new
+        raise RuntimeError(f"max_sweeps: no convergence in {max_sweeps} sweeps")
 
     def state_index(self, aoi, csi) -> tuple[np.ndarray, np.ndarray]:
         """(g, t) indices (B,) of observations ``aoi`` (B, N) ints and ``csi`` (B, N, M) gains
@@ -441,6 +465,12 @@ class CappedMDP:
         for _ in range(horizon):
             v = self._policy_backup(v, lambda p, o: law[p, :, o])
         return v[0]
+
+    def table_law(self, table) -> np.ndarray:
+        """(1, G, 2^N, T) outcome law of the stationary policy ``table`` (G, T) of action
+        indices, as :meth:`policy_law` gives it."""
+        laws = self.action_laws()[np.arange(self.n_channel_states)[:, None], table]  # (G, T, O)
+        return laws.transpose(0, 2, 1)[None]
 
     def evaluate_table(self, table, tol: float = 1e-7, max_sweeps: int = 10_000,
                        progress=_NullBar) -> Solution:

@@ -158,6 +158,36 @@ def test_horizon_cost_grows_by_the_average_cost(small):
     np.testing.assert_allclose(step, mdp.evaluate(law=law).cost, rtol=1e-6)
 
 
+def test_stationary_law_is_the_dense_chains_and_prices_the_average_cost(small):
+    """The stationary share of each state under a policy: the left eigenvector of the dense
+    (G T) x (G T) chain built state by state, and its mean cost is the policy's exact cost
+    (and the performance difference: the optimum's advantages, so weighted, are the gap)."""
+    mdp = CappedMDP(small, 2, 6)
+    opt = mdp.solve(tol=1e-10)
+    law = mdp.policy_law(make_policy("greedy", small, 2, mdp.costs))
+    share = mdp.stationary(law)
+    g, t = mdp.n_channel_states, mdp.n_aoi_states
+    p = np.zeros((g * t, g * t))
+    channel = np.kron(small.transitions_array[0, 0], small.transitions_array[1, 0])
+    for gi, ti, o in itertools.product(range(g), range(t), range(mdp.n_outcomes)):
+        nxt = mdp.after_index()[ti, o]
+        p[gi * t + ti, np.arange(g) * t + nxt] += law[0, gi, o, ti] * channel[gi]
+    w, v = np.linalg.eig(p.T)
+    dense = np.real(v[:, np.argmin(np.abs(w - 1))])
+    np.testing.assert_allclose(share.reshape(-1), dense / dense.sum(), atol=1e-9)
+    greedy = mdp.evaluate(law=law, tol=1e-10).cost
+    assert (share * mdp.cost).sum() == pytest.approx(greedy, rel=1e-8)
+    h = mdp.expect(opt.value[0][None])[0]  # E[V*(tau', g') | g] after each after-state
+    after = h[:, mdp.after_index()]  # (G, T, O)
+    q = np.einsum("gao,gto->gta", mdp.action_laws(), after)
+    advantage = np.einsum("got,gto->gt", law[0], after) - q.min(-1)
+    assert (share * advantage).sum() == pytest.approx(greedy - opt.cost, rel=1e-5)
+    np.testing.assert_array_equal(mdp.table_law(opt.policy)[0, 3, :, 5],
+                                  mdp.action_laws()[3, opt.policy[3, 5]])
+    with pytest.raises(ValueError, match="^law: "):
+        mdp.stationary(np.concatenate([law, law]))
+
+
 @pytest.mark.parametrize("seed, channels, scenario, optimal, greedy", [
     (0, "transition", 2, 18.693, 18.907),
     (0, "paper", 1, 17.767, 17.801),

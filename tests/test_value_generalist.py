@@ -1,5 +1,6 @@
 """The value generalist: fitted to other systems' optimum, exported, baked (CLI and service)."""
 
+import copy
 import json
 import warnings
 from dataclasses import replace
@@ -26,7 +27,7 @@ with warnings.catch_warnings():
     from fastapi.testclient import TestClient  # noqa: E402
 
 TINY = vg.ValueGeneralistConfig(pool=2, rows=0, members=2, hidden=16, epochs=2, aoi_cap=12,
-                                validate=1)
+                                validate=1, tune_epochs=2, tune_states=64)
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +47,7 @@ def test_training_rows_are_what_the_graph_reads(learned):
     training and serving), and forward is exp of the members' mean."""
     critic, _ = learned
     spec = vg.pool_system(TINY, 1)
-    x, target = vg.optimum_data(critic, spec, TINY)
+    x, target = vg.optimum_data(critic, vg.solve(spec, TINY), TINY)
     mdp = CappedMDP(spec, TINY.scenario, TINY.aoi_cap)
     assert x.shape[0] == target.shape[0] == mdp.aoi.shape[0] * mdp.gains.shape[0]
     assert float(target.min()) == 0.0  # log(1 + h - min h)
@@ -62,10 +63,54 @@ def test_training_rows_are_what_the_graph_reads(learned):
         means = [critic.nets[i](x[g * n_aoi + row])[:, 0] for i in (0, 1)]
     np.testing.assert_allclose(q[:, 0], np.exp(((means[0] + means[1]) / 2).numpy()), rtol=1e-5)
     # rows: a subset of those, drawn without replacement from the seed
-    x_s, target_s = vg.optimum_data(critic, spec, replace(TINY, rows=100), seed=3)
+    x_s, target_s = vg.optimum_data(critic, vg.solve(spec, TINY), replace(TINY, rows=100), seed=3)
     drawn = np.sort(np.random.default_rng(3).choice(len(target), 100, replace=False))
     torch.testing.assert_close(x_s, x[drawn])
     torch.testing.assert_close(target_s, target[drawn])
+
+
+def test_decisions_price_every_action_by_the_optimum(learned):
+    """The tune's data: each action's regret over the state's best is the optimum's own
+    after-state values weighed by the action's outcome law (core.optimal's after_values, the
+    value mapping's path), the optimum's action has none, and the soft-min of the exact
+    values at a small temperature has none either; half the states are the optimum's."""
+    critic, _ = learned
+    solved = vg.solve(vg.pool_system(TINY, 1), TINY)
+    mdp = solved.mdp
+    data = vg.decision_data(critic, solved, TINY, seed=4)
+    g, t = data["state"].numpy().T
+    after = mdp.after_values(solved.solution.value[0])(mdp.aoi[t], mdp.csi[g])  # (S, O)
+    q = np.einsum("sao,so->sa", mdp.action_laws()[g], after) / solved.solution.cost
+    np.testing.assert_allclose(data["regret"].numpy() * data["scale"].numpy(),
+                               q - q.min(1, keepdims=True), atol=1e-5, rtol=1e-4)
+    best = data["regret"].numpy()[np.arange(len(g)), solved.solution.policy[g, t]]
+    assert np.abs(best).max() < 1e-5 and data["regret"].min() >= 0
+    exact = vg.decision_regret(data["target"], data, temperature=1e-6)
+    assert float(exact.max()) < 1e-5
+    worst = data["regret"].argmax(1)  # a critic that prefers each state's worst action
+    prefer = torch.zeros_like(data["law"][:, :, 0]).scatter(1, worst[:, None], 1.0)
+    fooled = torch.log(torch.einsum("sa,sao->so", 1.0 - prefer, data["law"]) + 1e-3)
+    assert float(vg.decision_regret(fooled, data, 1e-6).mean()) > 0
+    share = mdp.stationary(mdp.table_law(solved.solution.policy)).reshape(-1)
+    drawn = share[g[:TINY.tune_states // 2] * mdp.n_aoi_states + t[:TINY.tune_states // 2]]
+    assert drawn.min() > 0 and drawn.mean() > 5 * share.mean()
+
+
+def test_tune_lowers_the_regret_of_its_decisions(learned):
+    critic, _ = learned
+    critic = copy.deepcopy(critic)
+    cfg = replace(TINY, tune_states=256, batch=64, tune_lr=1e-2, tune_epochs=6)
+    decisions = [vg.decision_data(critic, vg.solve(vg.pool_system(cfg, k), cfg), cfg, k)
+                 for k in range(cfg.pool)]
+
+    def regret():
+        with torch.no_grad():
+            return np.mean([float(vg.decision_regret(critic.log_value(
+                d["x"].flatten(0, 1)).reshape(d["target"].shape), d, cfg.tune_temperature
+            ).mean()) for d in decisions])
+    before = regret()
+    epochs = vg.tune(critic, decisions, cfg, log=lambda line: None)
+    assert len(epochs) == 6 and regret() < 0.8 * before
 
 
 def test_export_writes_a_generalist_that_bakes_to_the_torch_critic(learned, shipped):
@@ -81,6 +126,33 @@ def test_export_writes_a_generalist_that_bakes_to_the_torch_critic(learned, ship
     spec = generate(2, 1, seed=5, gain_levels="transition")  # not a pool draw
     critic.set_system(spec)
     assert ex.check_graph(bake(graph, spec, 2, "value"), critic, spec, relative=True) < 1e-4
+
+
+def test_init_tunes_the_members_of_an_exported_generalist(learned, shipped, tmp_path):
+    """``--init``: the members read back from the graph are the exported critic's, and the
+    tuned generalist's card names where its members came from."""
+    critic, record = learned
+    folder, _ = shipped
+    assert [e["epoch"] for e in record["tune"]] == [0, 1]
+    back = vg.load_members(folder / "actor.onnx", TINY)
+    spec = generate(2, 1, seed=5, gain_levels="transition")
+    critic.set_system(spec)
+    back.set_system(spec)
+    aoi, csi = np.array([[1.0, 4.0], [7.0, 2.0]]), np.full((2, 2, 1), 3e-8)
+    np.testing.assert_allclose(back.q(aoi, csi), critic.q(aoi, csi), rtol=1e-6)
+    out = vg.main(["--id", "tuned", "--models-dir", str(tmp_path), "--init", str(folder),
+                   "--set", "tune_epochs=1"])
+    training = json.loads((out / "card.json").read_text())["training"]
+    assert training["members_from"]["last_losses"] == record["last_losses"]
+    assert len(training["tune"]) == 1 and "--init" in training["command"]
+    with pytest.raises(SystemExit, match="^error: init: .*tune_epochs is 0"):
+        vg.main(["--id", "x", "--models-dir", str(tmp_path), "--init", str(folder),
+                 "--set", "tune_epochs=0"])
+    with pytest.raises(SystemExit, match="^error: init: .*not a value generalist"):
+        vg.main(["--id", "x", "--models-dir", str(tmp_path), "--init", "models/s2-n10-m5"])
+    with pytest.raises(SystemExit, match="^error: init: .*no member 0 of hidden 32"):
+        vg.main(["--id", "x", "--models-dir", str(tmp_path), "--init", str(folder),
+                 "--set", "hidden=32"])
 
 
 def test_bake_refuses_another_size(shipped):

@@ -29,7 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -281,9 +281,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def config_from_sets(config_cls, pairs: list[str]):
-    """``config_cls`` (a flat dataclass of scalars) with the ``--set FIELD=VALUE`` options
-    given, each typed by its field's default."""
+def config_from_sets(config_cls, pairs: list[str], base=None):
+    """``config_cls`` (a flat dataclass of scalars; or ``base``, one of its instances) with
+    the ``--set FIELD=VALUE`` options given, each typed by its field's default."""
     fields = {f: type(v) for f, v in asdict(config_cls()).items()}
     given = {}
     for pair in pairs:
@@ -295,7 +295,7 @@ def config_from_sets(config_cls, pairs: list[str]):
             given[key] = fields[key](raw)
         except ValueError:
             raise SystemExit(f"error: --set {key}: expected {fields[key].__name__}, got {raw!r}")
-    return config_cls(**given)
+    return config_cls(**given) if base is None else replace(base, **given)
 
 
 def main(argv=None) -> Path:

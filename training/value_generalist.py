@@ -12,7 +12,15 @@ fits one system's simulated returns, this one learns from other systems' exact o
    orders of magnitude), on features that carry no system identity: those of
    ``training.actors.SystemFeatures`` with next-slot constants, and ``core.features``'
    ``log_cost``;
-3. export one graph: ``exp`` of the members' mean log value after each of the 2^N outcomes (a
+3. optionally (measured, not shipped: docs/results.md), tune the members jointly,
+   ``tune_epochs`` epochs, on the decisions their mean makes: on
+   ``tune_states`` states of each pool system (half drawn from the optimum's stationary law,
+   half uniformly), the regret (over the optimum, in units of the state's best value) of the
+   soft-min over every action of the ensemble's expected value (temperature
+   ``tune_temperature``), weighted by ``tune_weight``, beside step 2's squared error (which
+   keeps the values in scale): the mapping's argmin is what the cost is made of, and the
+   regression alone leaves the small gaps between a state's actions to chance;
+4. export one graph: ``exp`` of the members' mean log value after each of the 2^N outcomes (a
    constant shift of a state's values changes no argmin of the mapping).
 
 ``models/<id>/actor.onnx`` takes ``aoi``, ``csi`` and the constants
@@ -29,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -70,6 +79,11 @@ class ValueGeneralistConfig:
     epochs: int = 40
     batch: int = 512
     lr: float = 1e-3  # Adam, cosine-decayed over the epochs
+    tune_epochs: int = 0  # of the joint tune on the decisions (0: none)
+    tune_states: int = 2048  # states of each pool system it judges
+    tune_weight: float = 10.0  # of the decisions' regret beside the squared error
+    tune_temperature: float = 0.01  # of the soft-min, in units of the state's best value
+    tune_lr: float = 1e-4
     seed: int = 0
     validate: int = 4  # draws after the pool on which the card states the exact ratio
 
@@ -144,24 +158,82 @@ class CrossSystemCritic(nn.Module):
         return out.numpy().astype(np.float64)
 
 
-def optimum_data(critic: CrossSystemCritic, spec, cfg: ValueGeneralistConfig, seed: int = 0):
-    """The networks' inputs (S, F) at the after-states of ``spec``'s capped MDP and their
-    targets ``log(1 + h - min h)`` (S,), h the optimum's after-state value over its cost:
-    every after-state, or ``cfg.rows`` of them drawn without replacement from ``seed``."""
-    costs = CostTable(spec.plant_matrices())
-    mdp = CappedMDP(spec, cfg.scenario, cfg.aoi_cap, costs=costs)
+@dataclass(frozen=True)
+class Solved:
+    """A pool system's capped MDP, its optimum and the optimum's after-state values ``h``
+    (G, T) over its cost, ``E[h*(tau', g') | g]`` at after-state (tau', g)."""
+
+    spec: object
+    mdp: CappedMDP
+    solution: object
+    h: np.ndarray
+
+
+def solve(spec, cfg: ValueGeneralistConfig) -> Solved:
+    mdp = CappedMDP(spec, cfg.scenario, cfg.aoi_cap, costs=CostTable(spec.plant_matrices()))
     solution = mdp.solve()
-    h = mdp.expect(solution.value[0][None])[0] / solution.cost  # (G, T)
+    return Solved(spec, mdp, solution, mdp.expect(solution.value[0][None])[0] / solution.cost)
+
+
+def _inputs(critic: CrossSystemCritic, solved: Solved, g: np.ndarray, t: np.ndarray):
+    """(len(g), F) the networks' inputs at after-states (AoI state ``t``, channel state ``g``)."""
+    mdp = solved.mdp
+    with torch.no_grad():
+        return critic.inputs(torch.tensor(mdp.aoi[t], dtype=torch.float32),
+                             torch.tensor(mdp.csi[g], dtype=torch.float32),
+                             system_constants(solved.spec, mdp.costs))
+
+
+def optimum_data(critic: CrossSystemCritic, solved: Solved, cfg: ValueGeneralistConfig,
+                 seed: int = 0):
+    """The networks' inputs (S, F) at the after-states of a solved system and their targets
+    ``log(1 + h - min h)`` (S,): every after-state, or ``cfg.rows`` of them drawn without
+    replacement from ``seed``."""
+    h = solved.h
     target = np.log1p(h - h.min()).reshape(-1)
     rows = np.arange(target.size)
     if 0 < cfg.rows < target.size:
         rows = np.sort(np.random.default_rng(seed).choice(target.size, cfg.rows, replace=False))
     g, t = np.divmod(rows, h.shape[1])
-    with torch.no_grad():
-        x = critic.inputs(torch.tensor(mdp.aoi[t], dtype=torch.float32),
-                          torch.tensor(mdp.csi[g], dtype=torch.float32),
-                          system_constants(spec, costs))
-    return x, torch.tensor(target[rows], dtype=torch.float32)
+    return _inputs(critic, solved, g, t), torch.tensor(target[rows], dtype=torch.float32)
+
+
+def decision_data(critic: CrossSystemCritic, solved: Solved, cfg: ValueGeneralistConfig,
+                  seed: int = 0) -> dict:
+    """What the tune judges on a solved system: ``cfg.tune_states`` states S (half from the
+    optimum's stationary law, half uniform, drawn from ``seed``) with, after each outcome O,
+    their indices ``state`` (S, 2) (channel state g, AoI state t), the networks' inputs
+    ``x`` (S, O, F) and targets ``target`` (S, O) (as
+    :func:`optimum_data`'s); every action's outcome law ``law`` (S, A, O); and each action's
+    ``regret`` (S, A) over the state's best, in units of ``scale`` (S, 1), the best action's
+    expected ``1 + h - min h``."""
+    mdp, h = solved.mdp, solved.h
+    share = mdp.stationary(mdp.table_law(solved.solution.policy)).reshape(-1)
+    rng = np.random.default_rng(seed)
+    half = cfg.tune_states // 2
+    pick = np.concatenate([rng.choice(share.size, cfg.tune_states - half, p=share),
+                           rng.integers(share.size, size=half)])
+    g, t = np.divmod(pick, mdp.n_aoi_states)
+    after = mdp.after_index()[t]  # (S, O)
+    law = mdp.action_laws()[g]  # (S, A, O)
+    value = 1.0 + h[g[:, None], after] - h.min()  # (S, O)
+    q = np.einsum("sao,so->sa", law, value)
+    scale = q.min(1, keepdims=True)
+    s, o = after.shape
+    x = _inputs(critic, solved, np.repeat(g, o), after.reshape(-1)).reshape(s, o, -1)
+    as_tensor = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
+    return {"state": torch.from_numpy(np.stack([g, t], 1)), "x": x,
+            "target": as_tensor(np.log(value)), "law": as_tensor(law),
+            "regret": as_tensor((q - scale) / scale), "scale": as_tensor(scale)}
+
+
+def decision_regret(log_value: torch.Tensor, data: dict, temperature: float) -> torch.Tensor:
+    """(S,) expected regret (:func:`decision_data`'s units) of the soft-min, at
+    ``temperature``, over every action of the expected ``exp(log_value)`` (S, O); 0 in the
+    limit of a zero temperature wherever the argmin is an optimal action."""
+    q = torch.einsum("sao,so->sa", data["law"], torch.exp(log_value)) / data["scale"]
+    weights = torch.softmax(-(q - q.min(1, keepdim=True).values) / temperature, 1)
+    return (weights * data["regret"]).sum(1)
 
 
 def fit_member(net: nn.Module, pool: list, cfg: ValueGeneralistConfig, seed: int) -> float:
@@ -187,25 +259,92 @@ def fit_member(net: nn.Module, pool: list, cfg: ValueGeneralistConfig, seed: int
     return total / len(order)
 
 
-def learn(cfg: ValueGeneralistConfig, log=print) -> tuple[CrossSystemCritic, dict]:
-    """The critic of the module docstring and its training record."""
+def tune(critic: CrossSystemCritic, decisions: list[dict], cfg: ValueGeneralistConfig,
+         log=print) -> list[dict]:
+    """Tune every member of ``critic`` jointly on ``decisions`` (:func:`decision_data` of each
+    pool system): Adam at ``cfg.tune_lr`` on minibatches of one system's states, the mean
+    squared error of the members' mean log value plus ``cfg.tune_weight`` times its
+    :func:`decision_regret`; each epoch's mean of both."""
+    critic.use = list(range(len(critic.nets)))
+    opt = torch.optim.Adam(critic.nets.parameters(), cfg.tune_lr)
+    rng = np.random.default_rng(cfg.seed)
+    epochs = []
+    for epoch in range(cfg.tune_epochs):
+        order = [(j, part) for j, d in enumerate(decisions)
+                 for part in torch.randperm(len(d["x"])).split(cfg.batch // 2)]
+        rng.shuffle(order)
+        total = np.zeros(2)
+        for j, rows in order:
+            d = {k: v[rows] for k, v in decisions[j].items()}
+            s, o, f = d["x"].shape
+            log_value = critic.log_value(d["x"].reshape(s * o, f)).reshape(s, o)
+            error = ((log_value - d["target"]) ** 2).mean()
+            regret = decision_regret(log_value, d, cfg.tune_temperature).mean()
+            opt.zero_grad()
+            (error + cfg.tune_weight * regret).backward()
+            opt.step()
+            total += (error.item(), regret.item())
+        epochs.append({"epoch": epoch, "squared_error": total[0] / len(order),
+                       "regret": total[1] / len(order)})
+        log(json.dumps({"tune": epochs[-1]}))
+    return epochs
+
+
+def learn(cfg: ValueGeneralistConfig, log=print, init: CrossSystemCritic | None = None
+          ) -> tuple[CrossSystemCritic, dict]:
+    """The critic of the module docstring and its training record; with ``init`` (a critic
+    of ``cfg``'s members, :func:`load_members`), its members instead of step 2's fit."""
     check_scenario(cfg.scenario, "value")
     virtual_dim(cfg.scenario, cfg.sensors, cfg.channels, "value")  # the size limits
+    if init is not None and not cfg.tune_epochs:
+        raise ValueError("init: tunes the members it gives, and tune_epochs is 0")
     start = time.perf_counter()
-    draws = [pool_system(cfg, k) for k in range(cfg.pool)]
-    critic = CrossSystemCritic(draws[0], cfg)
-    pool = [optimum_data(critic, spec, cfg, k) for k, spec in enumerate(draws)]
+    solved = [solve(pool_system(cfg, k), cfg) for k in range(cfg.pool)]
+    critic = CrossSystemCritic(solved[0].spec, cfg) if init is None else init
     solve_s = time.perf_counter() - start
-    log(json.dumps({"pool": cfg.pool, "rows": sum(len(x) for x, _ in pool),
-                    "solve_s": round(solve_s, 1)}))
-    losses = []
+    log(json.dumps({"pool": cfg.pool, "solve_s": round(solve_s, 1)}))
+    record = {"config": asdict(cfg), "solve_s": round(solve_s, 1)}
+    if init is None:
+        pool = [optimum_data(critic, one, cfg, k) for k, one in enumerate(solved)]
+        losses = []
+        for i in range(cfg.members):
+            losses.append(fit_member(critic.new_member(cfg.seed + i), pool, cfg, cfg.seed + i))
+            log(json.dumps({"member": i, "seed": cfg.seed + i, "last_loss": losses[-1],
+                            "wall_s": round(time.perf_counter() - start, 1)}))
+        record["last_losses"] = losses
+    if cfg.tune_epochs:
+        decisions = [decision_data(critic, one, cfg, k) for k, one in enumerate(solved)]
+        record["tune"] = tune(critic, decisions, cfg, log)
+    record["wall_s"] = round(time.perf_counter() - start, 1)
+    return critic.eval(), record
+
+
+def init_record(folder: Path) -> dict:
+    """The training record of the exported value generalist in ``folder`` (``ValueError``
+    naming ``init`` if it is not one)."""
+    card = json.loads((folder / "card.json").read_text())
+    if card.get("recipe") != "value-generalist":
+        raise ValueError(f"init: {folder} is not a value generalist (recipe "
+                         f"{card.get('recipe')!r})")
+    return card["training"]
+
+
+def load_members(graph: Path, cfg: ValueGeneralistConfig) -> CrossSystemCritic:
+    """A critic of ``cfg`` whose members are the weights of an exported generalist graph
+    (``models/<id>/actor.onnx`` of :func:`export`)."""
+    import onnx
+    from onnx import numpy_helper
+    weights = {w.name: torch.from_numpy(numpy_helper.to_array(w).copy())
+               for w in onnx.load(str(graph)).graph.initializer}
+    critic = CrossSystemCritic(pool_system(cfg, 0), cfg)
     for i in range(cfg.members):
-        losses.append(fit_member(critic.new_member(cfg.seed + i), pool, cfg, cfg.seed + i))
-        log(json.dumps({"member": i, "seed": cfg.seed + i, "last_loss": losses[-1],
-                        "wall_s": round(time.perf_counter() - start, 1)}))
-    return critic.eval(), {"config": asdict(cfg), "solve_s": round(solve_s, 1),
-                           "last_losses": losses,
-                           "wall_s": round(time.perf_counter() - start, 1)}
+        net = critic.new_member(cfg.seed + i)
+        try:
+            net.load_state_dict({k: weights[f"critic.nets.{i}.{k}"] for k in net.state_dict()})
+        except (KeyError, RuntimeError) as exc:
+            raise ValueError(f"init: {graph} has no member {i} of hidden {cfg.hidden} and "
+                             f"{critic.width} inputs ({exc})") from None
+    return critic
 
 
 class GeneralistValueGraph(nn.Module):
@@ -288,7 +427,7 @@ def export(critic: CrossSystemCritic, cfg: ValueGeneralistConfig, record: dict, 
                    "gain_norm": [2], "radio": [3], "next_ok": [n, m, levels],
                    "log_levels": [levels], "log_cost": [n, TAU_CAP + 1]},
         "outputs": {"action": ["batch", d]},
-        "training": {**record, "command": "python -m training.value_generalist",
+        "training": {"command": "python -m training.value_generalist", **record,
                      "systems": {"sensors": [n, n], "channels": [m, m], "count": cfg.pool,
                                  "seeds": f"1000 + 17 k + {n}, k < {cfg.pool}",
                                  "gain_levels": "transition",
@@ -309,6 +448,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--id", required=True, help="the generalist's id in --models-dir")
     p.add_argument("--models-dir", default="models")
     p.add_argument("--force", action="store_true", help="replace an existing model")
+    p.add_argument("--init", metavar="FOLDER",
+                   help="an exported value generalist whose members to tune (its config, "
+                        "then --set; no new fit)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="a ValueGeneralistConfig field (repeatable)")
     return p
@@ -316,12 +458,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> Path:
     args = build_parser().parse_args(argv)
-    cfg = config_from_sets(ValueGeneralistConfig, args.set)
-    flags = {k: getattr(args, k) for k in ("scenario", "sensors", "channels")}
-    cfg = replace(cfg, **{k: v for k, v in flags.items() if v is not None})
     set_torch_threads(1)
     with user_errors(None):
-        critic, record = learn(cfg)
+        base = init_record(Path(args.init)) if args.init else None
+        cfg = config_from_sets(ValueGeneralistConfig, args.set,
+                               ValueGeneralistConfig(**base["config"]) if base else None)
+        flags = {k: getattr(args, k) for k in ("scenario", "sensors", "channels")}
+        cfg = replace(cfg, **{k: v for k, v in flags.items() if v is not None})
+        init = load_members(Path(args.init) / "actor.onnx", cfg) if args.init else None
+        critic, record = learn(cfg, init=init)
+        if base:
+            record = {"command": " ".join(["python -m training.value_generalist",
+                                           *(argv if argv is not None else sys.argv[1:])]),
+                      **record, "members_from": base}
         folder = export(critic, cfg, record, args.id, args.models_dir, replace=args.force)
     print(json.dumps({"model": str(folder), "validation": json.loads(
         (folder / "card.json").read_text())["validation"]["mean"]}))
