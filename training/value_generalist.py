@@ -52,10 +52,10 @@ from core.bake import bake
 from core.cli import user_errors
 from core.features import TAU_CAP, constant_names, feature_constants
 from core.mapping import check_scenario, virtual_dim
-from core.optimal import CappedMDP
+from core.optimal import CappedMDP, Solution
 from core.plant import CostTable
 from core.policies import virtual_action_policy
-from core.spec import generate
+from core.spec import SystemSpec, generate
 from training.actors import SystemFeatures
 from training.common import FORMAT_VERSION, set_torch_threads
 from training.value import (after_states, config_from_sets, log_cost_at, outcome_masks,
@@ -163,9 +163,9 @@ class Solved:
     """A pool system's capped MDP, its optimum and the optimum's after-state values ``h``
     (G, T) over its cost, ``E[h*(tau', g') | g]`` at after-state (tau', g)."""
 
-    spec: object
+    spec: SystemSpec
     mdp: CappedMDP
-    solution: object
+    solution: Solution
     h: np.ndarray
 
 
