@@ -55,15 +55,17 @@ def monotone_values(value: np.ndarray) -> np.ndarray:
     return out
 
 
-def judge_export(folder: Path, seeds: list[int]) -> dict:
-    """The table of an exported generalist (``models/<id>``) baked for each unseen seed."""
+def judge_export(folder: Path, seeds: list[int], aoi_cap: int | None = None) -> dict:
+    """The table of an exported generalist (``models/<id>``) baked for each unseen seed, on
+    the MDP capped at ``aoi_cap`` (default: its training's cap)."""
     card = json.loads((folder / "card.json").read_text())
     cfg = ValueGeneralistConfig(**card["training"]["config"])
+    cap = cfg.aoi_cap if aoi_cap is None else aoi_cap
     specs = [generate(cfg.sensors, cfg.channels, seed=seed, gain_levels="transition")
              for seed in seeds]
-    rows = exact_ratios((folder / "actor.onnx").read_bytes(), specs, cfg.scenario, cfg.aoi_cap)
+    rows = exact_ratios((folder / "actor.onnx").read_bytes(), specs, cfg.scenario, cap)
     print(f"\n({cfg.sensors},{cfg.channels}) transition, scenario {cfg.scenario}, AoI cap "
-          f"{cfg.aoi_cap}, cost / optimum (exact); {card['id']} baked for each system, "
+          f"{cap}, cost / optimum (exact); {card['id']} baked for each system, "
           "onnxruntime through the value mapping\n")
     print("| policy | " + " | ".join(f"seed {seed}" for seed in seeds) + " | mean / worst |")
     print("|---|" + "---|" * (len(seeds) + 1))
@@ -86,7 +88,8 @@ def main(argv=None) -> dict:
                    help="after-states of each training system drawn for the fit (0: all)")
     p.add_argument("--export", metavar="MODELS_DIR/ID",
                    help="also write the ensemble as training.value_generalist would")
-    p.add_argument("--aoi-cap", type=int, default=defaults.aoi_cap)
+    p.add_argument("--aoi-cap", type=int,
+                   help=f"the MDP's (default {defaults.aoi_cap}; with --generalist, its own)")
     p.add_argument("--epochs", type=int, default=defaults.epochs)
     p.add_argument("--hidden", type=int, default=defaults.hidden)
     p.add_argument("--seed", type=int, default=defaults.seed,
@@ -103,7 +106,8 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     set_torch_threads(1)
     if args.generalist:
-        return judge_export(Path(args.generalist), args.seeds)
+        return judge_export(Path(args.generalist), args.seeds, args.aoi_cap)
+    args.aoi_cap = defaults.aoi_cap if args.aoi_cap is None else args.aoi_cap
     cfg = ValueGeneralistConfig(
         scenario=SCENARIO, sensors=args.sensors, channels=args.channels, pool=args.pool,
         rows=args.rows, aoi_cap=args.aoi_cap, hidden=args.hidden, members=args.members,
