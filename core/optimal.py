@@ -140,6 +140,12 @@ class _NullBar:
         pass
 
 
+def _check_stationary(law: np.ndarray) -> None:
+    """``ValueError`` naming ``law`` unless it is a stationary policy's (period 1)."""
+    if len(law) != 1:
+        raise ValueError(f"law: a stationary policy's (period 1), got period {len(law)}")
+
+
 class CappedMDP:
     """The MDP of a system and scenario with AoI capped at ``aoi_cap`` (module docstring).
 
@@ -265,8 +271,7 @@ class CappedMDP:
         """(G, T) long-run share of the slots in each state under the stationary policy of
         ``law`` (1, G, 2^N, T) (:meth:`policy_law`, :meth:`table_law`), by damped power
         iteration from the uniform law until a sweep moves less than ``tol`` of the mass."""
-        if len(law) != 1:
-            raise ValueError(f"law: a stationary policy's (period 1), got period {len(law)}")
+        _check_stationary(law)
         g, t = self.n_channel_states, self.n_aoi_states
         into = (np.arange(g)[:, None, None] * t + self.after_index().T[None]).reshape(-1)
         channel = self.expect(np.eye(g)[None])[0]  # (G, G'): P(g' | g)
@@ -459,8 +464,7 @@ class CappedMDP:
         stationary policy of ``law`` (1, G, 2^N, T): ``T_pi^horizon 0``. :meth:`improve` on it
         is the lookahead over every action with the policy's ``horizon - 1``-slot rollouts
         (infinitely many) as the value; ``horizon = 1`` is the exact one-slot (myopic) best."""
-        if len(law) != 1:
-            raise ValueError(f"law: a stationary policy's (period 1), got period {len(law)}")
+        _check_stationary(law)
         v = np.zeros((1, self.n_channel_states, self.n_aoi_states))
         for _ in range(horizon):
             v = self._policy_backup(v, lambda p, o: law[p, :, o])

@@ -166,8 +166,8 @@ def test_the_largest_budget_of_a_cell_is_the_one_shown(tmp_path):
 def test_estimate_scales_measured_cells_by_the_input_size():
     grid = gr.Grid(((4, 2), (8, 4)))
     cells = {((4, 2), "baselines-s1"): _baseline((4, 2), wall_s=36.0)}
-    total, longest, count, unknown = tb.estimate_seconds(grid, cells)
-    assert (total, longest, count) == (144.0, 144.0, 1)  # (8,4): 4x the inputs of (4,2)
+    seconds, unknown = tb.cell_seconds(grid, cells)
+    assert seconds == {((8, 4), "baselines-s1"): 144.0}  # (8,4): 4x the inputs of (4,2)
     assert "n8-m4 paper-s1" in unknown and "n4-m2 baselines-s1" not in unknown
     assert "| 2 | 0.0 h |" in tb.estimate(grid, cells, machines=(2,), cores=1)
 
@@ -189,10 +189,12 @@ def test_estimate_borrows_the_columns_it_has_not_measured_from_a_reference_grid(
     reference = {((4, 2), "baselines-s1"): _baseline((4, 2), wall_s=36.0),
                  ((4, 2), "baselines-s2"): dict(_baseline((4, 2), wall_s=10.0),
                                                 column="baselines-s2", scenario=2)}
-    total, _, count, unknown = tb.estimate_seconds(grid, own, reference)
+    seconds, unknown = tb.cell_seconds(grid, own, reference)
     # baselines-s1 is measured here ((8,4) done, (4,2): 50 s scaled by 1/4); baselines-s2
     # only in the reference ((4,2): 10 s, (8,4): 40 s)
-    assert count == 3 and total == pytest.approx(12.5 + 10.0 + 40.0)
+    assert seconds == pytest.approx({((4, 2), "baselines-s1"): 12.5,
+                                     ((4, 2), "baselines-s2"): 10.0,
+                                     ((8, 4), "baselines-s2"): 40.0})
     assert "n4-m2 baselines-s2" not in unknown and "n4-m2 paper-s1" in unknown
     assert "(here or in paper)" in tb.estimate(grid, own, reference=reference,
                                               reference_name="paper")
@@ -204,8 +206,8 @@ def test_estimate_of_a_cell_run_at_a_smaller_budget_uses_its_own_cost():
     dqn = {"row": [6, 3], "column": "dqn-s1", "kind": "dqn", "scenario": 1,
            "budget_scale": 0.1, "slots": 212 * 128, "train_s": 212.0, "eval_s": 30.0,
            "lower_bounds": {"floor": 1.0}}
-    total, _, count, unknown = tb.estimate_seconds(grid, {((6, 3), "dqn-s1"): dqn})
-    assert count == 1 and total == pytest.approx(e + 30.0)  # 1 s per episode, then the eval
+    seconds, unknown = tb.cell_seconds(grid, {((6, 3), "dqn-s1"): dqn})
+    assert seconds == pytest.approx({((6, 3), "dqn-s1"): e + 30.0})  # 1 s an episode, the eval
     assert "n6-m3 dqn-s1" not in unknown and "n6-m3 paper-s1" in unknown
 
 

@@ -340,19 +340,6 @@ def cell_seconds(grid: Grid, cells: dict,
     return seconds, unknown
 
 
-def estimate_seconds(grid: Grid, cells: dict,
-                     reference: dict | None = None) -> tuple[float, float, int, list[str]]:
-    """(total CPU seconds, longest cell, cells estimated, cells without an estimate) of
-    :func:`cell_seconds`."""
-    seconds, unknown = cell_seconds(grid, cells, reference)
-    return (*_totals(seconds), unknown)
-
-
-def _totals(seconds: dict) -> tuple[float, float, int]:
-    """(total, longest, count) of :func:`cell_seconds`' estimates."""
-    return sum(seconds.values()), max(seconds.values(), default=0.0), len(seconds)
-
-
 def estimate(grid: Grid, cells: dict, machines=(1, 4, 16), cores: int = 16,
              reference: dict | None = None, reference_name: str = "",
              command: str = "python -m training.sweep --grid GRID") -> str:
@@ -361,7 +348,8 @@ def estimate(grid: Grid, cells: dict, machines=(1, 4, 16), cores: int = 16,
     rest on a Ray cluster (``command``: the sweep's, without ``--address``) and each cell's
     estimate in hours."""
     seconds, unknown = cell_seconds(grid, cells, reference)
-    total, longest, count = _totals(seconds)
+    total, longest = sum(seconds.values()), max(seconds.values(), default=0.0)
+    count = len(seconds)
     lines = [f"Cells not run at full budget: {count} estimated, {len(unknown)} without a "
              "measured cell of their column"
              + (f" (here or in {reference_name})." if reference else "."), "",
